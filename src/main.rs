@@ -1,0 +1,2 @@
+//! The `facetrack` command line.
+fn main() {}
