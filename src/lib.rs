@@ -3,10 +3,22 @@
 //! The library follows the paper "Linear tracking of pose and facial features"
 //! (Ybáñez Zepeda, Davoine, Charbit) in its order: [`model`] (Candide-3 and its geometry),
 //! [`warp`] (shape-free image patches), [`cca`] (the linear map G), [`track`] (the
-//! iterative tracker). Around them: [`frame`] (pixels), [`io`] (file formats), [`eval`]
-//! (accuracy against ground truth), [`synth`] (ground-truth sequences), [`video`]
-//! (OpenCV I/O, feature `video`).
+//! iterative tracker). Around them: [`frame`] (pixels), [`io`] (file formats), [`fit`]
+//! (fitting the model to 68 landmarks), [`eval`] (accuracy against ground truth),
+//! [`synth`] (ground-truth sequences), [`video`] (OpenCV I/O, feature `video`) and
+//! [`app`] (the commands of the `facetrack` binary).
 #![warn(missing_docs)]
 
 pub mod frame;
 pub mod model;
+pub mod warp;
+//CCA pub mod cca;
+//CCA pub mod track;
+pub mod eval;
+pub mod fit;
+pub mod io;
+pub mod synth;
+#[cfg(feature = "video")]
+pub mod video;
+//CCA #[cfg(feature = "video")]
+//CCA pub mod app;

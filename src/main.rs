@@ -1,2 +1,248 @@
-//! The `facetrack` command line.
-fn main() {}
+//! The `facetrack` command line: a thin layer over [`facetrack::app`].
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use facetrack::app;
+use facetrack::track::TrackerConfig;
+use facetrack::warp::Normalisation;
+
+/// Monocular 3D head pose and facial animation tracking (Candide-3 + CCA).
+#[derive(Parser, Debug)]
+#[command(name = "facetrack", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Track a video with the in-process library tracker; writes OUT/states.csv.
+    Track {
+        /// Input video (any container FFmpeg reads).
+        #[arg(long)]
+        input: PathBuf,
+        /// Initialisation file (RON: pose, animation parameters, shape units).
+        #[arg(long)]
+        init: PathBuf,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// Candide-3 model file (default: FACETRACK_MODEL, models/, ../shared/models/).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Use raw brightness patches (the paper's setting) instead of zero-mean/unit-variance.
+        #[arg(long)]
+        raw: bool,
+        /// Save the trained tracker to this file.
+        #[arg(long)]
+        save_model: Option<PathBuf>,
+        /// Load a trained tracker instead of training on frame 0.
+        #[arg(long)]
+        load_model: Option<PathBuf>,
+        /// Stop after this many frames.
+        #[arg(long)]
+        max_frames: Option<usize>,
+    },
+    /// Render a ground-truth synthetic sequence: OUT/video.avi, OUT/gt.csv, OUT/init.ron.
+    Synth {
+        /// Scenario: yaw-sweep, nod-roll, talk, long.
+        #[arg(long)]
+        scenario: String,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// Number of frames (default: the scenario's).
+        #[arg(long)]
+        frames: Option<usize>,
+        /// Face photo with a 68-point .pts beside it (default: samples/takeo.ppm).
+        #[arg(long)]
+        texture: Option<PathBuf>,
+        /// Background video or image (default: first frame of samples/no_face.mp4).
+        #[arg(long)]
+        background: Option<PathBuf>,
+        /// Random seed for noise.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Candide-3 model file.
+        #[arg(long)]
+        model: Option<PathBuf>,
+    },
+    /// Compare states.csv with a ground truth gt.csv; prints a table, writes JSON.
+    Eval {
+        /// Ground truth (states.csv layout).
+        #[arg(long)]
+        gt: PathBuf,
+        /// Estimated states.
+        #[arg(long)]
+        states: PathBuf,
+        /// Write the report here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Candide-3 model file (for the face width).
+        #[arg(long)]
+        model: Option<PathBuf>,
+    },
+    /// The paper's sensitivity experiment: AU error with and without pose noise.
+    Sensitivity {
+        /// Input video.
+        #[arg(long)]
+        input: PathBuf,
+        /// Initialisation file.
+        #[arg(long)]
+        init: PathBuf,
+        /// Ground truth.
+        #[arg(long)]
+        gt: PathBuf,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// Stop after this many frames.
+        #[arg(long)]
+        max_frames: Option<usize>,
+        /// Candide-3 model file.
+        #[arg(long)]
+        model: Option<PathBuf>,
+    },
+    /// Speed table: warp, CCA update, per-frame tracking, training (medians).
+    Bench {
+        /// Write the JSON report here.
+        #[arg(long, default_value = "out/bench.json")]
+        json: PathBuf,
+        /// Repetitions for each median.
+        #[arg(long, default_value_t = 200)]
+        runs: usize,
+        /// Candide-3 model file.
+        #[arg(long)]
+        model: Option<PathBuf>,
+    },
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.cmd {
+        Cmd::Track {
+            input,
+            init,
+            out,
+            model,
+            raw,
+            save_model,
+            load_model,
+            max_frames,
+        } => {
+            let mut config = TrackerConfig::default();
+            if raw {
+                config.normalisation = Normalisation::Raw;
+            }
+            let s = app::track_video(&app::TrackOptions {
+                input,
+                init,
+                out,
+                model,
+                config,
+                save_model,
+                load_model,
+                pose_noise: None,
+                max_frames,
+            })?;
+            println!(
+                "tracked {} frames ({} lost): training {:.3} s, tracking {:.3} ms/frame",
+                s.frames,
+                s.lost,
+                s.train_s,
+                s.track_s_per_frame * 1e3
+            );
+            println!("wrote {}", s.states.display());
+        }
+        Cmd::Synth {
+            scenario,
+            out,
+            frames,
+            texture,
+            background,
+            seed,
+            model,
+        } => {
+            let samples = app::samples_dir();
+            let s = app::synth_scenario(&app::SynthArgs {
+                scenario,
+                out,
+                frames,
+                texture: texture.unwrap_or_else(|| samples.join("takeo.ppm")),
+                background: background.unwrap_or_else(|| samples.join("no_face.mp4")),
+                model,
+                seed,
+            })?;
+            println!(
+                "rendered {} frames\nwrote {}\nwrote {}\nwrote {}",
+                s.frames,
+                s.video.display(),
+                s.gt.display(),
+                s.init.display()
+            );
+        }
+        Cmd::Eval {
+            gt,
+            states,
+            json,
+            model,
+        } => {
+            let r = app::eval_files(&gt, &states, json.as_deref(), model.as_deref())?;
+            print!("{}", facetrack::eval::format_table(&r));
+            if let Some(j) = json {
+                println!("wrote {}", j.display());
+            }
+        }
+        Cmd::Sensitivity {
+            input,
+            init,
+            gt,
+            out,
+            max_frames,
+            model,
+        } => {
+            let r = app::sensitivity(&input, &init, &gt, &out, model.as_deref(), max_frames)?;
+            println!(
+                "without pose noise:\n{}",
+                facetrack::eval::format_table(&r.clean)
+            );
+            println!(
+                "with pose noise (±{}°, ±{} % of head width before the animation SFIs):\n{}",
+                r.rot_noise_deg,
+                r.trans_noise_pct_width,
+                facetrack::eval::format_table(&r.noisy)
+            );
+            let path = out.join("sensitivity.json");
+            std::fs::write(&path, serde_json::to_string_pretty(&r)? + "\n")
+                .with_context(|| format!("writing {}", path.display()))?;
+            println!(
+                "AU MAE mean: {:.4} without, {:.4} with pose noise\nwrote {}",
+                r.clean.au_mae_mean,
+                r.noisy.au_mae_mean,
+                path.display()
+            );
+        }
+        Cmd::Bench { json, runs, model } => {
+            let r = app::bench::run(model.as_deref(), runs)?;
+            print!("{}", app::bench::format_table(&r));
+            if let Some(parent) = json.parent() {
+                std::fs::create_dir_all(parent).ok();
+            }
+            std::fs::write(&json, serde_json::to_string_pretty(&r)? + "\n")
+                .with_context(|| format!("writing {}", json.display()))?;
+            println!("wrote {}", json.display());
+        }
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("facetrack: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

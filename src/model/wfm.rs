@@ -274,13 +274,7 @@ fn index(
     Ok(i)
 }
 
-fn fields<'a>(
-    cur: &Cursor<'_>,
-    line: usize,
-    t: &[&'a str],
-    n: usize,
-    what: &str,
-) -> Result<(), WfmError> {
+fn fields(cur: &Cursor<'_>, line: usize, t: &[&str], n: usize, what: &str) -> Result<(), WfmError> {
     if t.len() != n {
         return Err(cur.err(
             line,

@@ -1,0 +1,168 @@
+//! `facetrack bench`: medians of the tracker's hot paths on a rendered sequence, against
+//! the paper's 46 ms per frame and 23.2 s of training (3.0 GHz P4 + GPU texture mapping).
+
+use std::time::Instant;
+
+use serde::Serialize;
+
+use super::{read_background, samples_dir, view_of, AppError};
+use crate::frame::Frame;
+use crate::model::{FaceModel, State};
+use crate::synth::{self, SynthOptions, TextureSource};
+use crate::track::{Tracker, TrackerConfig};
+
+/// The paper's per-frame tracking time, milliseconds.
+pub const PAPER_FRAME_MS: f64 = 46.0;
+/// The paper's training time, seconds.
+pub const PAPER_TRAIN_S: f64 = 23.2;
+
+/// One benchmark line.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchLine {
+    /// What was measured.
+    pub name: String,
+    /// Median, microseconds.
+    pub median_us: f64,
+    /// 10th percentile, microseconds.
+    pub p10_us: f64,
+    /// 90th percentile, microseconds.
+    pub p90_us: f64,
+    /// Samples.
+    pub runs: usize,
+    /// Paper time / our median, where the paper gives one.
+    pub speedup_vs_paper: Option<f64>,
+}
+
+/// The whole report.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchReport {
+    /// Lines in table order.
+    pub lines: Vec<BenchLine>,
+    /// Frame size used.
+    pub frame_size: [usize; 2],
+    /// Patch lengths per SFI.
+    pub patch_lengths: Vec<usize>,
+}
+
+fn line(name: &str, mut us: Vec<f64>, paper_us: Option<f64>) -> BenchLine {
+    us.sort_by(|a, b| a.total_cmp(b));
+    let q = |p: f64| us[((us.len() - 1) as f64 * p).round() as usize];
+    let median = q(0.5);
+    BenchLine {
+        name: name.to_string(),
+        median_us: median,
+        p10_us: q(0.1),
+        p90_us: q(0.9),
+        runs: us.len(),
+        speedup_vs_paper: paper_us.map(|p| p / median),
+    }
+}
+
+fn time<F: FnMut()>(runs: usize, mut f: F) -> Vec<f64> {
+    (0..runs)
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64() * 1e6
+        })
+        .collect()
+}
+
+/// Renders `frames` gray frames of the `yaw-sweep` scenario with their states.
+pub fn rendered_sequence(
+    model: &FaceModel,
+    frames: usize,
+) -> Result<(Vec<Frame>, Vec<State>, TextureSource), AppError> {
+    let samples = samples_dir();
+    let still = samples.join("takeo.ppm");
+    let texture = TextureSource::from_still(model, &still, &still.with_extension("pts"))?;
+    let background = read_background(&samples.join("no_face.mp4"))?;
+    let scenario = synth::scenario("yaw-sweep")?;
+    let opts = SynthOptions {
+        frames: Some(frames),
+        ..SynthOptions::default()
+    };
+    let mut out = Vec::new();
+    let mut states = Vec::new();
+    synth::generate(model, &scenario, &texture, &background, &opts, |_, f, b| {
+        out.push(view_of(f)?.to_gray());
+        states.push(*b);
+        Ok::<(), AppError>(())
+    })?;
+    Ok((out, states, texture))
+}
+
+/// Runs the benchmark (`runs` repetitions per median).
+pub fn run(model_path: Option<&std::path::Path>, runs: usize) -> Result<BenchReport, AppError> {
+    let runs = runs.max(5);
+    let model = FaceModel::load_default(model_path)?;
+    let (frames, states, texture) = rendered_sequence(&model, 100)?;
+    let f0 = view_of(&frames[0])?;
+    let camera = crate::model::Camera::for_image(f0.width(), f0.height());
+    let config = TrackerConfig::default();
+    let train = || Tracker::train(&model, &f0, &states[0], &texture.shape_units, camera, config.clone());
+    let tracker = train()?;
+    let mut lines = Vec::new();
+    // Per-SFI warp at b0.
+    let pts = tracker.clone().project_vertices(&states[0]);
+    for sfi in tracker.sfis() {
+        let mut out = vec![0.0f32; sfi.template.len()];
+        let us = time(runs * 10, || {
+            let _ = sfi.template.warp(&f0, &pts, config.normalisation, &mut out);
+        });
+        lines.push(line(&format!("warp {} ({} px)", sfi.template.spec().name, sfi.template.len()), us, None));
+    }
+    for sfi in tracker.sfis() {
+        let r = vec![0.5f32; sfi.template.len()];
+        let mut d = vec![0.0f64; sfi.params.len()];
+        let us = time(runs * 10, || sfi.g.apply_unchecked(&r, &mut d));
+        lines.push(line(&format!("CCA update {} ({}x{})", sfi.template.spec().name, sfi.template.len(), sfi.params.len()), us, None));
+    }
+    // Per-frame tracking over the sequence, repeated.
+    let views: Vec<_> = frames.iter().map(view_of).collect::<Result<_, _>>()?;
+    let mut per_frame = Vec::new();
+    let passes = (runs / views.len()).max(3);
+    for _ in 0..passes {
+        let mut t = tracker.clone();
+        for v in &views[1..] {
+            let s = Instant::now();
+            t.track(v)?;
+            per_frame.push(s.elapsed().as_secs_f64() * 1e6);
+        }
+    }
+    lines.push(line("track one frame (3 SFIs x 5 iterations + reference update)", per_frame, Some(PAPER_FRAME_MS * 1e3)));
+    let mut train_us = Vec::new();
+    for _ in 0..5 {
+        let s = Instant::now();
+        train()?;
+        train_us.push(s.elapsed().as_secs_f64() * 1e6);
+    }
+    lines.push(line("train all three SFIs (757 samples)", train_us, Some(PAPER_TRAIN_S * 1e6)));
+    Ok(BenchReport {
+        lines,
+        frame_size: [f0.width(), f0.height()],
+        patch_lengths: tracker.sfis().iter().map(|s| s.template.len()).collect(),
+    })
+}
+
+/// The human table.
+pub fn format_table(r: &BenchReport) -> String {
+    let mut s = format!(
+        "facetrack bench ({}x{} frames, single thread)\n{:<62} {:>11} {:>11} {:>11} {:>14}\n",
+        r.frame_size[0], r.frame_size[1], "what", "median µs", "p10 µs", "p90 µs", "vs paper"
+    );
+    for l in &r.lines {
+        let paper = l
+            .speedup_vs_paper
+            .map(|x| format!("{x:.0}x faster"))
+            .unwrap_or_default();
+        s += &format!(
+            "{:<62} {:>11.2} {:>11.2} {:>11.2} {:>14}\n",
+            l.name, l.median_us, l.p10_us, l.p90_us, paper
+        );
+    }
+    s += &format!(
+        "paper: {PAPER_FRAME_MS} ms per frame, {PAPER_TRAIN_S} s training (3.0 GHz P4, OpenGL texture mapping)\n"
+    );
+    s
+}

@@ -1,0 +1,365 @@
+//! The commands behind the `facetrack` binary, as library functions with typed errors.
+//!
+//! - [`track_video`]: `facetrack track` — the in-process library tracker over a video.
+//! - [`synth_scenario`]: `facetrack synth` — a ground-truth synthetic sequence.
+//! - [`eval_files`]: `facetrack eval` — accuracy of states.csv against gt.csv.
+//! - [`sensitivity`]: the paper's pose-noise experiment.
+//! - [`bench`]: `facetrack bench` — the speed table.
+
+pub mod bench;
+
+use std::path::{Path, PathBuf};
+
+use thiserror::Error;
+
+use crate::eval::{self, EvalOptions, EvalReport};
+use crate::frame::{Frame, FrameView};
+use crate::io::init::{Init, InitError};
+use crate::io::states_csv::{self, CsvError, StateRow, StatesWriter, Status};
+use crate::model::{Camera, FaceModel, ModelError, State};
+use crate::track::{store, PoseNoise, SplitMix, TrackError, Tracker, TrackerConfig};
+use crate::video::{Codec, VideoError, VideoReader, VideoWriter};
+
+/// Errors of the commands.
+#[derive(Debug, Error)]
+pub enum AppError {
+    /// Model file problem.
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    /// Init file problem.
+    #[error(transparent)]
+    Init(#[from] InitError),
+    /// Video problem.
+    #[error(transparent)]
+    Video(#[from] VideoError),
+    /// CSV problem.
+    #[error(transparent)]
+    Csv(#[from] CsvError),
+    /// Tracker problem.
+    #[error(transparent)]
+    Track(#[from] TrackError),
+    /// Trained model file problem.
+    #[error(transparent)]
+    Store(#[from] store::StoreError),
+    /// Evaluation problem.
+    #[error(transparent)]
+    Eval(#[from] eval::EvalError),
+    /// Synthetic generator problem.
+    #[error(transparent)]
+    Synth(#[from] crate::synth::SynthError),
+    /// File system problem.
+    #[error("{path}: {source}")]
+    Io {
+        /// The path.
+        path: PathBuf,
+        /// The OS error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// Anything else, with its explanation.
+    #[error("{0}")]
+    Other(String),
+}
+
+/// Wraps an I/O error with its path.
+pub fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> AppError + '_ {
+    move |source| AppError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Options of `facetrack track`.
+#[derive(Debug, Clone)]
+pub struct TrackOptions {
+    /// Input video.
+    pub input: PathBuf,
+    /// Init file (b0, shape units, camera).
+    pub init: PathBuf,
+    /// Output folder.
+    pub out: PathBuf,
+    /// Model file (None: the default search).
+    pub model: Option<PathBuf>,
+    /// Tracker configuration.
+    pub config: TrackerConfig,
+    /// Save the trained tracker here.
+    pub save_model: Option<PathBuf>,
+    /// Load a trained tracker instead of training.
+    pub load_model: Option<PathBuf>,
+    /// Pose noise for the sensitivity experiment.
+    pub pose_noise: Option<PoseNoise>,
+    /// Stop after this many frames.
+    pub max_frames: Option<usize>,
+}
+
+/// What a tracking run produced.
+#[derive(Debug, Clone)]
+pub struct TrackSummary {
+    /// Frames written to states.csv.
+    pub frames: usize,
+    /// Frames marked lost.
+    pub lost: usize,
+    /// Path of states.csv.
+    pub states: PathBuf,
+    /// Training time, seconds (0 when loaded).
+    pub train_s: f64,
+    /// Mean tracking time per frame, seconds (excluding decode).
+    pub track_s_per_frame: f64,
+}
+
+/// Builds a states.csv row.
+pub fn row(frame: u64, status: Status, state: &State, residuals: &[f64], pts: &[[f64; 2]]) -> StateRow {
+    let mut r = [0.0; 3];
+    for (o, v) in r.iter_mut().zip(residuals) {
+        *o = *v;
+    }
+    StateRow {
+        frame,
+        status,
+        state: *state,
+        residuals: r,
+        vertices: pts.to_vec(),
+    }
+}
+
+/// `facetrack track`: trains on frame 0 at the init state and tracks every frame.
+pub fn track_video(opts: &TrackOptions) -> Result<TrackSummary, AppError> {
+    let model = FaceModel::load_default(opts.model.as_deref())?;
+    let init = Init::read(&opts.init)?;
+    let mut reader = VideoReader::open(&opts.input)?;
+    std::fs::create_dir_all(&opts.out).map_err(io_err(&opts.out))?;
+    let states_path = opts.out.join("states.csv");
+    let first = reader
+        .read_gray()?
+        .ok_or_else(|| AppError::Other(format!("{}: the video has no frames", opts.input.display())))?;
+    let camera = init
+        .camera
+        .unwrap_or_else(|| Camera::for_image(first.width, first.height));
+    let b0 = init.state();
+    let t0 = std::time::Instant::now();
+    let mut tracker = match &opts.load_model {
+        Some(p) => store::load(&model, p)?,
+        None => Tracker::train(
+            &model,
+            &first.view().map_err(|e| AppError::Other(e.to_string()))?,
+            &b0,
+            &init.shape_units,
+            camera,
+            opts.config.clone(),
+        )?,
+    };
+    let train_s = if opts.load_model.is_some() { 0.0 } else { t0.elapsed().as_secs_f64() };
+    if let Some(p) = &opts.save_model {
+        store::save(&tracker, p)?;
+    }
+    let mut writer = StatesWriter::create(&states_path)?;
+    let pts = tracker.project_vertices(&b0);
+    writer.write(&row(0, Status::Init, &b0, &[0.0; 3], &pts))?;
+    let mut frames = 1usize;
+    let mut lost = 0usize;
+    let mut rng = SplitMix(0xa11ce);
+    let mut track_time = 0.0;
+    while let Some(f) = reader.read_gray()? {
+        if opts.max_frames.is_some_and(|m| frames >= m) {
+            break;
+        }
+        let view = f.view().map_err(|e| AppError::Other(e.to_string()))?;
+        let t = std::time::Instant::now();
+        let res = tracker.track_with(&view, opts.pose_noise.map(|n| (&mut rng, n)))?;
+        track_time += t.elapsed().as_secs_f64();
+        if res.status == Status::Lost {
+            lost += 1;
+        }
+        let pts = tracker.project_vertices(&res.state);
+        writer.write(&row(frames as u64, res.status, &res.state, &res.residuals, &pts))?;
+        frames += 1;
+    }
+    writer.flush()?;
+    Ok(TrackSummary {
+        frames,
+        lost,
+        states: states_path,
+        train_s,
+        track_s_per_frame: track_time / (frames.saturating_sub(1).max(1)) as f64,
+    })
+}
+
+/// `facetrack eval`: compares states.csv with gt.csv; writes the JSON report if asked.
+pub fn eval_files(
+    gt: &Path,
+    states: &Path,
+    json: Option<&Path>,
+    model: Option<&Path>,
+) -> Result<EvalReport, AppError> {
+    let model = FaceModel::load_default(model)?;
+    let gt_rows = states_csv::read_states(gt)?;
+    let est = states_csv::read_states(states)?;
+    let opts = EvalOptions {
+        face_width: model.face_width(),
+        points: None,
+        skip_frames: 0,
+        divergence_deg: 10.0,
+    };
+    let report = eval::evaluate(&gt_rows, &est, &opts)?;
+    if let Some(j) = json {
+        let text = serde_json::to_string_pretty(&report)
+            .map_err(|e| AppError::Other(e.to_string()))?;
+        std::fs::write(j, text + "\n").map_err(io_err(j))?;
+    }
+    Ok(report)
+}
+
+/// Options of `facetrack synth`.
+#[derive(Debug, Clone)]
+pub struct SynthArgs {
+    /// Scenario name.
+    pub scenario: String,
+    /// Output folder.
+    pub out: PathBuf,
+    /// Override the number of frames.
+    pub frames: Option<usize>,
+    /// Texture still (with a `.pts` beside it).
+    pub texture: PathBuf,
+    /// Background: a video (its first frame) or an image.
+    pub background: PathBuf,
+    /// Model file.
+    pub model: Option<PathBuf>,
+    /// Random seed.
+    pub seed: u64,
+}
+
+pub use crate::io::samples_dir;
+
+/// Reads a background: the first frame of a video, or a still image.
+pub fn read_background(path: &Path) -> Result<Frame, AppError> {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    if matches!(ext.as_str(), "jpg" | "jpeg" | "png" | "ppm" | "bmp") {
+        return Ok(crate::video::read_image(path)?);
+    }
+    let mut r = VideoReader::open(path)?;
+    r.read_bgr()?
+        .ok_or_else(|| AppError::Other(format!("{}: no frames to use as a background", path.display())))
+}
+
+/// What `facetrack synth` wrote.
+#[derive(Debug, Clone)]
+pub struct SynthSummary {
+    /// The video.
+    pub video: PathBuf,
+    /// Ground truth.
+    pub gt: PathBuf,
+    /// Init file.
+    pub init: PathBuf,
+    /// Frames written.
+    pub frames: usize,
+}
+
+/// `facetrack synth`: renders a scenario into DIR/video.avi (lossless FFV1), DIR/gt.csv
+/// and DIR/init.ron.
+pub fn synth_scenario(args: &SynthArgs) -> Result<SynthSummary, AppError> {
+    let model = FaceModel::load_default(args.model.as_deref())?;
+    let scenario = crate::synth::scenario(&args.scenario)?;
+    let pts_path = args.texture.with_extension("pts");
+    let texture = crate::synth::TextureSource::from_still(&model, &args.texture, &pts_path)?;
+    let background = read_background(&args.background)?;
+    let opts = crate::synth::SynthOptions {
+        seed: args.seed,
+        frames: args.frames,
+        ..crate::synth::SynthOptions::default()
+    };
+    std::fs::create_dir_all(&args.out).map_err(io_err(&args.out))?;
+    let video = args.out.join("video.avi");
+    let gt = args.out.join("gt.csv");
+    let init_path = args.out.join("init.ron");
+    let mut writer = VideoWriter::create(&video, 25.0, opts.width, opts.height, Codec::Ffv1)?;
+    let mut gtw = StatesWriter::create(&gt)?;
+    let gs = model.shape(&texture.shape_units);
+    let camera = Camera::for_image(opts.width, opts.height);
+    let mut pts = vec![[0.0; 2]; crate::model::N_VERTICES];
+    let info = crate::synth::generate(&model, &scenario, &texture, &background, &opts, |i, frame, b| {
+        writer.write(frame.view().map_err(|e| AppError::Other(e.to_string()))?)?;
+        model.project(&gs, b, &camera, &mut pts);
+        gtw.write(&row(i as u64, Status::Gt, b, &[0.0; 3], &pts))?;
+        Ok::<(), AppError>(())
+    })?;
+    writer.finish()?;
+    gtw.flush()?;
+    Init::from_state(&info.b0, &info.shape_units, Some(info.camera)).write(&init_path)?;
+    Ok(SynthSummary {
+        video,
+        gt,
+        init: init_path,
+        frames: info.frames,
+    })
+}
+
+/// Result of the sensitivity experiment.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct SensitivityReport {
+    /// Evaluation without pose noise.
+    pub clean: EvalReport,
+    /// Evaluation with pose noise before the animation SFIs.
+    pub noisy: EvalReport,
+    /// Rotation noise amplitude, degrees.
+    pub rot_noise_deg: f64,
+    /// Translation noise amplitude, % of the head width.
+    pub trans_noise_pct_width: f64,
+}
+
+/// The paper's sensitivity experiment (§5): track `input` twice, without and with uniform
+/// pose noise (±3°, ±10 % of the head width) before the animation SFIs, and evaluate both
+/// against `gt`.
+pub fn sensitivity(
+    input: &Path,
+    init: &Path,
+    gt: &Path,
+    out: &Path,
+    model: Option<&Path>,
+    max_frames: Option<usize>,
+) -> Result<SensitivityReport, AppError> {
+    let m = FaceModel::load_default(model)?;
+    let width = m.face_width();
+    let mut reports = Vec::new();
+    for (name, noise) in [
+        ("clean", None),
+        (
+            "noisy",
+            Some(PoseNoise {
+                rot: 3f64.to_radians(),
+                trans: 0.10 * width,
+            }),
+        ),
+    ] {
+        let dir = out.join(name);
+        let opts = TrackOptions {
+            input: input.to_path_buf(),
+            init: init.to_path_buf(),
+            out: dir.clone(),
+            model: model.map(Path::to_path_buf),
+            config: TrackerConfig::default(),
+            save_model: None,
+            load_model: None,
+            pose_noise: noise,
+            max_frames,
+        };
+        let s = track_video(&opts)?;
+        reports.push(eval_files(gt, &s.states, Some(&dir.join("report.json")), model)?);
+    }
+    let noisy = reports.pop().ok_or_else(|| AppError::Other("no report".into()))?;
+    let clean = reports.pop().ok_or_else(|| AppError::Other("no report".into()))?;
+    Ok(SensitivityReport {
+        clean,
+        noisy,
+        rot_noise_deg: 3.0,
+        trans_noise_pct_width: 10.0,
+    })
+}
+
+/// Converts a frame view error into an app error.
+pub fn view_of(f: &Frame) -> Result<FrameView<'_>, AppError> {
+    f.view().map_err(|e| AppError::Other(e.to_string()))
+}

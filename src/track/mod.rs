@@ -1,0 +1,597 @@
+//! The tracker (paper §3): train on frame 0, then track frame by frame.
+//!
+//! **Training** ([`Tracker::train`]): for each SFI, `m` perturbations `Δb` of that SFI's
+//! parameters around `b0` ([`perturbations`]) give patches `x_k = W(g(b0 + Δb_k), Y0)`;
+//! `Q1 = x_k − x_ref`, `Q2 = −Δb_k` (the correction that undoes the perturbation) and
+//! Weenink's CCA ([`crate::cca`]) gives `G` with `correction = (x − x_ref)·G`.
+//!
+//! **Tracking** ([`Tracker::track`]): starting from `b_{t−1}`, for each SFI in order
+//! (default pose, upper face, mouth) `iterations` times (default 5):
+//! `b[params] ← b[params] + (W(g(b), Y_t) − x_ref)·G`; then, once the frame's state is
+//! final, every reference is updated `x_ref ← α·x_ref + (1 − α)·W(g(b_t), Y_t)` (α = 0.99).
+
+pub mod store;
+
+use nalgebra::{DMatrix, Vector3};
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::cca::{self, CcaError, CcaOptions, LinearMap};
+use crate::frame::FrameView;
+use crate::io::states_csv::Status;
+use crate::model::{Camera, FaceModel, State, N_POSE, N_STATE, N_VERTICES};
+use crate::warp::{Normalisation, SfiSpec, Template, WarpError};
+
+/// Errors of the tracker.
+#[derive(Debug, Error)]
+pub enum TrackError {
+    /// Building or applying a warp failed.
+    #[error(transparent)]
+    Warp(#[from] WarpError),
+    /// CCA training failed.
+    #[error("training SFI `{sfi}`: {source}")]
+    Cca {
+        /// SFI name.
+        sfi: String,
+        /// The CCA error.
+        #[source]
+        source: CcaError,
+    },
+    /// The configuration is inconsistent.
+    #[error("tracker configuration: {0}")]
+    Config(String),
+    /// The initial state is unusable.
+    #[error("initial state: {0}")]
+    Init(String),
+}
+
+/// One SFI of the tracker: its raster, the state entries it corrects, its training size.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SfiConfig {
+    /// Raster and region.
+    pub spec: SfiSpec,
+    /// State indices (0..15) this SFI corrects.
+    pub params: Vec<usize>,
+    /// Number of training perturbations.
+    pub samples: usize,
+}
+
+/// Tracker configuration. Defaults are the paper's (see [`TrackerConfig::default`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrackerConfig {
+    /// SFIs in tracking order.
+    pub sfis: Vec<SfiConfig>,
+    /// Iterations per SFI per frame.
+    pub iterations: usize,
+    /// Reference update factor α.
+    pub alpha: f64,
+    /// Photometric normalisation of patches.
+    pub normalisation: Normalisation,
+    /// Largest training perturbation per state entry: radians for rotations, model units
+    /// for tx/ty, a fraction of tz0 for tz, parameter units for animation.
+    pub ranges: [f64; N_STATE],
+    /// Perturbation levels as fractions of the range (dense near 0, coarse far).
+    pub levels: Vec<f64>,
+    /// Seed of the combination sampler.
+    pub seed: u64,
+    /// CCA truncation.
+    pub cca_rel_tol: f64,
+}
+
+impl Default for TrackerConfig {
+    /// Paper defaults: SFIs pose (96x72, params 0–5, 317 samples), upper face (86x28,
+    /// eyebrow lowerer, outer brow raiser, eyes closed, both eyeball yaws; 240 samples),
+    /// mouth (88x42, upper lip raiser, jaw drop, mouth stretch, lip corner depressor; 200
+    /// samples); 5 iterations; α = 0.99. Ranges: ±12° rotations, ±0.12 tx/ty, ±6 % of tz,
+    /// ±0.4 for the AUV parameters and ±0.5 for eyeball yaw.
+    fn default() -> Self {
+        let d = 12f64.to_radians();
+        Self {
+            sfis: vec![
+                SfiConfig {
+                    spec: SfiSpec::pose(),
+                    params: (0..N_POSE).collect(),
+                    samples: 317,
+                },
+                SfiConfig {
+                    spec: SfiSpec::upper(),
+                    params: vec![10, 11, 12, 13, 14],
+                    samples: 240,
+                },
+                SfiConfig {
+                    spec: SfiSpec::mouth(),
+                    params: vec![6, 7, 8, 9],
+                    samples: 200,
+                },
+            ],
+            iterations: 5,
+            alpha: 0.99,
+            normalisation: Normalisation::ZeroMeanUnitVar,
+            ranges: [
+                d, d, d, 0.12, 0.12, 0.06, 0.4, 0.4, 0.4, 0.4, 0.4, 0.4, 0.4, 0.5, 0.5,
+            ],
+            levels: vec![0.05, 0.12, 0.25, 0.45, 0.7, 1.0],
+            seed: 0x5eed_f00d,
+            cca_rel_tol: 1e-4,
+        }
+    }
+}
+
+impl TrackerConfig {
+    /// Checks indices, counts and ranges.
+    pub fn validate(&self) -> Result<(), TrackError> {
+        let bad = |s: String| Err(TrackError::Config(s));
+        if self.sfis.is_empty() {
+            return bad("at least one SFI is needed".into());
+        }
+        for s in &self.sfis {
+            if s.params.is_empty() || s.params.iter().any(|&p| p >= N_STATE) {
+                return bad(format!(
+                    "SFI `{}`: params must be state indices 0..{N_STATE}, got {:?}",
+                    s.spec.name, s.params
+                ));
+            }
+            if s.samples < 2 * s.params.len() + 2 {
+                return bad(format!(
+                    "SFI `{}`: {} training samples are too few for {} parameters (need at least {})",
+                    s.spec.name,
+                    s.samples,
+                    s.params.len(),
+                    2 * s.params.len() + 2
+                ));
+            }
+        }
+        if !(0.0..=1.0).contains(&self.alpha) {
+            return bad(format!("alpha must be in [0, 1], got {}", self.alpha));
+        }
+        if self.levels.is_empty() || self.levels.iter().any(|l| !(*l > 0.0 && *l <= 1.0)) {
+            return bad("levels must be fractions in (0, 1]".into());
+        }
+        if self.ranges.iter().any(|r| !(r.is_finite() && *r > 0.0)) {
+            return bad("ranges must be finite and > 0".into());
+        }
+        Ok(())
+    }
+}
+
+/// A small deterministic PRNG (splitmix64).
+#[derive(Debug, Clone)]
+pub struct SplitMix(pub u64);
+
+impl SplitMix {
+    /// Next 64 random bits.
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+    /// Uniform in [0, 1).
+    pub fn uniform(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+    /// Uniform integer in 0..n.
+    pub fn below(&mut self, n: usize) -> usize {
+        (self.uniform() * n as f64) as usize % n.max(1)
+    }
+}
+
+/// The training perturbations of one SFI: `count` rows of `scale.len()` values on a
+/// symmetric non-regular grid. Row 0 is zero; then every parameter alone at every level
+/// and both signs; then combinations of 2 or 3 parameters at random levels and signs,
+/// each added together with its negation, until `count` rows (so the set is symmetric
+/// about 0 and its mean is 0). `scale` is the range of each parameter.
+pub fn perturbations(scale: &[f64], levels: &[f64], count: usize, seed: u64) -> Vec<Vec<f64>> {
+    let p = scale.len();
+    let mut rows = vec![vec![0.0; p]];
+    'single: for &l in levels {
+        for (i, s) in scale.iter().enumerate() {
+            for sign in [1.0, -1.0] {
+                if rows.len() >= count {
+                    break 'single;
+                }
+                let mut r = vec![0.0; p];
+                r[i] = sign * l * s;
+                rows.push(r);
+            }
+        }
+    }
+    let mut rng = SplitMix(seed);
+    while rows.len() + 1 < count {
+        let k = if p < 2 { 1 } else { 2 + rng.below(2.min(p - 1)) };
+        let mut r = vec![0.0; p];
+        let mut chosen = 0;
+        while chosen < k {
+            let i = rng.below(p);
+            if r[i] == 0.0 {
+                let l = levels[rng.below(levels.len())];
+                let sign = if rng.next_u64() & 1 == 0 { 1.0 } else { -1.0 };
+                r[i] = sign * l * scale[i];
+                chosen += 1;
+            }
+        }
+        rows.push(r.iter().map(|v| -v).collect());
+        rows.push(r);
+    }
+    rows.truncate(count);
+    rows
+}
+
+/// One trained SFI: template, corrected parameters, linear map and reference patch.
+#[derive(Debug, Clone)]
+pub struct TrainedSfi {
+    /// The template.
+    pub template: Template,
+    /// State indices corrected.
+    pub params: Vec<usize>,
+    /// The linear map G (residual → correction of `params`).
+    pub g: LinearMap,
+    /// The current reference patch x_ref.
+    pub x_ref: Vec<f32>,
+}
+
+/// Result of tracking one frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrackResult {
+    /// The state b_t.
+    pub state: State,
+    /// Per-SFI RMS residual `‖x − x_ref‖/√n` at the final state.
+    pub residuals: Vec<f64>,
+    /// Frame status.
+    pub status: Status,
+    /// Patch samples that fell outside the frame at the final state.
+    pub outside: usize,
+}
+
+/// Amplitudes of the sensitivity experiment's pose noise.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseNoise {
+    /// Rotation noise amplitude, radians (paper: 3°).
+    pub rot: f64,
+    /// Translation noise amplitude, model units (paper: 10 % of the head width).
+    pub trans: f64,
+}
+
+/// Reusable buffers of the tracking loop.
+#[derive(Debug, Clone)]
+struct Scratch {
+    verts: Vec<Vector3<f64>>,
+    pts: Vec<[f64; 2]>,
+    patch: Vec<Vec<f32>>,
+    delta: Vec<f64>,
+}
+
+/// The tracker: a person's geometry, the camera, the trained SFIs and the current state.
+#[derive(Debug, Clone)]
+pub struct Tracker {
+    model: FaceModel,
+    gs: Vec<Vector3<f64>>,
+    shape_units: Vec<f64>,
+    camera: Camera,
+    config: TrackerConfig,
+    sfis: Vec<TrainedSfi>,
+    state: State,
+    b0: State,
+    scratch: Scratch,
+}
+
+impl Tracker {
+    /// Trains the tracker on frame 0 at state `b0` (paper §3.1–3.2).
+    pub fn train(
+        model: &FaceModel,
+        frame0: &FrameView<'_>,
+        b0: &State,
+        shape_units: &[f64],
+        camera: Camera,
+        config: TrackerConfig,
+    ) -> Result<Self, TrackError> {
+        config.validate()?;
+        if b0.iter().any(|v| !v.is_finite()) || b0[5] <= 0.0 {
+            return Err(TrackError::Init(format!(
+                "b0 must be finite with tz > 0, got {b0:?}"
+            )));
+        }
+        let mut t = Self::untrained(model, shape_units, camera, config, *b0)?;
+        let mut sfis = Vec::with_capacity(t.config.sfis.len());
+        for (k, sc) in t.config.sfis.clone().iter().enumerate() {
+            let template = Template::new(model, &sc.spec)?;
+            let n = template.len();
+            let mut x_ref = vec![0.0f32; n];
+            t.warp_into(&template, frame0, b0, &mut x_ref)?;
+            let scale: Vec<f64> = sc
+                .params
+                .iter()
+                .map(|&i| {
+                    if i == 5 {
+                        t.config.ranges[i] * b0[5]
+                    } else {
+                        t.config.ranges[i]
+                    }
+                })
+                .collect();
+            let deltas = perturbations(
+                &scale,
+                &t.config.levels,
+                sc.samples,
+                t.config.seed ^ k as u64,
+            );
+            let m = deltas.len();
+            let p = sc.params.len();
+            let mut q1 = DMatrix::<f64>::zeros(m, n);
+            let mut q2 = DMatrix::<f64>::zeros(m, p);
+            let mut x = vec![0.0f32; n];
+            for (row, d) in deltas.iter().enumerate() {
+                let mut b = *b0;
+                for (j, &i) in sc.params.iter().enumerate() {
+                    b[i] += d[j];
+                    q2[(row, j)] = -d[j];
+                }
+                t.warp_into(&template, frame0, &b, &mut x)?;
+                for c in 0..n {
+                    q1[(row, c)] = (x[c] - x_ref[c]) as f64;
+                }
+            }
+            let opts = CcaOptions {
+                rel_tol: t.config.cca_rel_tol,
+                ..CcaOptions::default()
+            };
+            let g = cca::fit(&q1, &q2, &opts).map_err(|source| TrackError::Cca {
+                sfi: sc.spec.name.clone(),
+                source,
+            })?;
+            sfis.push(TrainedSfi {
+                template,
+                params: sc.params.clone(),
+                g,
+                x_ref,
+            });
+        }
+        t.install(sfis);
+        Ok(t)
+    }
+
+    fn untrained(
+        model: &FaceModel,
+        shape_units: &[f64],
+        camera: Camera,
+        config: TrackerConfig,
+        b0: State,
+    ) -> Result<Self, TrackError> {
+        Ok(Self {
+            model: model.clone(),
+            gs: model.shape(shape_units),
+            shape_units: shape_units.to_vec(),
+            camera,
+            config,
+            sfis: Vec::new(),
+            state: b0,
+            b0,
+            scratch: Scratch {
+                verts: vec![Vector3::zeros(); N_VERTICES],
+                pts: vec![[0.0; 2]; N_VERTICES],
+                patch: Vec::new(),
+                delta: Vec::new(),
+            },
+        })
+    }
+
+    fn install(&mut self, sfis: Vec<TrainedSfi>) {
+        self.scratch.patch = sfis.iter().map(|s| vec![0.0; s.template.len()]).collect();
+        self.scratch.delta = vec![0.0; sfis.iter().map(|s| s.params.len()).max().unwrap_or(0)];
+        self.sfis = sfis;
+    }
+
+    /// Rebuilds a tracker from stored parts (see [`store`]).
+    pub fn from_parts(
+        model: &FaceModel,
+        shape_units: &[f64],
+        camera: Camera,
+        config: TrackerConfig,
+        b0: State,
+        sfis: Vec<TrainedSfi>,
+    ) -> Result<Self, TrackError> {
+        config.validate()?;
+        let mut t = Self::untrained(model, shape_units, camera, config, b0)?;
+        t.install(sfis);
+        Ok(t)
+    }
+
+    fn project(&mut self, b: &State) {
+        self.model.posed(&self.gs, b, &mut self.scratch.verts);
+        for (o, q) in self.scratch.pts.iter_mut().zip(&self.scratch.verts) {
+            *o = self.camera.project(q, b[5]).unwrap_or([f64::NAN, f64::NAN]);
+        }
+    }
+
+    fn warp_into(
+        &mut self,
+        template: &Template,
+        frame: &FrameView<'_>,
+        b: &State,
+        out: &mut [f32],
+    ) -> Result<usize, TrackError> {
+        self.project(b);
+        Ok(template
+            .warp(frame, &self.scratch.pts, self.config.normalisation, out)?
+            .outside)
+    }
+
+    /// Projected image positions of all 113 vertices for state `b`.
+    pub fn project_vertices(&mut self, b: &State) -> Vec<[f64; 2]> {
+        self.project(b);
+        self.scratch.pts.clone()
+    }
+
+    /// Tracks one frame (paper §3.3): iterative correction per SFI, then the reference
+    /// update. A non-finite state keeps the previous state and reports `Lost`.
+    pub fn track(&mut self, frame: &FrameView<'_>) -> Result<TrackResult, TrackError> {
+        self.track_with(frame, None)
+    }
+
+    /// [`Tracker::track`] with the paper's sensitivity experiment: when `pose_noise` is
+    /// given, uniform noise (±`rot` radians on the rotations, ±`trans` model units on the
+    /// translations) is added to the pose before the SFIs that do not correct the pose
+    /// run; the reported pose stays the un-noised estimate.
+    pub fn track_with(
+        &mut self,
+        frame: &FrameView<'_>,
+        mut pose_noise: Option<(&mut SplitMix, PoseNoise)>,
+    ) -> Result<TrackResult, TrackError> {
+        let prev = self.state;
+        let mut b = self.state;
+        let mut clean_pose: Option<[f64; N_POSE]> = None;
+        for k in 0..self.sfis.len() {
+            let corrects_pose = self.sfis[k].params.iter().any(|&i| i < N_POSE);
+            if !corrects_pose && clean_pose.is_none() {
+                if let Some((rng, n)) = pose_noise.as_mut() {
+                    let mut pose = [0.0; N_POSE];
+                    pose.copy_from_slice(&b[..N_POSE]);
+                    clean_pose = Some(pose);
+                    for (i, v) in b[..N_POSE].iter_mut().enumerate() {
+                        let amp = if i < 3 { n.rot } else { n.trans };
+                        *v += amp * (2.0 * rng.uniform() - 1.0);
+                    }
+                }
+            }
+            self.refine_sfi(k, frame, &mut b)?;
+        }
+        if let Some(pose) = clean_pose {
+            b[..N_POSE].copy_from_slice(&pose);
+        }
+        if b.iter().any(|v| !v.is_finite()) || b[5] <= 0.0 {
+            self.state = prev;
+            return Ok(TrackResult {
+                state: prev,
+                residuals: vec![f64::NAN; self.sfis.len()],
+                status: Status::Lost,
+                outside: 0,
+            });
+        }
+        // Reference update with the patches at the final state.
+        let norm = self.config.normalisation;
+        self.project(&b);
+        let alpha = self.config.alpha as f32;
+        let mut residuals = Vec::with_capacity(self.sfis.len());
+        let mut outside = 0;
+        for k in 0..self.sfis.len() {
+            let patch = &mut self.scratch.patch[k];
+            let sfi = &mut self.sfis[k];
+            outside += sfi.template.warp(frame, &self.scratch.pts, norm, patch)?.outside;
+            let mut ss = 0.0f64;
+            for (r, x) in sfi.x_ref.iter_mut().zip(patch.iter()) {
+                let d = (x - *r) as f64;
+                ss += d * d;
+                *r = alpha * *r + (1.0 - alpha) * x;
+            }
+            residuals.push((ss / patch.len() as f64).sqrt());
+        }
+        self.state = b;
+        Ok(TrackResult {
+            state: b,
+            residuals,
+            status: Status::Tracked,
+            outside,
+        })
+    }
+
+    /// The current state.
+    pub fn state(&self) -> &State {
+        &self.state
+    }
+
+    /// Overrides the current state (e.g. the sensitivity experiment perturbs the pose).
+    pub fn set_state(&mut self, b: State) {
+        self.state = b;
+    }
+
+    /// The initial state b0.
+    pub fn b0(&self) -> &State {
+        &self.b0
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &TrackerConfig {
+        &self.config
+    }
+
+    /// The trained SFIs.
+    pub fn sfis(&self) -> &[TrainedSfi] {
+        &self.sfis
+    }
+
+    /// The person's shape unit values.
+    pub fn shape_units(&self) -> &[f64] {
+        &self.shape_units
+    }
+
+    /// The camera.
+    pub fn camera(&self) -> &Camera {
+        &self.camera
+    }
+
+    /// The face model.
+    pub fn model(&self) -> &FaceModel {
+        &self.model
+    }
+
+    /// Runs only SFI `k`'s iterations on `frame` from state `b` (no reference update):
+    /// the building block of the pipeline's per-SFI stages.
+    pub fn refine_sfi(
+        &mut self,
+        k: usize,
+        frame: &FrameView<'_>,
+        b: &mut State,
+    ) -> Result<(), TrackError> {
+        let norm = self.config.normalisation;
+        for _ in 0..self.config.iterations {
+            self.project(b);
+            let sfi = &self.sfis[k];
+            let patch = &mut self.scratch.patch[k];
+            sfi.template.warp(frame, &self.scratch.pts, norm, patch)?;
+            for (x, r) in patch.iter_mut().zip(&sfi.x_ref) {
+                *x -= r;
+            }
+            let delta = &mut self.scratch.delta[..sfi.params.len()];
+            sfi.g.apply_unchecked(patch, delta);
+            for (&i, d) in sfi.params.iter().zip(delta.iter()) {
+                b[i] += d;
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn perturbation_grid_is_symmetric_and_dense_near_zero() {
+        let scale = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
+        let levels = [0.05, 0.12, 0.25, 0.45, 0.7, 1.0];
+        let rows = perturbations(&scale, &levels, 317, 7);
+        assert_eq!(rows.len(), 317);
+        assert!(rows[0].iter().all(|v| *v == 0.0));
+        for j in 0..6 {
+            let mean: f64 = rows.iter().map(|r| r[j]).sum::<f64>() / 317.0;
+            assert!(mean.abs() < 1e-12, "param {j} mean {mean}");
+            let max = rows.iter().map(|r| r[j].abs()).fold(0.0, f64::max);
+            assert!((max - scale[j]).abs() < 1e-12);
+        }
+        // Every row's negation is in the set.
+        for r in &rows {
+            let neg: Vec<f64> = r.iter().map(|v| -v).collect();
+            assert!(rows.iter().any(|s| s == &neg));
+        }
+        // Dense near zero: the small levels are used more than the large ones.
+        let frac = |lo: f64, hi: f64| {
+            rows.iter()
+                .flat_map(|r| r.iter().zip(&scale).map(|(v, s)| v.abs() / s))
+                .filter(|f| *f > lo && *f <= hi)
+                .count()
+        };
+        assert!(frac(0.0, 0.25) > frac(0.6, 1.0), "{} vs {}", frac(0.0, 0.25), frac(0.6, 1.0));
+        assert_eq!(perturbations(&scale, &levels, 317, 7), rows, "deterministic");
+    }
+}

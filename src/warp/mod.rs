@@ -1,0 +1,610 @@
+//! Shape-free image patches (SFIs) by piecewise affine warping: `x = W(g(b), Y)`.
+//!
+//! Each SFI is a fixed raster laid over the 2D frontal projection of the neutral Candide
+//! model (base vertices, `τ_a = 0`, no shape units): template pixel `(i, j)` of a `w x h`
+//! SFI sits at the model point `(x0 + (i + ½)·(x1 − x0)/w, y1 − (j + ½)·(y1 − y0)/h)` of the
+//! SFI's model-space rectangle. A template pixel belongs to the patch when that point lies
+//! inside a triangle of the mesh (the last such triangle in file order wins, so that the
+//! eyeball and pupil surfaces added in Candide-3.1.4 cover the eye openings). For each
+//! patch pixel its triangle and barycentric coordinates `λ` are computed once; the warp then
+//! maps it to the image point `Σ λ_i p_i(b)` of the projected vertices and samples the
+//! frame's luminance there bilinearly. Per triangle the map is affine, so the warp computes
+//! six coefficients per triangle and four multiply-adds per pixel.
+//!
+//! The three SFIs of the paper, with their rectangles (model units) and covered features:
+//! - `pose`, 96x72: x ∈ [−0.61, 0.61], y ∈ [−0.86, 0.70]: the whole face from the chin
+//!   to the upper forehead (hair line excluded);
+//! - `upper`, 86x28: x ∈ [−0.56, 0.56], y ∈ [0.06, 0.46]: eyebrows and eyes;
+//! - `mouth`, 88x42: x ∈ [−0.40, 0.40], y ∈ [−0.74, −0.32]: lips, mouth corners and the
+//!   upper chin (room for the jaw drop).
+//!
+//! Samples that fall outside the frame take the nearest edge pixel and are counted in
+//! [`WarpStats::outside`]; nothing is ever read out of bounds.
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::frame::{FrameView, PixelFormat};
+use crate::model::FaceModel;
+
+/// Errors building or applying a warp.
+#[derive(Debug, Error)]
+pub enum WarpError {
+    /// The SFI specification is unusable.
+    #[error("SFI `{name}`: {message}")]
+    BadSpec {
+        /// SFI name.
+        name: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// Output buffer or vertex list of the wrong length.
+    #[error("warp `{name}`: {what} has length {got}, expected {expected}")]
+    Length {
+        /// SFI name.
+        name: String,
+        /// Which buffer.
+        what: &'static str,
+        /// Expected length.
+        expected: usize,
+        /// Actual length.
+        got: usize,
+    },
+}
+
+/// Which part of the face an SFI covers, and its raster.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SfiSpec {
+    /// Name (`pose`, `upper`, `mouth`).
+    pub name: String,
+    /// Raster width in pixels.
+    pub width: usize,
+    /// Raster height in pixels.
+    pub height: usize,
+    /// Model-space rectangle `[x0, x1, y0, y1]` of the neutral frontal model.
+    pub region: [f64; 4],
+}
+
+impl SfiSpec {
+    /// The paper's SFI_1 (pose, 96x72).
+    pub fn pose() -> Self {
+        Self {
+            name: "pose".into(),
+            width: 96,
+            height: 72,
+            region: [-0.61, 0.61, -0.86, 0.70],
+        }
+    }
+    /// The paper's SFI_2 (eyebrows and eyes, 86x28).
+    pub fn upper() -> Self {
+        Self {
+            name: "upper".into(),
+            width: 86,
+            height: 28,
+            region: [-0.56, 0.56, 0.06, 0.46],
+        }
+    }
+    /// The paper's SFI_3 (mouth, 88x42).
+    pub fn mouth() -> Self {
+        Self {
+            name: "mouth".into(),
+            width: 88,
+            height: 42,
+            region: [-0.40, 0.40, -0.74, -0.32],
+        }
+    }
+}
+
+/// Photometric normalisation of a patch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Normalisation {
+    /// Raw brightness (0..255), as in the paper.
+    Raw,
+    /// Zero mean, unit variance over the patch.
+    ZeroMeanUnitVar,
+}
+
+/// Per-warp counters.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct WarpStats {
+    /// Samples that fell outside the frame (clamped to the edge).
+    pub outside: usize,
+}
+
+/// A run of patch pixels that share one triangle.
+#[derive(Debug, Clone)]
+struct TriRun {
+    tri: [usize; 3],
+    /// Template-to-barycentric affine map: λ_b = m[0]·s + m[1]·t + m[2],
+    /// λ_c = m[3]·s + m[4]·t + m[5], λ_a = 1 − λ_b − λ_c, with (s, t) the pixel index.
+    m: [f64; 6],
+    start: usize,
+    end: usize,
+}
+
+/// A precomputed SFI template: which pixels, which triangles, which barycentrics.
+#[derive(Debug, Clone)]
+pub struct Template {
+    spec: SfiSpec,
+    runs: Vec<TriRun>,
+    /// Template pixel coordinates (i, j) of each patch pixel, grouped by triangle.
+    coords: Vec<[f32; 2]>,
+    /// For each raster pixel, its patch index or `u32::MAX`.
+    mask: Vec<u32>,
+}
+
+impl Template {
+    /// Builds the template of `spec` over `model`'s neutral frontal projection.
+    pub fn new(model: &FaceModel, spec: &SfiSpec) -> Result<Self, WarpError> {
+        let bad = |m: &str| WarpError::BadSpec {
+            name: spec.name.clone(),
+            message: m.to_string(),
+        };
+        let [x0, x1, y0, y1] = spec.region;
+        if spec.width == 0 || spec.height == 0 || spec.width * spec.height > 1 << 22 {
+            return Err(bad("width and height must be between 1 and 2048x2048"));
+        }
+        if !(x1 > x0 && y1 > y0) || spec.region.iter().any(|v| !v.is_finite()) {
+            return Err(bad(
+                "region must be [x0, x1, y0, y1] with x1 > x0 and y1 > y0",
+            ));
+        }
+        let (w, h) = (spec.width, spec.height);
+        let sx = (x1 - x0) / w as f64;
+        let sy = (y1 - y0) / h as f64;
+        // Template-space vertex positions (pixel index units): s = (x - x0)/sx - 1/2.
+        let tv: Vec<[f64; 2]> = model
+            .wfm
+            .vertices
+            .iter()
+            .map(|v| [(v[0] - x0) / sx - 0.5, (y1 - v[1]) / sy - 0.5])
+            .collect();
+        let faces = model.faces();
+        let mut owner = vec![u32::MAX; w * h];
+        for (fi, f) in faces.iter().enumerate() {
+            let [a, b, c] = f.map(|i| tv[i]);
+            let det = (b[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (b[1] - a[1]);
+            if det.abs() < 1e-12 {
+                continue;
+            }
+            let lo_s = a[0].min(b[0]).min(c[0]).floor().max(0.0) as usize;
+            let hi_s = (a[0].max(b[0]).max(c[0]).ceil().max(0.0) as usize).min(w - 1);
+            let lo_t = a[1].min(b[1]).min(c[1]).floor().max(0.0) as usize;
+            let hi_t = (a[1].max(b[1]).max(c[1]).ceil().max(0.0) as usize).min(h - 1);
+            for t in lo_t..=hi_t {
+                for s in lo_s..=hi_s {
+                    let (ps, pt) = (s as f64, t as f64);
+                    let lb = ((ps - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (pt - a[1])) / det;
+                    let lc = ((b[0] - a[0]) * (pt - a[1]) - (ps - a[0]) * (b[1] - a[1])) / det;
+                    let la = 1.0 - lb - lc;
+                    let eps = -1e-9;
+                    if la >= eps && lb >= eps && lc >= eps {
+                        owner[t * w + s] = fi as u32;
+                    }
+                }
+            }
+        }
+        let mut runs = Vec::new();
+        let mut coords = Vec::new();
+        let mut mask = vec![u32::MAX; w * h];
+        for (fi, f) in faces.iter().enumerate() {
+            let start = coords.len();
+            for (k, o) in owner.iter().enumerate() {
+                if *o == fi as u32 {
+                    mask[k] = coords.len() as u32;
+                    coords.push([(k % w) as f32, (k / w) as f32]);
+                }
+            }
+            if coords.len() > start {
+                let [a, b, c] = f.map(|i| tv[i]);
+                let det = (b[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (b[1] - a[1]);
+                // λb = ((s-a0)(c1-a1) - (c0-a0)(t-a1))/det ; λc = ((b0-a0)(t-a1) - (s-a0)(b1-a1))/det
+                let m = [
+                    (c[1] - a[1]) / det,
+                    -(c[0] - a[0]) / det,
+                    (-a[0] * (c[1] - a[1]) + (c[0] - a[0]) * a[1]) / det,
+                    -(b[1] - a[1]) / det,
+                    (b[0] - a[0]) / det,
+                    (-(b[0] - a[0]) * a[1] + a[0] * (b[1] - a[1])) / det,
+                ];
+                runs.push(TriRun {
+                    tri: *f,
+                    m,
+                    start,
+                    end: coords.len(),
+                });
+            }
+        }
+        if coords.is_empty() {
+            return Err(bad("the region covers no triangle of the model"));
+        }
+        Ok(Self {
+            spec: spec.clone(),
+            runs,
+            coords,
+            mask,
+        })
+    }
+
+    /// The specification.
+    pub fn spec(&self) -> &SfiSpec {
+        &self.spec
+    }
+
+    /// Number of patch pixels (the length of a patch vector).
+    pub fn len(&self) -> usize {
+        self.coords.len()
+    }
+
+    /// True when the template has no pixel (never for a built template).
+    pub fn is_empty(&self) -> bool {
+        self.coords.is_empty()
+    }
+
+    /// Triangles (by file index order of appearance) that the patch uses.
+    pub fn triangles(&self) -> Vec<[usize; 3]> {
+        self.runs.iter().map(|r| r.tri).collect()
+    }
+
+    /// Raster-to-patch index map (`u32::MAX` where the raster has no patch pixel).
+    pub fn mask(&self) -> &[u32] {
+        &self.mask
+    }
+
+    /// Template pixel `(i, j)` of each patch pixel.
+    pub fn coords(&self) -> &[[f32; 2]] {
+        &self.coords
+    }
+
+    /// Barycentric coordinates and triangle of every patch pixel (for tests and rendering).
+    pub fn barycentrics(&self) -> Vec<([usize; 3], [f64; 3])> {
+        let mut out = Vec::with_capacity(self.len());
+        for r in &self.runs {
+            for c in &self.coords[r.start..r.end] {
+                let (s, t) = (c[0] as f64, c[1] as f64);
+                let lb = r.m[0] * s + r.m[1] * t + r.m[2];
+                let lc = r.m[3] * s + r.m[4] * t + r.m[5];
+                out.push((r.tri, [1.0 - lb - lc, lb, lc]));
+            }
+        }
+        out
+    }
+
+    /// Warps `frame` under the projected vertices `pts` (image pixels, all 113) into
+    /// `out` (length [`Template::len`]), with the chosen normalisation.
+    pub fn warp(
+        &self,
+        frame: &FrameView<'_>,
+        pts: &[[f64; 2]],
+        norm: Normalisation,
+        out: &mut [f32],
+    ) -> Result<WarpStats, WarpError> {
+        if out.len() != self.len() {
+            return Err(WarpError::Length {
+                name: self.spec.name.clone(),
+                what: "output patch",
+                expected: self.len(),
+                got: out.len(),
+            });
+        }
+        let needed = self.runs.iter().flat_map(|r| r.tri).max().unwrap_or(0) + 1;
+        if pts.len() < needed {
+            return Err(WarpError::Length {
+                name: self.spec.name.clone(),
+                what: "projected vertices",
+                expected: needed,
+                got: pts.len(),
+            });
+        }
+        let mut stats = WarpStats::default();
+        for r in &self.runs {
+            let [a, b, c] = r.tri.map(|i| pts[i]);
+            // u = a + λb (b - a) + λc (c - a) with λ affine in (s, t).
+            let du = [b[0] - a[0], c[0] - a[0]];
+            let dv = [b[1] - a[1], c[1] - a[1]];
+            let au = [
+                (du[0] * r.m[0] + du[1] * r.m[3]) as f32,
+                (du[0] * r.m[1] + du[1] * r.m[4]) as f32,
+                (a[0] + du[0] * r.m[2] + du[1] * r.m[5]) as f32,
+            ];
+            let av = [
+                (dv[0] * r.m[0] + dv[1] * r.m[3]) as f32,
+                (dv[0] * r.m[1] + dv[1] * r.m[4]) as f32,
+                (a[1] + dv[0] * r.m[2] + dv[1] * r.m[5]) as f32,
+            ];
+            let coords = &self.coords[r.start..r.end];
+            let dst = &mut out[r.start..r.end];
+            stats.outside += match frame.format() {
+                PixelFormat::Gray8 => sample_run_gray(frame, coords, au, av, dst),
+                PixelFormat::Bgr8 => sample_run_generic(frame, coords, au, av, dst),
+            };
+        }
+        if norm == Normalisation::ZeroMeanUnitVar {
+            normalise(out);
+        }
+        Ok(stats)
+    }
+}
+
+/// Zero mean, unit variance in place (a constant patch becomes all zeros).
+pub fn normalise(x: &mut [f32]) {
+    let n = x.len() as f64;
+    if n == 0.0 {
+        return;
+    }
+    let mean = x.iter().map(|v| *v as f64).sum::<f64>() / n;
+    let var = x.iter().map(|v| (*v as f64 - mean).powi(2)).sum::<f64>() / n;
+    let inv = if var > 1e-12 { 1.0 / var.sqrt() } else { 0.0 };
+    for v in x.iter_mut() {
+        *v = ((*v as f64 - mean) * inv) as f32;
+    }
+}
+
+#[inline]
+fn clamp_coord(u: f32, max: f32, outside: &mut usize) -> f32 {
+    // NaN (a vertex behind the camera) also lands here.
+    if u >= 0.0 && u <= max {
+        u
+    } else {
+        *outside += 1;
+        if u > max {
+            max
+        } else {
+            0.0
+        }
+    }
+}
+
+fn sample_run_gray(
+    frame: &FrameView<'_>,
+    coords: &[[f32; 2]],
+    au: [f32; 3],
+    av: [f32; 3],
+    dst: &mut [f32],
+) -> usize {
+    let data = frame.data();
+    let stride = frame.stride();
+    let wmax = (frame.width() - 1) as f32;
+    let hmax = (frame.height() - 1) as f32;
+    let (w1, h1) = (frame.width() - 1, frame.height() - 1);
+    let mut outside = 0usize;
+    for (c, o) in coords.iter().zip(dst.iter_mut()) {
+        let mut flag = 0usize;
+        let u = clamp_coord(au[0] * c[0] + au[1] * c[1] + au[2], wmax, &mut flag);
+        let v = clamp_coord(av[0] * c[0] + av[1] * c[1] + av[2], hmax, &mut flag);
+        outside += (flag > 0) as usize;
+        let x0 = u as usize;
+        let y0 = v as usize;
+        let fx = u - x0 as f32;
+        let fy = v - y0 as f32;
+        let x1 = (x0 + 1).min(w1);
+        let y1 = (y0 + 1).min(h1);
+        let r0 = y0 * stride;
+        let r1 = y1 * stride;
+        // In bounds: x0, x1 <= width-1 and y0, y1 <= height-1, and the view guarantees
+        // (height-1)*stride + width bytes.
+        let p00 = data[r0 + x0] as f32;
+        let p01 = data[r0 + x1] as f32;
+        let p10 = data[r1 + x0] as f32;
+        let p11 = data[r1 + x1] as f32;
+        let top = p00 + (p01 - p00) * fx;
+        let bot = p10 + (p11 - p10) * fx;
+        *o = top + (bot - top) * fy;
+    }
+    outside
+}
+
+fn sample_run_generic(
+    frame: &FrameView<'_>,
+    coords: &[[f32; 2]],
+    au: [f32; 3],
+    av: [f32; 3],
+    dst: &mut [f32],
+) -> usize {
+    let wmax = (frame.width() - 1) as f32;
+    let hmax = (frame.height() - 1) as f32;
+    let (w1, h1) = (frame.width() - 1, frame.height() - 1);
+    let mut outside = 0usize;
+    for (c, o) in coords.iter().zip(dst.iter_mut()) {
+        let mut flag = 0usize;
+        let u = clamp_coord(au[0] * c[0] + au[1] * c[1] + au[2], wmax, &mut flag);
+        let v = clamp_coord(av[0] * c[0] + av[1] * c[1] + av[2], hmax, &mut flag);
+        outside += (flag > 0) as usize;
+        let x0 = u as usize;
+        let y0 = v as usize;
+        let fx = u - x0 as f32;
+        let fy = v - y0 as f32;
+        let x1 = (x0 + 1).min(w1);
+        let y1 = (y0 + 1).min(h1);
+        let top = frame.luma(x0, y0) + (frame.luma(x1, y0) - frame.luma(x0, y0)) * fx;
+        let bot = frame.luma(x0, y1) + (frame.luma(x1, y1) - frame.luma(x0, y1)) * fx;
+        *o = top + (bot - top) * fy;
+    }
+    outside
+}
+
+/// The three SFI templates of the tracker, built once per model.
+#[derive(Debug, Clone)]
+pub struct Templates {
+    /// In the order given (default: pose, upper, mouth).
+    pub sfis: Vec<Template>,
+}
+
+impl Templates {
+    /// Builds one template per spec.
+    pub fn new(model: &FaceModel, specs: &[SfiSpec]) -> Result<Self, WarpError> {
+        Ok(Self {
+            sfis: specs
+                .iter()
+                .map(|s| Template::new(model, s))
+                .collect::<Result<_, _>>()?,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::frame::Frame;
+    use crate::model::{Camera, N_STATE, N_VERTICES};
+
+    fn model() -> FaceModel {
+        FaceModel::load_default(None).unwrap()
+    }
+
+    #[test]
+    fn templates_cover_their_features() {
+        let m = model();
+        let pose = Template::new(&m, &SfiSpec::pose()).unwrap();
+        let upper = Template::new(&m, &SfiSpec::upper()).unwrap();
+        let mouth = Template::new(&m, &SfiSpec::mouth()).unwrap();
+        // Most of each raster is covered by the mesh.
+        assert!(pose.len() > 5500 && pose.len() <= 96 * 72, "{}", pose.len());
+        assert!(
+            upper.len() > 2200 && upper.len() <= 86 * 28,
+            "{}",
+            upper.len()
+        );
+        assert!(
+            mouth.len() > 3500 && mouth.len() <= 88 * 42,
+            "{}",
+            mouth.len()
+        );
+        let uses = |t: &Template, v: usize| t.triangles().iter().any(|f| f.contains(&v));
+        // Pupils (67, 69), eyebrows (16, 49) in the upper SFI; lips (7, 8, 31, 64) in the mouth.
+        for v in [67, 69, 16, 49, 21, 54] {
+            assert!(uses(&upper, v), "upper SFI misses vertex {v}");
+        }
+        for v in [7, 8, 31, 64, 87] {
+            assert!(uses(&mouth, v), "mouth SFI misses vertex {v}");
+        }
+        // Barycentrics sum to 1 and are non-negative.
+        for (_, l) in pose.barycentrics() {
+            assert!((l[0] + l[1] + l[2] - 1.0).abs() < 1e-9);
+            assert!(l.iter().all(|&x| x > -1e-6));
+        }
+    }
+
+    #[test]
+    fn warp_samples_at_the_barycentric_image_point() {
+        // Every patch pixel must equal the bilinear interpolation of the frame at
+        // Σ λ_i p_i, computed independently here in f64.
+        let m = model();
+        let t = Template::new(&m, &SfiSpec::pose()).unwrap();
+        let (w, h) = (320usize, 240usize);
+        let mut f = Frame::filled(w, h, PixelFormat::Gray8, 0);
+        for y in 0..h {
+            for x in 0..w {
+                f.data[y * w + x] = ((x * 7 + y * 13) % 251) as u8;
+            }
+        }
+        let gs = m.shape(&[]);
+        let cam = Camera::for_image(w, h);
+        let mut b = [0.0; N_STATE];
+        b[1] = 0.2;
+        b[5] = 5.0;
+        let mut pts = vec![[0.0; 2]; N_VERTICES];
+        m.project(&gs, &b, &cam, &mut pts);
+        let mut out = vec![0.0f32; t.len()];
+        let st = t
+            .warp(&f.view().unwrap(), &pts, Normalisation::Raw, &mut out)
+            .unwrap();
+        assert_eq!(st.outside, 0);
+        let view = f.view().unwrap();
+        for (k, (tri, l)) in t.barycentrics().iter().enumerate().step_by(97) {
+            let u: f64 = (0..3).map(|i| l[i] * pts[tri[i]][0]).sum();
+            let v: f64 = (0..3).map(|i| l[i] * pts[tri[i]][1]).sum();
+            let (x0, y0) = (u.floor() as usize, v.floor() as usize);
+            let (fx, fy) = (u - x0 as f64, v - y0 as f64);
+            let p = |x: usize, y: usize| view.luma(x, y) as f64;
+            let want = (1.0 - fy) * ((1.0 - fx) * p(x0, y0) + fx * p(x0 + 1, y0))
+                + fy * ((1.0 - fx) * p(x0, y0 + 1) + fx * p(x0 + 1, y0 + 1));
+            // f32 coordinates: ~2e-5 px of position error times a gradient of up to 20 levels/px.
+            assert!(
+                (out[k] as f64 - want).abs() < 0.01,
+                "pixel {k}: {} vs {want}",
+                out[k]
+            );
+        }
+    }
+
+    #[test]
+    fn gray_and_bgr_agree_and_any_stride() {
+        let m = model();
+        let t = Template::new(&m, &SfiSpec::mouth()).unwrap();
+        let (w, h) = (200usize, 150usize);
+        let stride = 3 * w + 7;
+        let mut bgr = vec![0u8; stride * h];
+        let mut gray = vec![0u8; (w + 3) * h];
+        let mut s = 12345u64;
+        for y in 0..h {
+            for x in 0..w {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                let g = (s >> 56) as u8;
+                bgr[y * stride + 3 * x..y * stride + 3 * x + 3].copy_from_slice(&[g, g, g]);
+                gray[y * (w + 3) + x] = g;
+            }
+        }
+        let fb = FrameView::new(w, h, stride, PixelFormat::Bgr8, &bgr).unwrap();
+        let fg = FrameView::new(w, h, w + 3, PixelFormat::Gray8, &gray).unwrap();
+        let gs = m.shape(&[]);
+        let cam = Camera::for_image(w, h);
+        let mut b = [0.0; N_STATE];
+        b[5] = 3.0;
+        let mut pts = vec![[0.0; 2]; N_VERTICES];
+        m.project(&gs, &b, &cam, &mut pts);
+        let mut o1 = vec![0.0f32; t.len()];
+        let mut o2 = vec![0.0f32; t.len()];
+        t.warp(&fb, &pts, Normalisation::Raw, &mut o1).unwrap();
+        t.warp(&fg, &pts, Normalisation::Raw, &mut o2).unwrap();
+        for (a, b) in o1.iter().zip(&o2) {
+            assert!((a - b).abs() < 0.01, "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn outside_samples_are_clamped_and_counted() {
+        let m = model();
+        let t = Template::new(&m, &SfiSpec::upper()).unwrap();
+        let f = Frame::filled(64, 48, PixelFormat::Gray8, 77);
+        let gs = m.shape(&[]);
+        let cam = Camera::for_image(64, 48);
+        let mut b = [0.0; N_STATE];
+        b[3] = 100.0; // far to the right of the frame
+        b[5] = 3.0;
+        let mut pts = vec![[0.0; 2]; N_VERTICES];
+        m.project(&gs, &b, &cam, &mut pts);
+        let mut out = vec![0.0f32; t.len()];
+        let st = t
+            .warp(&f.view().unwrap(), &pts, Normalisation::Raw, &mut out)
+            .unwrap();
+        assert_eq!(st.outside, t.len());
+        assert!(out.iter().all(|&v| v == 77.0));
+        // NaN vertices (behind the camera) are clamped too, never read out of bounds.
+        let nan = vec![[f64::NAN; 2]; N_VERTICES];
+        let st = t
+            .warp(&f.view().unwrap(), &nan, Normalisation::Raw, &mut out)
+            .unwrap();
+        assert_eq!(st.outside, t.len());
+        assert!(t
+            .warp(&f.view().unwrap(), &pts[..10], Normalisation::Raw, &mut out)
+            .is_err());
+        assert!(t
+            .warp(&f.view().unwrap(), &pts, Normalisation::Raw, &mut out[1..])
+            .is_err());
+    }
+
+    #[test]
+    fn normalisation_is_zero_mean_unit_variance() {
+        let mut x = vec![1.0f32, 2.0, 3.0, 4.0];
+        normalise(&mut x);
+        let mean: f32 = x.iter().sum::<f32>() / 4.0;
+        let var: f32 = x.iter().map(|v| v * v).sum::<f32>() / 4.0;
+        assert!(mean.abs() < 1e-6 && (var - 1.0).abs() < 1e-5);
+        let mut c = vec![5.0f32; 3];
+        normalise(&mut c);
+        assert_eq!(c, vec![0.0; 3]);
+    }
+}

@@ -1,0 +1,113 @@
+//! Tracking accuracy on ground-truth synthetic sequences (shortened scenarios): the
+//! tracker is trained on frame 0 only and must meet the targets on every one.
+
+use facetrack::app::{read_background, row, samples_dir};
+use facetrack::eval::{evaluate, EvalOptions, EvalReport};
+use facetrack::frame::Frame;
+use facetrack::io::states_csv::Status;
+use facetrack::model::{Camera, FaceModel, State, N_VERTICES};
+use facetrack::synth::{self, SynthOptions, TextureSource};
+use facetrack::track::{Tracker, TrackerConfig};
+
+fn run(name: &str, frames: usize, config: TrackerConfig) -> EvalReport {
+    let model = FaceModel::load_default(None).unwrap();
+    let samples = samples_dir();
+    let still = samples.join("takeo.ppm");
+    let texture = TextureSource::from_still(&model, &still, &still.with_extension("pts")).unwrap();
+    let background = read_background(&samples.join("no_face.mp4")).unwrap();
+    let scenario = synth::scenario(name).unwrap();
+    let opts = SynthOptions {
+        frames: Some(frames),
+        ..SynthOptions::default()
+    };
+    let mut video: Vec<Frame> = Vec::new();
+    let mut truth: Vec<State> = Vec::new();
+    synth::generate(
+        &model,
+        &scenario,
+        &texture,
+        &background,
+        &opts,
+        |_, f, b| {
+            video.push(f.view().unwrap().to_gray());
+            truth.push(*b);
+            Ok::<(), std::convert::Infallible>(())
+        },
+    )
+    .unwrap();
+    let camera = Camera::for_image(opts.width, opts.height);
+    let gs = model.shape(&texture.shape_units);
+    let mut tracker = Tracker::train(
+        &model,
+        &video[0].view().unwrap(),
+        &truth[0],
+        &texture.shape_units,
+        camera,
+        config,
+    )
+    .unwrap();
+    let mut pts = vec![[0.0; 2]; N_VERTICES];
+    let mut gt_rows = Vec::new();
+    let mut est_rows = Vec::new();
+    for (i, (f, b)) in video.iter().zip(&truth).enumerate() {
+        model.project(&gs, b, &camera, &mut pts);
+        gt_rows.push(row(i as u64, Status::Gt, b, &[0.0; 3], &pts));
+        let (state, status, res) = if i == 0 {
+            (truth[0], Status::Init, vec![0.0; 3])
+        } else {
+            let r = tracker.track(&f.view().unwrap()).unwrap();
+            (r.state, r.status, r.residuals)
+        };
+        let est_pts = tracker.project_vertices(&state);
+        est_rows.push(row(i as u64, status, &state, &res, &est_pts));
+    }
+    let report = evaluate(&gt_rows, &est_rows, &EvalOptions::new(model.face_width())).unwrap();
+    eprintln!("{name}:\n{}", facetrack::eval::format_table(&report));
+    report
+}
+
+fn assert_targets(r: &EvalReport) {
+    for (axis, e) in r.rot_mae_deg.iter().enumerate() {
+        assert!(*e <= 1.0, "rotation MAE axis {axis}: {e:.3}° > 1°");
+    }
+    assert!(
+        r.trans_mae_pct_face_width[0] <= 1.0,
+        "tx {:.3}%",
+        r.trans_mae_pct_face_width[0]
+    );
+    assert!(
+        r.trans_mae_pct_face_width[1] <= 1.0,
+        "ty {:.3}%",
+        r.trans_mae_pct_face_width[1]
+    );
+    assert!(
+        r.trans_mae_pct_face_width[2] <= 2.0,
+        "tz {:.3}%",
+        r.trans_mae_pct_face_width[2]
+    );
+    for (name, e) in &r.au_mae {
+        assert!(*e <= 0.05, "AU {name} MAE {e:.4} > 0.05");
+    }
+    assert_eq!(r.diverged_frames, 0);
+    assert_eq!(r.lost_frames, 0);
+}
+
+#[test]
+fn yaw_sweep() {
+    assert_targets(&run("yaw-sweep", 160, TrackerConfig::default()));
+}
+
+#[test]
+fn nod_roll() {
+    assert_targets(&run("nod-roll", 160, TrackerConfig::default()));
+}
+
+#[test]
+fn talk() {
+    assert_targets(&run("talk", 160, TrackerConfig::default()));
+}
+
+#[test]
+fn long_mixed() {
+    assert_targets(&run("long", 300, TrackerConfig::default()));
+}
