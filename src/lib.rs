@@ -9,16 +9,16 @@
 //! [`app`] (the commands of the `facetrack` binary).
 #![warn(missing_docs)]
 
-pub mod frame;
-pub mod model;
-pub mod warp;
-//CCA pub mod cca;
-//CCA pub mod track;
+#[cfg(feature = "video")]
+pub mod app;
+pub mod cca;
 pub mod eval;
 pub mod fit;
+pub mod frame;
 pub mod io;
+pub mod model;
 pub mod synth;
+pub mod track;
 #[cfg(feature = "video")]
 pub mod video;
-//CCA #[cfg(feature = "video")]
-//CCA pub mod app;
+pub mod warp;

@@ -100,7 +100,16 @@ pub fn run(model_path: Option<&std::path::Path>, runs: usize) -> Result<BenchRep
     let f0 = view_of(&frames[0])?;
     let camera = crate::model::Camera::for_image(f0.width(), f0.height());
     let config = TrackerConfig::default();
-    let train = || Tracker::train(&model, &f0, &states[0], &texture.shape_units, camera, config.clone());
+    let train = || {
+        Tracker::train(
+            &model,
+            &f0,
+            &states[0],
+            &texture.shape_units,
+            camera,
+            config.clone(),
+        )
+    };
     let tracker = train()?;
     let mut lines = Vec::new();
     // Per-SFI warp at b0.
@@ -110,13 +119,30 @@ pub fn run(model_path: Option<&std::path::Path>, runs: usize) -> Result<BenchRep
         let us = time(runs * 10, || {
             let _ = sfi.template.warp(&f0, &pts, config.normalisation, &mut out);
         });
-        lines.push(line(&format!("warp {} ({} px)", sfi.template.spec().name, sfi.template.len()), us, None));
+        lines.push(line(
+            &format!(
+                "warp {} ({} px)",
+                sfi.template.spec().name,
+                sfi.template.len()
+            ),
+            us,
+            None,
+        ));
     }
     for sfi in tracker.sfis() {
         let r = vec![0.5f32; sfi.template.len()];
         let mut d = vec![0.0f64; sfi.params.len()];
         let us = time(runs * 10, || sfi.g.apply_unchecked(&r, &mut d));
-        lines.push(line(&format!("CCA update {} ({}x{})", sfi.template.spec().name, sfi.template.len(), sfi.params.len()), us, None));
+        lines.push(line(
+            &format!(
+                "CCA update {} ({}x{})",
+                sfi.template.spec().name,
+                sfi.template.len(),
+                sfi.params.len()
+            ),
+            us,
+            None,
+        ));
     }
     // Per-frame tracking over the sequence, repeated.
     let views: Vec<_> = frames.iter().map(view_of).collect::<Result<_, _>>()?;
@@ -130,14 +156,22 @@ pub fn run(model_path: Option<&std::path::Path>, runs: usize) -> Result<BenchRep
             per_frame.push(s.elapsed().as_secs_f64() * 1e6);
         }
     }
-    lines.push(line("track one frame (3 SFIs x 5 iterations + reference update)", per_frame, Some(PAPER_FRAME_MS * 1e3)));
+    lines.push(line(
+        "track one frame (3 SFIs x 5 iterations + reference update)",
+        per_frame,
+        Some(PAPER_FRAME_MS * 1e3),
+    ));
     let mut train_us = Vec::new();
     for _ in 0..5 {
         let s = Instant::now();
         train()?;
         train_us.push(s.elapsed().as_secs_f64() * 1e6);
     }
-    lines.push(line("train all three SFIs (757 samples)", train_us, Some(PAPER_TRAIN_S * 1e6)));
+    lines.push(line(
+        "train all three SFIs (757 samples)",
+        train_us,
+        Some(PAPER_TRAIN_S * 1e6),
+    ));
     Ok(BenchReport {
         lines,
         frame_size: [f0.width(), f0.height()],

@@ -108,7 +108,13 @@ pub struct TrackSummary {
 }
 
 /// Builds a states.csv row.
-pub fn row(frame: u64, status: Status, state: &State, residuals: &[f64], pts: &[[f64; 2]]) -> StateRow {
+pub fn row(
+    frame: u64,
+    status: Status,
+    state: &State,
+    residuals: &[f64],
+    pts: &[[f64; 2]],
+) -> StateRow {
     let mut r = [0.0; 3];
     for (o, v) in r.iter_mut().zip(residuals) {
         *o = *v;
@@ -129,9 +135,9 @@ pub fn track_video(opts: &TrackOptions) -> Result<TrackSummary, AppError> {
     let mut reader = VideoReader::open(&opts.input)?;
     std::fs::create_dir_all(&opts.out).map_err(io_err(&opts.out))?;
     let states_path = opts.out.join("states.csv");
-    let first = reader
-        .read_gray()?
-        .ok_or_else(|| AppError::Other(format!("{}: the video has no frames", opts.input.display())))?;
+    let first = reader.read_gray()?.ok_or_else(|| {
+        AppError::Other(format!("{}: the video has no frames", opts.input.display()))
+    })?;
     let camera = init
         .camera
         .unwrap_or_else(|| Camera::for_image(first.width, first.height));
@@ -148,7 +154,11 @@ pub fn track_video(opts: &TrackOptions) -> Result<TrackSummary, AppError> {
             opts.config.clone(),
         )?,
     };
-    let train_s = if opts.load_model.is_some() { 0.0 } else { t0.elapsed().as_secs_f64() };
+    let train_s = if opts.load_model.is_some() {
+        0.0
+    } else {
+        t0.elapsed().as_secs_f64()
+    };
     if let Some(p) = &opts.save_model {
         store::save(&tracker, p)?;
     }
@@ -171,7 +181,13 @@ pub fn track_video(opts: &TrackOptions) -> Result<TrackSummary, AppError> {
             lost += 1;
         }
         let pts = tracker.project_vertices(&res.state);
-        writer.write(&row(frames as u64, res.status, &res.state, &res.residuals, &pts))?;
+        writer.write(&row(
+            frames as u64,
+            res.status,
+            &res.state,
+            &res.residuals,
+            &pts,
+        ))?;
         frames += 1;
     }
     writer.flush()?;
@@ -202,8 +218,8 @@ pub fn eval_files(
     };
     let report = eval::evaluate(&gt_rows, &est, &opts)?;
     if let Some(j) = json {
-        let text = serde_json::to_string_pretty(&report)
-            .map_err(|e| AppError::Other(e.to_string()))?;
+        let text =
+            serde_json::to_string_pretty(&report).map_err(|e| AppError::Other(e.to_string()))?;
         std::fs::write(j, text + "\n").map_err(io_err(j))?;
     }
     Ok(report)
@@ -241,8 +257,12 @@ pub fn read_background(path: &Path) -> Result<Frame, AppError> {
         return Ok(crate::video::read_image(path)?);
     }
     let mut r = VideoReader::open(path)?;
-    r.read_bgr()?
-        .ok_or_else(|| AppError::Other(format!("{}: no frames to use as a background", path.display())))
+    r.read_bgr()?.ok_or_else(|| {
+        AppError::Other(format!(
+            "{}: no frames to use as a background",
+            path.display()
+        ))
+    })
 }
 
 /// What `facetrack synth` wrote.
@@ -280,12 +300,19 @@ pub fn synth_scenario(args: &SynthArgs) -> Result<SynthSummary, AppError> {
     let gs = model.shape(&texture.shape_units);
     let camera = Camera::for_image(opts.width, opts.height);
     let mut pts = vec![[0.0; 2]; crate::model::N_VERTICES];
-    let info = crate::synth::generate(&model, &scenario, &texture, &background, &opts, |i, frame, b| {
-        writer.write(frame.view().map_err(|e| AppError::Other(e.to_string()))?)?;
-        model.project(&gs, b, &camera, &mut pts);
-        gtw.write(&row(i as u64, Status::Gt, b, &[0.0; 3], &pts))?;
-        Ok::<(), AppError>(())
-    })?;
+    let info = crate::synth::generate(
+        &model,
+        &scenario,
+        &texture,
+        &background,
+        &opts,
+        |i, frame, b| {
+            writer.write(frame.view().map_err(|e| AppError::Other(e.to_string()))?)?;
+            model.project(&gs, b, &camera, &mut pts);
+            gtw.write(&row(i as u64, Status::Gt, b, &[0.0; 3], &pts))?;
+            Ok::<(), AppError>(())
+        },
+    )?;
     writer.finish()?;
     gtw.flush()?;
     Init::from_state(&info.b0, &info.shape_units, Some(info.camera)).write(&init_path)?;
@@ -347,10 +374,19 @@ pub fn sensitivity(
             max_frames,
         };
         let s = track_video(&opts)?;
-        reports.push(eval_files(gt, &s.states, Some(&dir.join("report.json")), model)?);
+        reports.push(eval_files(
+            gt,
+            &s.states,
+            Some(&dir.join("report.json")),
+            model,
+        )?);
     }
-    let noisy = reports.pop().ok_or_else(|| AppError::Other("no report".into()))?;
-    let clean = reports.pop().ok_or_else(|| AppError::Other("no report".into()))?;
+    let noisy = reports
+        .pop()
+        .ok_or_else(|| AppError::Other("no report".into()))?;
+    let clean = reports
+        .pop()
+        .ok_or_else(|| AppError::Other("no report".into()))?;
     Ok(SensitivityReport {
         clean,
         noisy,

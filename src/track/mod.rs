@@ -19,7 +19,7 @@ use thiserror::Error;
 use crate::cca::{self, CcaError, CcaOptions, LinearMap};
 use crate::frame::FrameView;
 use crate::io::states_csv::Status;
-use crate::model::{Camera, FaceModel, State, N_POSE, N_STATE, N_VERTICES};
+use crate::model::{Camera, FaceModel, State, N_ANIM, N_POSE, N_STATE, N_VERTICES};
 use crate::warp::{Normalisation, SfiSpec, Template, WarpError};
 
 /// Errors of the tracker.
@@ -45,6 +45,13 @@ pub enum TrackError {
     Init(String),
 }
 
+/// State index of `eyes_closed`.
+pub const EYES_CLOSED: usize = 12;
+/// State index of `eyeball_yaw_left`.
+pub const EYEBALL_YAW_LEFT: usize = 13;
+/// State index of `eyeball_yaw_right`.
+pub const EYEBALL_YAW_RIGHT: usize = 14;
+
 /// One SFI of the tracker: its raster, the state entries it corrects, its training size.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SfiConfig {
@@ -54,6 +61,10 @@ pub struct SfiConfig {
     pub params: Vec<usize>,
     /// Number of training perturbations.
     pub samples: usize,
+    /// Nuisance perturbation during training: each sample also moves the parameters that
+    /// this SFI does *not* correct, uniformly within ±`nuisance`·range, so that G learns
+    /// to ignore their errors (0 = the paper's training).
+    pub nuisance: f64,
 }
 
 /// Tracker configuration. Defaults are the paper's (see [`TrackerConfig::default`]).
@@ -76,43 +87,69 @@ pub struct TrackerConfig {
     pub seed: u64,
     /// CCA truncation.
     pub cca_rel_tol: f64,
+    /// Clamp every residual pixel to ±this (patch units) before applying G: limits the
+    /// pull of outliers (occluders, background). `None` keeps the paper's plain residual.
+    pub residual_clamp: Option<f32>,
+    /// Zero the residual of pixels whose triangle faces away from the camera.
+    pub mask_back_facing: bool,
+    /// Valid interval of each animation parameter; estimates are clamped into it.
+    pub anim_limits: [(f64, f64); N_ANIM],
+    /// Gaze is unobservable behind closed lids: while the estimated `eyes_closed` is above
+    /// this value, the eyeball yaws keep their value of the previous frame.
+    pub gaze_hold_above: Option<f64>,
+    /// Passes over the whole SFI sequence per frame (each with `iterations` per SFI).
+    pub passes: usize,
 }
 
 impl Default for TrackerConfig {
     /// Paper defaults: SFIs pose (96x72, params 0–5, 317 samples), upper face (86x28,
     /// eyebrow lowerer, outer brow raiser, eyes closed, both eyeball yaws; 240 samples),
     /// mouth (88x42, upper lip raiser, jaw drop, mouth stretch, lip corner depressor; 200
-    /// samples); 5 iterations; α = 0.99. Ranges: ±12° rotations, ±0.12 tx/ty, ±6 % of tz,
-    /// ±0.4 for the AUV parameters and ±0.5 for eyeball yaw.
+    /// samples); 5 iterations; α = 0.99; zero-mean/unit-variance patches.
+    ///
+    /// Chosen on the synthetic scenarios (`examples/tune.rs`, numbers in the README):
+    /// training ranges ±6° rotations, ±0.12 tx/ty, ±6 % of tz, ±0.8 for the AUV parameters
+    /// and ±0.5 for eyeball yaw; back-facing triangles masked out of the residual; nuisance
+    /// training (0.3 of the animation ranges for the pose SFI, 0.1 of the other ranges for
+    /// the animation SFIs), which decouples the sequential SFIs; gaze held while
+    /// `eyes_closed` > 0.3; animation parameters clamped to [−1, 1.5].
     fn default() -> Self {
-        let d = 12f64.to_radians();
+        let d = 6f64.to_radians();
         Self {
             sfis: vec![
                 SfiConfig {
                     spec: SfiSpec::pose(),
                     params: (0..N_POSE).collect(),
                     samples: 317,
+                    nuisance: 0.3,
                 },
                 SfiConfig {
                     spec: SfiSpec::upper(),
                     params: vec![10, 11, 12, 13, 14],
                     samples: 240,
+                    nuisance: 0.1,
                 },
                 SfiConfig {
                     spec: SfiSpec::mouth(),
                     params: vec![6, 7, 8, 9],
                     samples: 200,
+                    nuisance: 0.1,
                 },
             ],
             iterations: 5,
             alpha: 0.99,
             normalisation: Normalisation::ZeroMeanUnitVar,
             ranges: [
-                d, d, d, 0.12, 0.12, 0.06, 0.4, 0.4, 0.4, 0.4, 0.4, 0.4, 0.4, 0.5, 0.5,
+                d, d, d, 0.12, 0.12, 0.06, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.5, 0.5,
             ],
             levels: vec![0.05, 0.12, 0.25, 0.45, 0.7, 1.0],
             seed: 0x5eed_f00d,
             cca_rel_tol: 1e-4,
+            residual_clamp: None,
+            mask_back_facing: true,
+            anim_limits: [(-1.0, 1.5); N_ANIM],
+            gaze_hold_above: Some(0.3),
+            passes: 1,
         }
     }
 }
@@ -199,7 +236,11 @@ pub fn perturbations(scale: &[f64], levels: &[f64], count: usize, seed: u64) -> 
     }
     let mut rng = SplitMix(seed);
     while rows.len() + 1 < count {
-        let k = if p < 2 { 1 } else { 2 + rng.below(2.min(p - 1)) };
+        let k = if p < 2 {
+            1
+        } else {
+            2 + rng.below(2.min(p - 1))
+        };
         let mut r = vec![0.0; p];
         let mut chosen = 0;
         while chosen < k {
@@ -321,8 +362,19 @@ impl Tracker {
             let mut q1 = DMatrix::<f64>::zeros(m, n);
             let mut q2 = DMatrix::<f64>::zeros(m, p);
             let mut x = vec![0.0f32; n];
+            let mut rng = SplitMix(t.config.seed.wrapping_add(1000 + k as u64));
             for (row, d) in deltas.iter().enumerate() {
                 let mut b = *b0;
+                if sc.nuisance > 0.0 && row > 0 {
+                    for i in (0..N_STATE).filter(|i| !sc.params.contains(i)) {
+                        let r = if i == 5 {
+                            t.config.ranges[i] * b0[5]
+                        } else {
+                            t.config.ranges[i]
+                        };
+                        b[i] += sc.nuisance * r * (2.0 * rng.uniform() - 1.0);
+                    }
+                }
                 for (j, &i) in sc.params.iter().enumerate() {
                     b[i] += d[j];
                     q2[(row, j)] = -d[j];
@@ -441,7 +493,8 @@ impl Tracker {
         let prev = self.state;
         let mut b = self.state;
         let mut clean_pose: Option<[f64; N_POSE]> = None;
-        for k in 0..self.sfis.len() {
+        let n_sfi = self.sfis.len();
+        for k in (0..self.config.passes.max(1)).flat_map(|_| 0..n_sfi) {
             let corrects_pose = self.sfis[k].params.iter().any(|&i| i < N_POSE);
             if !corrects_pose && clean_pose.is_none() {
                 if let Some((rng, n)) = pose_noise.as_mut() {
@@ -477,7 +530,10 @@ impl Tracker {
         for k in 0..self.sfis.len() {
             let patch = &mut self.scratch.patch[k];
             let sfi = &mut self.sfis[k];
-            outside += sfi.template.warp(frame, &self.scratch.pts, norm, patch)?.outside;
+            outside += sfi
+                .template
+                .warp(frame, &self.scratch.pts, norm, patch)?
+                .outside;
             let mut ss = 0.0f64;
             for (r, x) in sfi.x_ref.iter_mut().zip(patch.iter()) {
                 let d = (x - *r) as f64;
@@ -544,6 +600,9 @@ impl Tracker {
         b: &mut State,
     ) -> Result<(), TrackError> {
         let norm = self.config.normalisation;
+        let clamp = self.config.residual_clamp;
+        let mask = self.config.mask_back_facing;
+        let gaze = [b[EYEBALL_YAW_LEFT], b[EYEBALL_YAW_RIGHT]];
         for _ in 0..self.config.iterations {
             self.project(b);
             let sfi = &self.sfis[k];
@@ -552,10 +611,35 @@ impl Tracker {
             for (x, r) in patch.iter_mut().zip(&sfi.x_ref) {
                 *x -= r;
             }
+            if let Some(c) = clamp {
+                for x in patch.iter_mut() {
+                    *x = x.clamp(-c, c);
+                }
+            }
+            if mask {
+                let front = self.model.front_facing(&self.scratch.pts);
+                for (face, range) in sfi.template.runs() {
+                    if !front[face] {
+                        patch[range].fill(0.0);
+                    }
+                }
+            }
             let delta = &mut self.scratch.delta[..sfi.params.len()];
             sfi.g.apply_unchecked(patch, delta);
             for (&i, d) in sfi.params.iter().zip(delta.iter()) {
                 b[i] += d;
+                if i >= N_POSE {
+                    let (lo, hi) = self.config.anim_limits[i - N_POSE];
+                    b[i] = b[i].clamp(lo, hi);
+                }
+            }
+            if self
+                .config
+                .gaze_hold_above
+                .is_some_and(|h| b[EYES_CLOSED] > h)
+            {
+                b[EYEBALL_YAW_LEFT] = gaze[0];
+                b[EYEBALL_YAW_RIGHT] = gaze[1];
             }
         }
         Ok(())
@@ -591,7 +675,16 @@ mod tests {
                 .filter(|f| *f > lo && *f <= hi)
                 .count()
         };
-        assert!(frac(0.0, 0.25) > frac(0.6, 1.0), "{} vs {}", frac(0.0, 0.25), frac(0.6, 1.0));
-        assert_eq!(perturbations(&scale, &levels, 317, 7), rows, "deterministic");
+        assert!(
+            frac(0.0, 0.25) > frac(0.6, 1.0),
+            "{} vs {}",
+            frac(0.0, 0.25),
+            frac(0.6, 1.0)
+        );
+        assert_eq!(
+            perturbations(&scale, &levels, 317, 7),
+            rows,
+            "deterministic"
+        );
     }
 }

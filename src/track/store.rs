@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use super::{TrackError, TrackerConfig, TrainedSfi, Tracker};
+use super::{TrackError, Tracker, TrackerConfig, TrainedSfi};
 use crate::cca::LinearMap;
 use crate::model::{Camera, FaceModel, State};
 use crate::warp::Template;
@@ -164,14 +164,17 @@ pub fn load(model: &FaceModel, path: &Path) -> Result<Tracker, StoreError> {
     }
     let mut pos = MAGIC.len();
     let take = |pos: &mut usize, n: usize| -> Result<&[u8], StoreError> {
-        let end = pos.checked_add(n).filter(|e| *e <= bytes.len()).ok_or_else(|| {
-            fmt(format!(
-                "truncated: needs {} more bytes at offset {}, the file has {}",
-                n,
-                *pos,
-                bytes.len()
-            ))
-        })?;
+        let end = pos
+            .checked_add(n)
+            .filter(|e| *e <= bytes.len())
+            .ok_or_else(|| {
+                fmt(format!(
+                    "truncated: needs {} more bytes at offset {}, the file has {}",
+                    n,
+                    *pos,
+                    bytes.len()
+                ))
+            })?;
         let s = &bytes[*pos..end];
         *pos = end;
         Ok(s)
@@ -215,11 +218,10 @@ pub fn load(model: &FaceModel, path: &Path) -> Result<Tracker, StoreError> {
                 sc.params.len()
             )));
         }
-        let count = h
-            .n
-            .checked_mul(h.p + 1)
-            .and_then(|c| c.checked_mul(4))
-            .ok_or_else(|| fmt("sizes overflow".into()))?;
+        let count =
+            h.n.checked_mul(h.p + 1)
+                .and_then(|c| c.checked_mul(4))
+                .ok_or_else(|| fmt("sizes overflow".into()))?;
         let raw = take(&mut pos, count)?;
         let floats: Vec<f32> = raw
             .chunks_exact(4)

@@ -114,6 +114,7 @@ pub struct WarpStats {
 /// A run of patch pixels that share one triangle.
 #[derive(Debug, Clone)]
 struct TriRun {
+    face: usize,
     tri: [usize; 3],
     /// Template-to-barycentric affine map: λ_b = m[0]·s + m[1]·t + m[2],
     /// λ_c = m[3]·s + m[4]·t + m[5], λ_a = 1 − λ_b − λ_c, with (s, t) the pixel index.
@@ -208,6 +209,7 @@ impl Template {
                     (-(b[0] - a[0]) * a[1] + a[0] * (b[1] - a[1])) / det,
                 ];
                 runs.push(TriRun {
+                    face: fi,
                     tri: *f,
                     m,
                     start,
@@ -244,6 +246,11 @@ impl Template {
     /// Triangles (by file index order of appearance) that the patch uses.
     pub fn triangles(&self) -> Vec<[usize; 3]> {
         self.runs.iter().map(|r| r.tri).collect()
+    }
+
+    /// `(face index, start, end)` of each run of patch pixels that share one triangle.
+    pub fn runs(&self) -> impl Iterator<Item = (usize, std::ops::Range<usize>)> + '_ {
+        self.runs.iter().map(|r| (r.face, r.start..r.end))
     }
 
     /// Raster-to-patch index map (`u32::MAX` where the raster has no patch pixel).
