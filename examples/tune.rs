@@ -99,7 +99,7 @@ fn main() {
     let model = FaceModel::load_default(None).unwrap();
     let samples = samples_dir();
     let still = samples.join("takeo.ppm");
-    let texture = TextureSource::from_still(&model, &still, &still.with_extension("pts")).unwrap();
+    let texture = TextureSource::from_still(&model, &still, still.with_extension("pts")).unwrap();
     let background = read_background(&samples.join("no_face.mp4")).unwrap();
     let frames = env("FRAMES").map(|v| v as usize);
     let names = std::env::var("SCEN").unwrap_or("yaw-sweep,nod-roll,talk,long".into());

@@ -75,7 +75,7 @@ pub fn rendered_sequence(
 ) -> Result<(Vec<Frame>, Vec<State>, TextureSource), AppError> {
     let samples = samples_dir();
     let still = samples.join("takeo.ppm");
-    let texture = TextureSource::from_still(model, &still, &still.with_extension("pts"))?;
+    let texture = TextureSource::from_still(model, &still, still.with_extension("pts"))?;
     let background = read_background(&samples.join("no_face.mp4"))?;
     let scenario = synth::scenario("yaw-sweep")?;
     let opts = SynthOptions {

@@ -363,17 +363,18 @@ impl FaceModel {
 
     /// Per-triangle front-facing flags for projected vertices `pts`.
     pub fn front_facing(&self, pts: &[[f64; 2]]) -> Vec<bool> {
-        self.wfm
-            .faces
-            .iter()
-            .zip(&self.face_sign)
-            .map(|(f, s)| {
-                let [a, b, c] = f.map(|i| pts[i]);
-                // Image v grows downwards: flip the sign to compare with the model frame.
-                let area = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]);
-                -area * s > 0.0
-            })
+        (0..self.wfm.faces.len())
+            .map(|f| self.is_front_facing(f, pts))
             .collect()
+    }
+
+    /// Whether triangle `face` faces the camera for projected vertices `pts`.
+    #[inline]
+    pub fn is_front_facing(&self, face: usize, pts: &[[f64; 2]]) -> bool {
+        let [a, b, c] = self.wfm.faces[face].map(|i| pts[i]);
+        // Image v grows downwards: flip the sign to compare with the model frame.
+        let area = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]);
+        -area * self.face_sign[face] > 0.0
     }
 
     /// Width of the neutral model between its outermost vertices (x extent), model units:

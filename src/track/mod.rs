@@ -617,9 +617,8 @@ impl Tracker {
                 }
             }
             if mask {
-                let front = self.model.front_facing(&self.scratch.pts);
                 for (face, range) in sfi.template.runs() {
-                    if !front[face] {
+                    if !self.model.is_front_facing(face, &self.scratch.pts) {
                         patch[range].fill(0.0);
                     }
                 }

@@ -321,7 +321,20 @@ impl Template {
             ];
             let coords = &self.coords[r.start..r.end];
             let dst = &mut out[r.start..r.end];
+            // The run's pixels lie inside the image triangle: when its three corners are
+            // at least one pixel inside the frame, no sample needs clamping.
+            let inside = |p: [f64; 2]| {
+                p[0] >= 0.0
+                    && p[1] >= 0.0
+                    && p[0] < (frame.width() - 1) as f64 - 1e-3
+                    && p[1] < (frame.height() - 1) as f64 - 1e-3
+            };
+            let safe = inside(a) && inside(b) && inside(c);
             stats.outside += match frame.format() {
+                PixelFormat::Gray8 if safe => {
+                    sample_run_gray_inside(frame, coords, au, av, dst);
+                    0
+                }
                 PixelFormat::Gray8 => sample_run_gray(frame, coords, au, av, dst),
                 PixelFormat::Bgr8 => sample_run_generic(frame, coords, au, av, dst),
             };
@@ -339,11 +352,30 @@ pub fn normalise(x: &mut [f32]) {
     if n == 0.0 {
         return;
     }
-    let mean = x.iter().map(|v| *v as f64).sum::<f64>() / n;
-    let var = x.iter().map(|v| (*v as f64 - mean).powi(2)).sum::<f64>() / n;
+    // One pass for both moments, in f64 over 8 lanes (patch values are 0..255, so the
+    // single-pass variance loses nothing measurable at these sizes).
+    let (mut s, mut ss) = ([0.0f64; 8], [0.0f64; 8]);
+    let chunks = x.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for k in 0..8 {
+            let v = c[k] as f64;
+            s[k] += v;
+            ss[k] += v * v;
+        }
+    }
+    let mut sum: f64 = s.iter().sum();
+    let mut sum2: f64 = ss.iter().sum();
+    for v in rest {
+        sum += *v as f64;
+        sum2 += (*v as f64) * (*v as f64);
+    }
+    let mean = sum / n;
+    let var = (sum2 / n - mean * mean).max(0.0);
     let inv = if var > 1e-12 { 1.0 / var.sqrt() } else { 0.0 };
+    let (m, i) = (mean as f32, inv as f32);
     for v in x.iter_mut() {
-        *v = ((*v as f64 - mean) * inv) as f32;
+        *v = (*v - m) * i;
     }
 }
 
@@ -359,6 +391,43 @@ fn clamp_coord(u: f32, max: f32, outside: &mut usize) -> f32 {
         } else {
             0.0
         }
+    }
+}
+
+/// Bilinear sampling of a run whose samples are all inside `[0, w−1) x [0, h−1)`.
+fn sample_run_gray_inside(
+    frame: &FrameView<'_>,
+    coords: &[[f32; 2]],
+    au: [f32; 3],
+    av: [f32; 3],
+    dst: &mut [f32],
+) {
+    let data = frame.data();
+    let stride = frame.stride();
+    for (c, o) in coords.iter().zip(dst.iter_mut()) {
+        let u = au[0] * c[0] + au[1] * c[1] + au[2];
+        let v = av[0] * c[0] + av[1] * c[1] + av[2];
+        let x0 = u as i32;
+        let y0 = v as i32;
+        let fx = u - x0 as f32;
+        let fy = v - y0 as f32;
+        let i = y0 as usize * stride + x0 as usize;
+        debug_assert!(i + stride + 1 < data.len());
+        // SAFETY: the caller checked that the run's three image corners lie in
+        // [0, w−1) x [0, h−1); every sample is a convex combination of them, so
+        // 0 <= x0 < w−1 and 0 <= y0 < h−1, hence i + stride + 1 <= (h−1)·stride + w − 1,
+        // which is below data.len() (FrameView guarantees (h−1)·stride + w bytes).
+        let (p00, p01, p10, p11) = unsafe {
+            (
+                *data.get_unchecked(i) as f32,
+                *data.get_unchecked(i + 1) as f32,
+                *data.get_unchecked(i + stride) as f32,
+                *data.get_unchecked(i + stride + 1) as f32,
+            )
+        };
+        let top = p00 + (p01 - p00) * fx;
+        let bot = p10 + (p11 - p10) * fx;
+        *o = top + (bot - top) * fy;
     }
 }
 

@@ -1,0 +1,205 @@
+//! The contract commands end to end through files: `facetrack synth`, `track`, `eval`,
+//! and their errors on bad input (one clear message naming the file, non-zero exit).
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_facetrack"))
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("ft-cli-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn run_ok(cmd: &mut Command) -> String {
+    let out = cmd.output().unwrap();
+    let text =
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{cmd:?} failed:\n{text}");
+    text
+}
+
+fn run_err(cmd: &mut Command) -> String {
+    let out = cmd.output().unwrap();
+    let text = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(!out.status.success(), "{cmd:?} should fail");
+    assert!(!text.contains("panicked"), "{cmd:?} panicked:\n{text}");
+    text
+}
+
+#[test]
+fn synth_track_eval_round_trip() {
+    let d = tmp("rt");
+    let syn = d.join("syn");
+    let text = run_ok(
+        bin()
+            .args(["synth", "--scenario", "talk", "--frames", "40", "--out"])
+            .arg(&syn),
+    );
+    assert!(text.contains("rendered 40 frames"), "{text}");
+    for f in ["video.avi", "gt.csv", "init.ron"] {
+        assert!(syn.join(f).is_file(), "{f} missing");
+    }
+    let trk = d.join("trk");
+    let text = run_ok(
+        bin()
+            .arg("track")
+            .arg("--input")
+            .arg(syn.join("video.avi"))
+            .arg("--init")
+            .arg(syn.join("init.ron"))
+            .arg("--out")
+            .arg(&trk),
+    );
+    assert!(text.contains("tracked 40 frames (0 lost)"), "{text}");
+    let states = std::fs::read_to_string(trk.join("states.csv")).unwrap();
+    let lines: Vec<&str> = states.lines().collect();
+    assert_eq!(lines.len(), 41, "header + one line per frame");
+    assert!(lines[0].starts_with("frame,status,rx,ry,rz,tx,ty,tz,upper_lip_raiser,jaw_drop"));
+    assert_eq!(lines[0].split(',').count(), 246);
+    assert!(lines[1].starts_with("0,init,"));
+    assert!(lines[2].starts_with("1,tracked,"));
+    let json = d.join("report.json");
+    let text = run_ok(
+        bin()
+            .arg("eval")
+            .arg("--gt")
+            .arg(syn.join("gt.csv"))
+            .arg("--states")
+            .arg(trk.join("states.csv"))
+            .arg("--json")
+            .arg(&json),
+    );
+    assert!(text.contains("rotation MAE"), "{text}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    for key in [
+        "rot_mae_deg",
+        "trans_mae_pct_face_width",
+        "au_mae",
+        "point_std_px",
+        "diverged_frames",
+    ] {
+        assert!(report.get(key).is_some(), "{key} missing from the report");
+    }
+    assert_eq!(report["frames"], 40);
+    assert_eq!(report["diverged_frames"], 0);
+    let rot = report["rot_mae_deg"].as_array().unwrap();
+    assert!(rot.iter().all(|v| v.as_f64().unwrap() < 1.0), "{rot:?}");
+    // The same video through a saved model gives the same states.
+    let model = d.join("model.ftm");
+    let trk2 = d.join("trk2");
+    run_ok(
+        bin()
+            .arg("track")
+            .arg("--input")
+            .arg(syn.join("video.avi"))
+            .arg("--init")
+            .arg(syn.join("init.ron"))
+            .arg("--out")
+            .arg(&trk)
+            .arg("--save-model")
+            .arg(&model),
+    );
+    run_ok(
+        bin()
+            .arg("track")
+            .arg("--input")
+            .arg(syn.join("video.avi"))
+            .arg("--init")
+            .arg(syn.join("init.ron"))
+            .arg("--out")
+            .arg(&trk2)
+            .arg("--load-model")
+            .arg(&model),
+    );
+    assert_eq!(
+        std::fs::read_to_string(trk.join("states.csv")).unwrap(),
+        std::fs::read_to_string(trk2.join("states.csv")).unwrap()
+    );
+    std::fs::remove_dir_all(&d).ok();
+}
+
+#[test]
+fn bad_inputs_give_one_clear_error() {
+    let d = tmp("bad");
+    let init = d.join("init.ron");
+    std::fs::write(
+        &init,
+        "Init(rotation_deg: (0, 0, 0), translation: (0, 0, 4.5))\n",
+    )
+    .unwrap();
+    // Missing video.
+    let e = run_err(
+        bin()
+            .arg("track")
+            .arg("--input")
+            .arg(d.join("nope.mp4"))
+            .arg("--init")
+            .arg(&init)
+            .arg("--out")
+            .arg(&d),
+    );
+    assert!(e.contains("nope.mp4"), "{e}");
+    // Malformed init file: names file, line and column.
+    let bad = d.join("bad.ron");
+    std::fs::write(
+        &bad,
+        "Init(\n  rotation_deg: (0, 0),\n  translation: (0, 0, 4))\n",
+    )
+    .unwrap();
+    let video = samples("single_face.mp4");
+    let e = run_err(
+        bin()
+            .arg("track")
+            .arg("--input")
+            .arg(&video)
+            .arg("--init")
+            .arg(&bad)
+            .arg("--out")
+            .arg(&d),
+    );
+    assert!(e.contains("bad.ron:2:"), "{e}");
+    // Missing model file.
+    let e = run_err(
+        bin()
+            .arg("track")
+            .arg("--input")
+            .arg(&video)
+            .arg("--init")
+            .arg(&init)
+            .arg("--out")
+            .arg(&d)
+            .arg("--model")
+            .arg(d.join("none.wfm")),
+    );
+    assert!(e.contains("none.wfm") && e.contains("--model"), "{e}");
+    // Unknown scenario lists the valid ones.
+    let e = run_err(
+        bin()
+            .args(["synth", "--scenario", "dance", "--out"])
+            .arg(&d),
+    );
+    assert!(e.contains("yaw-sweep") && e.contains("dance"), "{e}");
+    // A states file with a broken line.
+    let gt = d.join("gt.csv");
+    std::fs::write(&gt, "frame,status\n0,gt\n").unwrap();
+    let e = run_err(
+        bin()
+            .arg("eval")
+            .arg("--gt")
+            .arg(&gt)
+            .arg("--states")
+            .arg(&gt),
+    );
+    assert!(e.contains("gt.csv"), "{e}");
+    std::fs::remove_dir_all(&d).ok();
+}
+
+fn samples(name: &str) -> PathBuf {
+    facetrack::io::samples_dir().join(name)
+}
