@@ -607,10 +607,8 @@ impl Tracker {
             self.project(b);
             let sfi = &self.sfis[k];
             let patch = &mut self.scratch.patch[k];
-            sfi.template.warp(frame, &self.scratch.pts, norm, patch)?;
-            for (x, r) in patch.iter_mut().zip(&sfi.x_ref) {
-                *x -= r;
-            }
+            sfi.template
+                .warp_residual(frame, &self.scratch.pts, norm, &sfi.x_ref, patch)?;
             if let Some(c) = clamp {
                 for x in patch.iter_mut() {
                     *x = x.clamp(-c, c);

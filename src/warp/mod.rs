@@ -286,6 +286,49 @@ impl Template {
         norm: Normalisation,
         out: &mut [f32],
     ) -> Result<WarpStats, WarpError> {
+        let stats = self.warp_raw(frame, pts, out)?;
+        if norm == Normalisation::ZeroMeanUnitVar {
+            normalise(out);
+        }
+        Ok(stats)
+    }
+
+    /// Warps into `out` and returns the residual `normalise(x) − x_ref` in place, in one
+    /// pass after the sampling (the tracker's hot path).
+    pub fn warp_residual(
+        &self,
+        frame: &FrameView<'_>,
+        pts: &[[f64; 2]],
+        norm: Normalisation,
+        x_ref: &[f32],
+        out: &mut [f32],
+    ) -> Result<WarpStats, WarpError> {
+        if x_ref.len() != self.len() {
+            return Err(WarpError::Length {
+                name: self.spec.name.clone(),
+                what: "reference patch",
+                expected: self.len(),
+                got: x_ref.len(),
+            });
+        }
+        let stats = self.warp_raw(frame, pts, out)?;
+        let (m, i) = match norm {
+            Normalisation::Raw => (0.0, 1.0),
+            Normalisation::ZeroMeanUnitVar => moments(out),
+        };
+        for (x, r) in out.iter_mut().zip(x_ref) {
+            *x = (*x - m) * i - r;
+        }
+        Ok(stats)
+    }
+
+    /// Warps raw luminance (no normalisation) into `out`.
+    pub fn warp_raw(
+        &self,
+        frame: &FrameView<'_>,
+        pts: &[[f64; 2]],
+        out: &mut [f32],
+    ) -> Result<WarpStats, WarpError> {
         if out.len() != self.len() {
             return Err(WarpError::Length {
                 name: self.spec.name.clone(),
@@ -324,8 +367,8 @@ impl Template {
             // The run's pixels lie inside the image triangle: when its three corners are
             // at least one pixel inside the frame, no sample needs clamping.
             let inside = |p: [f64; 2]| {
-                p[0] >= 0.0
-                    && p[1] >= 0.0
+                p[0] >= 1e-3
+                    && p[1] >= 1e-3
                     && p[0] < (frame.width() - 1) as f64 - 1e-3
                     && p[1] < (frame.height() - 1) as f64 - 1e-3
             };
@@ -339,18 +382,23 @@ impl Template {
                 PixelFormat::Bgr8 => sample_run_generic(frame, coords, au, av, dst),
             };
         }
-        if norm == Normalisation::ZeroMeanUnitVar {
-            normalise(out);
-        }
         Ok(stats)
     }
 }
 
 /// Zero mean, unit variance in place (a constant patch becomes all zeros).
 pub fn normalise(x: &mut [f32]) {
+    let (m, i) = moments(x);
+    for v in x.iter_mut() {
+        *v = (*v - m) * i;
+    }
+}
+
+/// The mean and the inverse standard deviation of `x` (0 for a constant or empty patch).
+pub fn moments(x: &[f32]) -> (f32, f32) {
     let n = x.len() as f64;
     if n == 0.0 {
-        return;
+        return (0.0, 0.0);
     }
     // One pass for both moments, in f64 over 8 lanes (patch values are 0..255, so the
     // single-pass variance loses nothing measurable at these sizes).
@@ -373,10 +421,7 @@ pub fn normalise(x: &mut [f32]) {
     let mean = sum / n;
     let var = (sum2 / n - mean * mean).max(0.0);
     let inv = if var > 1e-12 { 1.0 / var.sqrt() } else { 0.0 };
-    let (m, i) = (mean as f32, inv as f32);
-    for v in x.iter_mut() {
-        *v = (*v - m) * i;
-    }
+    (mean as f32, inv as f32)
 }
 
 #[inline]
