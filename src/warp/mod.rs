@@ -439,7 +439,11 @@ fn clamp_coord(u: f32, max: f32, outside: &mut usize) -> f32 {
     }
 }
 
-/// Bilinear sampling of a run whose samples are all inside `[0, w−1) x [0, h−1)`.
+/// Sub-pixel resolution of the fast sampler: positions are quantised to 1/1024 pixel.
+const FRAC_BITS: u32 = 10;
+
+/// Bilinear sampling of a run whose samples are all inside `[0, w−1) x [0, h−1)`, in
+/// fixed point (positions to 1/1024 pixel, exact integer interpolation of the 8-bit taps).
 fn sample_run_gray_inside(
     frame: &FrameView<'_>,
     coords: &[[f32; 2]],
@@ -449,30 +453,34 @@ fn sample_run_gray_inside(
 ) {
     let data = frame.data();
     let stride = frame.stride();
+    let one = (1i32 << FRAC_BITS) as f32;
+    let mask = (1i32 << FRAC_BITS) - 1;
+    let scale = 1.0 / (1u64 << (2 * FRAC_BITS)) as f32;
+    let (au, av) = (au.map(|a| a * one), av.map(|a| a * one));
     for (c, o) in coords.iter().zip(dst.iter_mut()) {
-        let u = au[0] * c[0] + au[1] * c[1] + au[2];
-        let v = av[0] * c[0] + av[1] * c[1] + av[2];
-        let x0 = u as i32;
-        let y0 = v as i32;
-        let fx = u - x0 as f32;
-        let fy = v - y0 as f32;
-        let i = y0 as usize * stride + x0 as usize;
+        // Positive (the caller checked), so adding ½ and truncating rounds to nearest.
+        let u = (au[0] * c[0] + au[1] * c[1] + au[2] + 0.5) as i32;
+        let v = (av[0] * c[0] + av[1] * c[1] + av[2] + 0.5) as i32;
+        let (x0, y0) = ((u >> FRAC_BITS) as usize, (v >> FRAC_BITS) as usize);
+        let (fx, fy) = (u & mask, v & mask);
+        let i = y0 * stride + x0;
         debug_assert!(i + stride + 1 < data.len());
         // SAFETY: the caller checked that the run's three image corners lie in
-        // [0, w−1) x [0, h−1); every sample is a convex combination of them, so
+        // [1e-3, w−1) x [1e-3, h−1); every sample is a convex combination of them, so
         // 0 <= x0 < w−1 and 0 <= y0 < h−1, hence i + stride + 1 <= (h−1)·stride + w − 1,
         // which is below data.len() (FrameView guarantees (h−1)·stride + w bytes).
         let (p00, p01, p10, p11) = unsafe {
             (
-                *data.get_unchecked(i) as f32,
-                *data.get_unchecked(i + 1) as f32,
-                *data.get_unchecked(i + stride) as f32,
-                *data.get_unchecked(i + stride + 1) as f32,
+                *data.get_unchecked(i) as i32,
+                *data.get_unchecked(i + 1) as i32,
+                *data.get_unchecked(i + stride) as i32,
+                *data.get_unchecked(i + stride + 1) as i32,
             )
         };
-        let top = p00 + (p01 - p00) * fx;
-        let bot = p10 + (p11 - p10) * fx;
-        *o = top + (bot - top) * fy;
+        // At most 255·2^20 < 2^31: no overflow.
+        let top = (p00 << FRAC_BITS) + (p01 - p00) * fx;
+        let bot = (p10 << FRAC_BITS) + (p11 - p10) * fx;
+        *o = ((top << FRAC_BITS) + (bot - top) * fy) as f32 * scale;
     }
 }
 
@@ -640,9 +648,10 @@ mod tests {
             let p = |x: usize, y: usize| view.luma(x, y) as f64;
             let want = (1.0 - fy) * ((1.0 - fx) * p(x0, y0) + fx * p(x0 + 1, y0))
                 + fy * ((1.0 - fx) * p(x0, y0 + 1) + fx * p(x0 + 1, y0 + 1));
-            // f32 coordinates: ~2e-5 px of position error times a gradient of up to 20 levels/px.
+            // Positions are rounded to 1/1024 px: the error is at most (|gx| + |gy|)/2048,
+            // with gradients up to 250 levels/px where the pattern wraps.
             assert!(
-                (out[k] as f64 - want).abs() < 0.01,
+                (out[k] as f64 - want).abs() < 0.25,
                 "pixel {k}: {} vs {want}",
                 out[k]
             );
@@ -681,7 +690,9 @@ mod tests {
         t.warp(&fb, &pts, Normalisation::Raw, &mut o1).unwrap();
         t.warp(&fg, &pts, Normalisation::Raw, &mut o2).unwrap();
         for (a, b) in o1.iter().zip(&o2) {
-            assert!((a - b).abs() < 0.01, "{a} vs {b}");
+            // The gray fast path rounds positions to 1/1024 px: the error is at most
+            // (|gx| + |gy|)/2048 with noise gradients up to 255 levels/px.
+            assert!((a - b).abs() < 0.26, "{a} vs {b}");
         }
     }
 
