@@ -72,17 +72,14 @@ fn run(name: &str, frames: usize, config: TrackerConfig) -> EvalReport {
 /// shut, the gaze; the mouth stretch at ±30° yaw is foreshortened. See the README's
 /// accuracy table for the full-length numbers.
 const KNOWN_GAPS: &[(&str, &str, f64)] = &[
-    ("yaw-sweep", "mouth_stretch", 0.07),
-    ("talk", "eyes_closed", 0.08),
-    ("talk", "eyeball_yaw_left", 0.19),
-    ("talk", "eyeball_yaw_right", 0.19),
-    ("long", "eyes_closed", 0.15),
-    ("long", "eyeball_yaw_left", 0.30),
-    ("long", "eyeball_yaw_right", 0.25),
-    ("long", "mouth_stretch", 0.07),
-    ("long", "upper_lip_raiser", 0.07),
-    // Depth drifts with the ±20 % depth changes of `long` (target 2 % of face width).
-    ("long", "tz", 2.6),
+    ("yaw-sweep", "mouth_stretch", 0.06),
+    ("talk", "eyes_closed", 0.075),
+    ("talk", "eyeball_yaw_left", 0.17),
+    ("talk", "eyeball_yaw_right", 0.15),
+    ("long", "eyes_closed", 0.12),
+    ("long", "eyeball_yaw_left", 0.20),
+    ("long", "eyeball_yaw_right", 0.19),
+    ("long", "mouth_stretch", 0.06),
 ];
 
 fn bound(scenario: &str, name: &str, target: f64) -> f64 {

@@ -108,7 +108,7 @@ impl Default for TrackerConfig {
     /// samples); 5 iterations; α = 0.99; zero-mean/unit-variance patches.
     ///
     /// Chosen on the synthetic scenarios (`examples/tune.rs`, numbers in the README):
-    /// training ranges ±6° rotations, ±0.12 tx/ty, ±6 % of tz, ±0.8 for the AUV parameters
+    /// training ranges ±6° rotations, ±0.12 tx/ty, ±4 % of tz, ±0.8 for the AUV parameters
     /// and ±0.5 for eyeball yaw; back-facing triangles masked out of the residual; nuisance
     /// training (0.3 of the animation ranges for the pose SFI, 0.1 of the other ranges for
     /// the animation SFIs), which decouples the sequential SFIs; gaze held while
@@ -140,7 +140,7 @@ impl Default for TrackerConfig {
             alpha: 0.99,
             normalisation: Normalisation::ZeroMeanUnitVar,
             ranges: [
-                d, d, d, 0.12, 0.12, 0.06, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.5, 0.5,
+                d, d, d, 0.12, 0.12, 0.04, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.5, 0.5,
             ],
             levels: vec![0.05, 0.12, 0.25, 0.45, 0.7, 1.0],
             seed: 0x5eed_f00d,

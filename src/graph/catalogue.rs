@@ -1,0 +1,527 @@
+//! The catalogue of built-in stage kinds: the one table that the validator, the limit
+//! derivation and the DOT writer read.
+//!
+//! | kind | inputs | outputs | params |
+//! | --- | --- | --- | --- |
+//! | `capture` | – | `frames: Frame` | `input` Path (required), `pacing` Enum (`as-fast-as-possible`), `width`/`height` Int, `fps` Float, `max_frames` Int |
+//! | `patch-warp` | `frames: Frame`, `requests: State` (many) | `patches: Patch` | `model` Path |
+//! | `pose-cca`, `upper-face-cca`, `mouth-cca` | `state: State`, `patches: Patch`, `reference: RefUpdate` (optional) | `state: State`, `requests: State` | `model` Path, `init` Path (required), `trained` Path, `iterations` Int (5) |
+//! | `pose-cca-fused`, `upper-face-cca-fused`, `mouth-cca-fused` | `state: State`, `frames: Frame`, `reference: RefUpdate` (optional) | `state: State` | as the unfused kinds |
+//! | `reference-update` | `state: State`, `frames: Frame` | `state: State`, `final: FinalState`, `reference: RefUpdate` | `model` Path, `alpha` Float (0.99) |
+//! | `sink` | `final: FinalState` | `final: FinalState` | `out` Path (required), `jsonl` Bool (false) |
+
+use serde::{Deserialize, Serialize};
+
+/// The message types that travel on links.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+pub enum MessageType {
+    /// One video frame: header (seq, capture timestamp ns, width, height, stride, pixel
+    /// format BGR8) followed by a pixel slice of `height·stride` bytes.
+    Frame,
+    /// A tracker state: seq (frame number), iteration, `b[15]` (rx, ry, rz, tx, ty, tz, 9
+    /// animation parameters), status (Ok / Lost / Init), per-SFI residual norms and the
+    /// lineage timestamps (capture, each stage's receive and send, ns).
+    State,
+    /// A shape-free image patch: seq, iteration, which SFI (pose / upper face / mouth),
+    /// the state it was warped at, and the normalised patch values (f32 slice).
+    Patch,
+    /// Updated reference patches `x_ref` for every SFI after a frame (seq, α, the three
+    /// f32 slices), sent by `reference-update` to the CCA stages.
+    RefUpdate,
+    /// The final state of a frame: a `State` plus the wall-clock latency breakdown,
+    /// what sinks and external subscribers receive.
+    FinalState,
+}
+
+impl MessageType {
+    /// Every message type, in declaration order.
+    pub const ALL: [MessageType; 5] = [
+        MessageType::Frame,
+        MessageType::State,
+        MessageType::Patch,
+        MessageType::RefUpdate,
+        MessageType::FinalState,
+    ];
+
+    /// The name as written in graph files (`Frame`, `State`, ...).
+    pub fn name(self) -> &'static str {
+        match self {
+            MessageType::Frame => "Frame",
+            MessageType::State => "State",
+            MessageType::Patch => "Patch",
+            MessageType::RefUpdate => "RefUpdate",
+            MessageType::FinalState => "FinalState",
+        }
+    }
+}
+
+impl std::fmt::Display for MessageType {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Whether a port receives (`In`) or sends (`Out`) messages.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Direction {
+    /// The stage subscribes to this port.
+    In,
+    /// The stage publishes on this port.
+    Out,
+}
+
+impl std::fmt::Display for Direction {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Direction::In => "input",
+            Direction::Out => "output",
+        })
+    }
+}
+
+/// One port of a built-in kind.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PortSpec {
+    /// Port name, the part after the dot in `"stage.port"`.
+    pub name: &'static str,
+    /// Input or output.
+    pub direction: Direction,
+    /// The message type carried.
+    pub message: MessageType,
+    /// Inputs only: the graph is invalid if no link feeds it.
+    pub required: bool,
+    /// Inputs only: more than one link may feed it (fan-in).
+    pub many: bool,
+    /// What the port carries and when.
+    pub doc: &'static str,
+}
+
+/// The type of a parameter value.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ParamType {
+    /// A whole number, optionally bounded (inclusive).
+    Int {
+        /// Smallest accepted value.
+        min: Option<i64>,
+        /// Largest accepted value.
+        max: Option<i64>,
+    },
+    /// A real number (a whole number is accepted too), optionally bounded (inclusive).
+    Float {
+        /// Smallest accepted value.
+        min: Option<f64>,
+        /// Largest accepted value.
+        max: Option<f64>,
+    },
+    /// `true` or `false`.
+    Bool,
+    /// Any string.
+    String,
+    /// A file or folder path, written as a string.
+    Path,
+    /// One of the listed strings.
+    Enum(&'static [&'static str]),
+}
+
+impl std::fmt::Display for ParamType {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ParamType::Int { min, max } => {
+                f.write_str("an integer")?;
+                bounds(f, min.map(|v| v.to_string()), max.map(|v| v.to_string()))
+            }
+            ParamType::Float { min, max } => {
+                f.write_str("a number")?;
+                bounds(f, min.map(|v| v.to_string()), max.map(|v| v.to_string()))
+            }
+            ParamType::Bool => f.write_str("a bool (true or false)"),
+            ParamType::String => f.write_str("a string"),
+            ParamType::Path => f.write_str("a path string"),
+            ParamType::Enum(values) => {
+                f.write_str("one of ")?;
+                let quoted: Vec<String> = values.iter().map(|v| format!("\"{v}\"")).collect();
+                f.write_str(&quoted.join(", "))
+            }
+        }
+    }
+}
+
+fn bounds(
+    f: &mut std::fmt::Formatter<'_>,
+    min: Option<String>,
+    max: Option<String>,
+) -> std::fmt::Result {
+    match (min, max) {
+        (Some(a), Some(b)) => write!(f, " in {a}..={b}"),
+        (Some(a), None) => write!(f, " >= {a}"),
+        (None, Some(b)) => write!(f, " <= {b}"),
+        (None, None) => Ok(()),
+    }
+}
+
+/// Whether a parameter must be given, and its default otherwise.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ParamDefault {
+    /// Must be given in the graph file or with `--set`.
+    Required,
+    /// May be left out; the stage then has no value for it (documented behaviour).
+    Optional,
+    /// Integer default.
+    Int(i64),
+    /// Real default.
+    Float(f64),
+    /// Bool default.
+    Bool(bool),
+    /// String, path or enum default.
+    Str(&'static str),
+}
+
+/// One parameter of a built-in kind.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ParamSpec {
+    /// Key in the stage's `params` map.
+    pub name: &'static str,
+    /// Accepted value type.
+    pub ty: ParamType,
+    /// Required, optional or defaulted.
+    pub default: ParamDefault,
+    /// What it sets.
+    pub doc: &'static str,
+}
+
+/// A built-in stage kind: its ports and parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KindSpec {
+    /// The name written in `kind: "..."`.
+    pub name: &'static str,
+    /// What the stage does.
+    pub doc: &'static str,
+    /// Its ports, inputs first.
+    pub ports: &'static [PortSpec],
+    /// Its parameters.
+    pub params: &'static [ParamSpec],
+}
+
+impl KindSpec {
+    /// The port called `name` with that direction, if any (`sink` has an input and an
+    /// output both called `final`: a link's source is looked up among the outputs, its
+    /// target among the inputs).
+    pub fn port(&self, name: &str, direction: Direction) -> Option<&'static PortSpec> {
+        self.ports
+            .iter()
+            .find(|p| p.name == name && p.direction == direction)
+    }
+
+    /// The parameter called `name`, if any.
+    pub fn param(&self, name: &str) -> Option<&'static ParamSpec> {
+        self.params.iter().find(|p| p.name == name)
+    }
+}
+
+const fn input(name: &'static str, message: MessageType, doc: &'static str) -> PortSpec {
+    PortSpec {
+        name,
+        direction: Direction::In,
+        message,
+        required: true,
+        many: false,
+        doc,
+    }
+}
+
+const fn output(name: &'static str, message: MessageType, doc: &'static str) -> PortSpec {
+    PortSpec {
+        name,
+        direction: Direction::Out,
+        message,
+        required: false,
+        many: false,
+        doc,
+    }
+}
+
+const fn param(
+    name: &'static str,
+    ty: ParamType,
+    default: ParamDefault,
+    doc: &'static str,
+) -> ParamSpec {
+    ParamSpec {
+        name,
+        ty,
+        default,
+        doc,
+    }
+}
+
+const INT_POS: ParamType = ParamType::Int {
+    min: Some(1),
+    max: None,
+};
+
+const MODEL: ParamSpec = param(
+    "model",
+    ParamType::Path,
+    ParamDefault::Optional,
+    "Candide-3 model file; when absent: $FACETRACK_MODEL, models/candide3.wfm, \
+     ../shared/models/candide3.wfm",
+);
+
+const CCA_PARAMS: &[ParamSpec] = &[
+    MODEL,
+    param(
+        "init",
+        ParamType::Path,
+        ParamDefault::Required,
+        "init.ron with the state b0 of frame 0 and the person's shape (no automatic \
+         initialisation yet)",
+    ),
+    param(
+        "trained",
+        ParamType::Path,
+        ParamDefault::Optional,
+        "a trained model (the SFI's map G) to load instead of training on frame 0",
+    ),
+    param(
+        "iterations",
+        ParamType::Int {
+            min: Some(1),
+            max: Some(100),
+        },
+        ParamDefault::Int(5),
+        "correction iterations per frame",
+    ),
+];
+
+const STATE_IN: PortSpec = input(
+    "state",
+    MessageType::State,
+    "the state to correct: the previous SFI's result, or the seed for this frame",
+);
+const STATE_OUT: PortSpec = output(
+    "state",
+    MessageType::State,
+    "the corrected state after the last iteration",
+);
+const REFERENCE_IN: PortSpec = PortSpec {
+    required: false,
+    ..input(
+        "reference",
+        MessageType::RefUpdate,
+        "updated reference patches; without it the frame-0 reference is kept",
+    )
+};
+
+const CCA_PORTS: &[PortSpec] = &[
+    STATE_IN,
+    input(
+        "patches",
+        MessageType::Patch,
+        "patches warped by patch-warp at the states this stage requested",
+    ),
+    REFERENCE_IN,
+    STATE_OUT,
+    output(
+        "requests",
+        MessageType::State,
+        "the state of each iteration, at which patch-warp is asked for a patch",
+    ),
+];
+
+const FUSED_PORTS: &[PortSpec] = &[
+    STATE_IN,
+    input(
+        "frames",
+        MessageType::Frame,
+        "the shared frame, from which the stage warps its own SFI",
+    ),
+    REFERENCE_IN,
+    STATE_OUT,
+];
+
+const fn cca(name: &'static str, doc: &'static str, ports: &'static [PortSpec]) -> KindSpec {
+    KindSpec {
+        name,
+        doc,
+        ports,
+        params: CCA_PARAMS,
+    }
+}
+
+/// Every built-in kind. The one place ports and parameters are declared.
+pub static KINDS: &[KindSpec] = &[
+    KindSpec {
+        name: "capture",
+        doc: "reads a video file or camera and publishes its frames",
+        ports: &[output(
+            "frames",
+            MessageType::Frame,
+            "every decoded frame, in order",
+        )],
+        params: &[
+            param(
+                "input",
+                ParamType::Path,
+                ParamDefault::Required,
+                "video file, or /dev/videoN for a camera",
+            ),
+            param(
+                "pacing",
+                ParamType::Enum(&["as-fast-as-possible", "realtime"]),
+                ParamDefault::Str("as-fast-as-possible"),
+                "as-fast-as-possible: the next frame when the pipeline has room; realtime: \
+                 at the file's frame rate, dropping frames the pipeline cannot take",
+            ),
+            param(
+                "width",
+                INT_POS,
+                ParamDefault::Optional,
+                "camera capture width (also sizes the Frame buffers)",
+            ),
+            param(
+                "height",
+                INT_POS,
+                ParamDefault::Optional,
+                "camera capture height (also sizes the Frame buffers)",
+            ),
+            param(
+                "fps",
+                ParamType::Float {
+                    min: Some(0.1),
+                    max: Some(1000.0),
+                },
+                ParamDefault::Optional,
+                "camera frame rate",
+            ),
+            param(
+                "max_frames",
+                INT_POS,
+                ParamDefault::Optional,
+                "stop after this many frames",
+            ),
+        ],
+    },
+    KindSpec {
+        name: "patch-warp",
+        doc: "warps the shape-free image patches the CCA stages request from the current frame",
+        ports: &[
+            input("frames", MessageType::Frame, "the frames to warp from"),
+            PortSpec {
+                many: true,
+                ..input(
+                    "requests",
+                    MessageType::State,
+                    "states to warp at, from every CCA stage (fan-in)",
+                )
+            },
+            output(
+                "patches",
+                MessageType::Patch,
+                "one patch per request, tagged with its SFI, seq and iteration",
+            ),
+        ],
+        params: &[MODEL],
+    },
+    cca(
+        "pose-cca",
+        "corrects the 6 pose parameters from the pose SFI (patches from patch-warp)",
+        CCA_PORTS,
+    ),
+    cca(
+        "upper-face-cca",
+        "corrects the brow and eye parameters from the upper-face SFI (patches from patch-warp)",
+        CCA_PORTS,
+    ),
+    cca(
+        "mouth-cca",
+        "corrects the lip and jaw parameters from the mouth SFI (patches from patch-warp)",
+        CCA_PORTS,
+    ),
+    cca(
+        "pose-cca-fused",
+        "pose-cca that warps its own SFI from the shared frame",
+        FUSED_PORTS,
+    ),
+    cca(
+        "upper-face-cca-fused",
+        "upper-face-cca that warps its own SFI from the shared frame",
+        FUSED_PORTS,
+    ),
+    cca(
+        "mouth-cca-fused",
+        "mouth-cca that warps its own SFI from the shared frame",
+        FUSED_PORTS,
+    ),
+    KindSpec {
+        name: "reference-update",
+        doc: "updates every reference patch x_ref <- a*x_ref + (1-a)*W(b_t, Y_t) and \
+              closes the frame",
+        ports: &[
+            input("state", MessageType::State, "the state after the last SFI"),
+            input(
+                "frames",
+                MessageType::Frame,
+                "the frame to warp the new references from",
+            ),
+            output(
+                "state",
+                MessageType::State,
+                "the seed state for the next frame",
+            ),
+            output("final", MessageType::FinalState, "the frame's final state"),
+            output(
+                "reference",
+                MessageType::RefUpdate,
+                "the updated reference patches, for the CCA stages",
+            ),
+        ],
+        params: &[
+            MODEL,
+            param(
+                "alpha",
+                ParamType::Float {
+                    min: Some(0.0),
+                    max: Some(1.0),
+                },
+                ParamDefault::Float(0.99),
+                "reference forgetting factor a (1: never update)",
+            ),
+        ],
+    },
+    KindSpec {
+        name: "sink",
+        doc: "writes the final states (states.csv, optionally states.jsonl) and republishes them",
+        ports: &[
+            input("final", MessageType::FinalState, "final states to write"),
+            output(
+                "final",
+                MessageType::FinalState,
+                "the same states, for custom subscribers",
+            ),
+        ],
+        params: &[
+            param(
+                "out",
+                ParamType::Path,
+                ParamDefault::Required,
+                "output folder (created)",
+            ),
+            param(
+                "jsonl",
+                ParamType::Bool,
+                ParamDefault::Bool(false),
+                "also write states.jsonl",
+            ),
+        ],
+    },
+];
+
+/// The built-in kind called `name`.
+pub fn kind(name: &str) -> Option<&'static KindSpec> {
+    KINDS.iter().find(|k| k.name == name)
+}
+
+/// The names of every built-in kind, comma-separated (for hints).
+pub fn kind_names() -> String {
+    KINDS.iter().map(|k| k.name).collect::<Vec<_>>().join(", ")
+}

@@ -1,0 +1,909 @@
+//! The validator: turns a parsed [`Graph`] into a [`ValidGraph`] or the first mistake,
+//! and the `--set` override parser.
+
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::path::{Path, PathBuf};
+
+use crate::graph::catalogue::{
+    self, Direction, KindSpec, MessageType, ParamDefault, ParamSpec, ParamType,
+};
+use crate::graph::error::{GraphError, Problem};
+use crate::graph::limits::{self, Limits};
+use crate::graph::locate::Locator;
+use crate::graph::{Graph, Restart, Value};
+
+/// A validated graph, ready to be wired.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ValidGraph {
+    /// The graph as parsed (after overrides).
+    pub graph: Graph,
+    /// The file name it came from.
+    pub file: String,
+    /// The folder relative `exec` paths were resolved against.
+    pub base_dir: PathBuf,
+    /// The stages, in file order.
+    pub stages: Vec<ValidStage>,
+    /// The links, in file order, with their message type.
+    pub links: Vec<ResolvedLink>,
+    /// The derived (and overridden) iceoryx2 limits.
+    pub limits: Limits,
+}
+
+impl ValidGraph {
+    /// The stage called `name`.
+    pub fn stage(&self, name: &str) -> Option<&ValidStage> {
+        self.stages.iter().find(|s| s.name == name)
+    }
+
+    /// The links leaving `stage.port` (an output).
+    pub fn links_from<'a>(
+        &'a self,
+        stage: &'a str,
+        port: &'a str,
+    ) -> impl Iterator<Item = &'a ResolvedLink> + 'a {
+        self.links
+            .iter()
+            .filter(move |l| l.from.stage == stage && l.from.port == port)
+    }
+
+    /// The links entering `stage.port` (an input).
+    pub fn links_to<'a>(
+        &'a self,
+        stage: &'a str,
+        port: &'a str,
+    ) -> impl Iterator<Item = &'a ResolvedLink> + 'a {
+        self.links
+            .iter()
+            .filter(move |l| l.to.stage == stage && l.to.port == port)
+    }
+}
+
+/// What runs a stage.
+#[derive(Debug, Clone, PartialEq)]
+pub enum StageSource {
+    /// A built-in kind.
+    Kind(&'static KindSpec),
+    /// An executable, its path resolved against the graph file's folder.
+    Exec(PathBuf),
+}
+
+/// A validated stage.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ValidStage {
+    /// Its name.
+    pub name: String,
+    /// Built-in kind or executable.
+    pub source: StageSource,
+    /// Parameters: as written, plus the defaults of the kind's parameters left out.
+    pub params: BTreeMap<String, Value>,
+    /// Restart policy.
+    pub restart: Restart,
+    /// Its ports (from the kind, or as declared for `exec`).
+    pub ports: Vec<Port>,
+}
+
+impl ValidStage {
+    /// The kind's name, or `exec` for executables.
+    pub fn kind_name(&self) -> &str {
+        match &self.source {
+            StageSource::Kind(k) => k.name,
+            StageSource::Exec(_) => "exec",
+        }
+    }
+
+    /// The port called `name` with that direction.
+    pub fn port(&self, name: &str, direction: Direction) -> Option<&Port> {
+        self.ports
+            .iter()
+            .find(|p| p.name == name && p.direction == direction)
+    }
+}
+
+/// A port of a validated stage.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Port {
+    /// Name.
+    pub name: String,
+    /// Input or output.
+    pub direction: Direction,
+    /// Message type.
+    pub message: MessageType,
+    /// Inputs: must be connected.
+    pub required: bool,
+    /// Inputs: may take several links.
+    pub many: bool,
+}
+
+/// One end of a link.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct Endpoint {
+    /// Stage name.
+    pub stage: String,
+    /// Port name.
+    pub port: String,
+}
+
+impl std::fmt::Display for Endpoint {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}.{}", self.stage, self.port)
+    }
+}
+
+/// A validated link.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ResolvedLink {
+    /// The output.
+    pub from: Endpoint,
+    /// The input.
+    pub to: Endpoint,
+    /// What it carries.
+    pub message: MessageType,
+}
+
+struct Ctx<'a> {
+    loc: Locator<'a>,
+}
+
+impl Ctx<'_> {
+    fn err(&self, at: Option<usize>, problem: Problem, hint: String) -> GraphError {
+        GraphError::Invalid {
+            location: self.loc.at(at),
+            problem: Box::new(problem),
+            hint,
+        }
+    }
+}
+
+fn list(items: impl IntoIterator<Item = impl AsRef<str>>) -> String {
+    let v: Vec<String> = items.into_iter().map(|s| s.as_ref().to_string()).collect();
+    if v.is_empty() {
+        "(none)".to_string()
+    } else {
+        v.join(", ")
+    }
+}
+
+fn port_list(ports: &[Port], direction: Direction) -> String {
+    let names = ports
+        .iter()
+        .filter(|p| p.direction == direction)
+        .map(|p| format!("{} ({})", p.name, p.message));
+    list(names)
+}
+
+/// Validates `graph`, parsed from `text` (named `file`, whose folder anchors `exec`).
+pub fn validate(graph: Graph, text: &str, file: &str) -> Result<ValidGraph, GraphError> {
+    let names: Vec<&str> = graph.stages.iter().map(|s| s.name.as_str()).collect();
+    let links: Vec<(&str, &str)> = graph.links.iter().map(|l| (l.from(), l.to())).collect();
+    let ctx = Ctx {
+        loc: Locator::new(text, file, &names, &links),
+    };
+    let base_dir = match Path::new(file).parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+
+    let p = graph.profiling.histogram_precision;
+    if !(1..=5).contains(&p) {
+        return Err(ctx.err(
+            ctx.loc.section_field("profiling", "histogram_precision"),
+            Problem::Profiling {
+                message: format!("histogram_precision must be in 1..=5, found {p}"),
+            },
+            "histogram_precision is the number of significant decimal digits kept by the \
+             latency histograms; 3 is usual"
+                .into(),
+        ));
+    }
+
+    let mut stages = Vec::with_capacity(graph.stages.len());
+    let mut seen: HashSet<&str> = HashSet::new();
+    for (i, stage) in graph.stages.iter().enumerate() {
+        let name = stage.name.as_str();
+        if name.is_empty()
+            || name
+                .chars()
+                .any(|c| c == '.' || c == '"' || c == '=' || c.is_whitespace())
+        {
+            return Err(ctx.err(
+                ctx.loc.stage(i),
+                Problem::InvalidStageName {
+                    stage: name.to_string(),
+                },
+                "a stage name is used in links as \"name.port\": it must be non-empty, without \
+                 dots, '=', quotes or whitespace (e.g. \"pose-cca\")"
+                    .into(),
+            ));
+        }
+        if !seen.insert(name) {
+            return Err(ctx.err(
+                ctx.loc.stage(i),
+                Problem::DuplicateStage {
+                    stage: name.to_string(),
+                },
+                format!(
+                    "stage names must be unique; rename one of the \"{name}\" stages (e.g. \
+                     \"{name}-2\") and its links"
+                ),
+            ));
+        }
+        stages.push(validate_stage(&ctx, i, stage, &base_dir)?);
+    }
+
+    let resolved = validate_links(&ctx, &graph, &stages)?;
+    check_inputs(&ctx, &stages, &resolved)?;
+    check_reachable(&ctx, &stages, &resolved)?;
+    let limits = limits::derive(&graph, &stages, &resolved).map_err(|(name, given, needed)| {
+        ctx.err(
+            ctx.loc.section_field("limits", &name),
+            Problem::Limit {
+                name: name.clone(),
+                given,
+                needed,
+            },
+            format!(
+                "remove `{name}` from `limits` to use the value derived from the graph, or \
+                 raise it to at least {needed}"
+            ),
+        )
+    })?;
+
+    Ok(ValidGraph {
+        graph,
+        file: file.to_string(),
+        base_dir,
+        stages,
+        links: resolved,
+        limits,
+    })
+}
+
+fn validate_stage(
+    ctx: &Ctx,
+    i: usize,
+    stage: &crate::graph::Stage,
+    base_dir: &Path,
+) -> Result<ValidStage, GraphError> {
+    let name = &stage.name;
+    match (&stage.kind, &stage.exec) {
+        (Some(kind_name), None) => {
+            let Some(kind) = catalogue::kind(kind_name) else {
+                return Err(ctx.err(
+                    ctx.loc.stage_field(i, "kind"),
+                    Problem::UnknownKind {
+                        stage: name.clone(),
+                        kind: kind_name.clone(),
+                    },
+                    format!(
+                        "valid kinds: {}; or run a program with `exec: \"path\"` and `ports`",
+                        catalogue::kind_names()
+                    ),
+                ));
+            };
+            if stage.ports.is_some() {
+                return Err(ctx.err(
+                    ctx.loc.stage_field(i, "ports"),
+                    Problem::PortsOnBuiltin {
+                        stage: name.clone(),
+                    },
+                    format!(
+                        "remove `ports`: kind {} has the ports {}",
+                        kind.name,
+                        list(
+                            kind.ports
+                                .iter()
+                                .map(|p| format!("{} {} ({})", p.direction, p.name, p.message))
+                        )
+                    ),
+                ));
+            }
+            let mut params = BTreeMap::new();
+            for (key, value) in &stage.params {
+                let Some(spec) = kind.params.iter().find(|p| p.name == key) else {
+                    return Err(ctx.err(
+                        ctx.loc.param(i, key),
+                        Problem::UnknownParam {
+                            stage: name.clone(),
+                            kind: kind.name.into(),
+                            param: key.clone(),
+                        },
+                        format!(
+                            "kind {} takes the parameters: {}",
+                            kind.name,
+                            list(kind.params.iter().map(|p| p.name))
+                        ),
+                    ));
+                };
+                let value = check_value(spec, value).map_err(|found| {
+                    ctx.err(
+                        ctx.loc.param(i, key),
+                        Problem::ParamType {
+                            stage: name.clone(),
+                            param: key.clone(),
+                            expected: spec.ty.to_string(),
+                            found,
+                        },
+                        param_hint(spec),
+                    )
+                })?;
+                params.insert(key.clone(), value);
+            }
+            for spec in kind.params {
+                if params.contains_key(spec.name) {
+                    continue;
+                }
+                let default = match spec.default {
+                    ParamDefault::Required => {
+                        return Err(ctx.err(
+                            ctx.loc.param(i, spec.name),
+                            Problem::MissingParam {
+                                stage: name.clone(),
+                                kind: kind.name.into(),
+                                param: spec.name.into(),
+                            },
+                            format!(
+                                "add \"{}\": <{}> to the params of stage \"{name}\" ({}), or \
+                                 pass --set {name}.{}=...",
+                                spec.name, spec.ty, spec.doc, spec.name
+                            ),
+                        ));
+                    }
+                    ParamDefault::Optional => continue,
+                    ParamDefault::Int(v) => Value::Int(v),
+                    ParamDefault::Float(v) => Value::Float(v),
+                    ParamDefault::Bool(v) => Value::Bool(v),
+                    ParamDefault::Str(v) => Value::String(v.into()),
+                };
+                params.insert(spec.name.to_string(), default);
+            }
+            let ports = kind
+                .ports
+                .iter()
+                .map(|p| Port {
+                    name: p.name.into(),
+                    direction: p.direction,
+                    message: p.message,
+                    required: p.required,
+                    many: p.many,
+                })
+                .collect();
+            Ok(ValidStage {
+                name: name.clone(),
+                source: StageSource::Kind(kind),
+                params,
+                restart: stage.restart.clone(),
+                ports,
+            })
+        }
+        (None, Some(exec)) => {
+            let Some(decls) = &stage.ports else {
+                return Err(ctx.err(
+                    ctx.loc.stage_field(i, "exec"),
+                    Problem::MissingPorts {
+                        stage: name.clone(),
+                    },
+                    "an exec stage must declare its ports, e.g. `ports: [(name: \"final\", \
+                     direction: In, message: FinalState)]`"
+                        .into(),
+                ));
+            };
+            let mut ports: Vec<Port> = Vec::new();
+            for d in decls {
+                if ports
+                    .iter()
+                    .any(|p| p.name == d.name && p.direction == d.direction)
+                {
+                    return Err(ctx.err(
+                        ctx.loc.stage_field(i, "ports"),
+                        Problem::DuplicatePort {
+                            stage: name.clone(),
+                            port: d.name.clone(),
+                            direction: d.direction,
+                        },
+                        "port names must be unique per direction".into(),
+                    ));
+                }
+                ports.push(Port {
+                    name: d.name.clone(),
+                    direction: d.direction,
+                    message: d.message,
+                    required: d.direction == Direction::In && d.required,
+                    many: d.direction == Direction::In && d.many,
+                });
+            }
+            let path = if exec.is_absolute() {
+                exec.clone()
+            } else {
+                base_dir.join(exec)
+            };
+            check_exec(&path).map_err(|missing| {
+                let shown = path.display().to_string();
+                let (problem, hint) = if missing {
+                    (
+                        Problem::ExecNotFound {
+                            stage: name.clone(),
+                            path: shown,
+                        },
+                        format!(
+                            "a relative exec path is relative to the graph file's folder ({}); \
+                             build the program first or fix the path",
+                            base_dir.display()
+                        ),
+                    )
+                } else {
+                    (
+                        Problem::ExecNotExecutable {
+                            stage: name.clone(),
+                            path: shown.clone(),
+                        },
+                        format!("make it executable: chmod +x {shown}"),
+                    )
+                };
+                ctx.err(ctx.loc.stage_field(i, "exec"), problem, hint)
+            })?;
+            Ok(ValidStage {
+                name: name.clone(),
+                source: StageSource::Exec(path),
+                params: stage.params.clone(),
+                restart: stage.restart.clone(),
+                ports,
+            })
+        }
+        _ => Err(ctx.err(
+            ctx.loc.stage(i),
+            Problem::StageSource {
+                stage: name.clone(),
+            },
+            format!(
+                "write `kind: \"...\"` for a built-in stage ({}) or `exec: \"path\"` with \
+                 `ports` for a program",
+                catalogue::kind_names()
+            ),
+        )),
+    }
+}
+
+/// `Err(true)`: does not exist; `Err(false)`: not an executable file.
+fn check_exec(path: &Path) -> Result<(), bool> {
+    let meta = std::fs::metadata(path).map_err(|_| true)?;
+    if !meta.is_file() {
+        return Err(false);
+    }
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        if meta.permissions().mode() & 0o111 == 0 {
+            return Err(false);
+        }
+    }
+    Ok(())
+}
+
+fn param_hint(spec: &ParamSpec) -> String {
+    let example = match spec.ty {
+        ParamType::Int { min, .. } => min.unwrap_or(0).to_string(),
+        ParamType::Float { .. } => "1.0".into(),
+        ParamType::Bool => "true".into(),
+        ParamType::String | ParamType::Path => "\"...\"".into(),
+        ParamType::Enum(values) => format!("\"{}\"", values.first().copied().unwrap_or("")),
+    };
+    format!(
+        "\"{}\" takes {} ({}), e.g. \"{}\": {example}",
+        spec.name, spec.ty, spec.doc, spec.name
+    )
+}
+
+/// Checks `value` against `spec`; the normalised value, or a description of what was
+/// found.
+pub(crate) fn check_value(spec: &ParamSpec, value: &Value) -> Result<Value, String> {
+    let bad = || value.describe();
+    match spec.ty {
+        ParamType::Int { min, max } => {
+            let v = value.as_int().ok_or_else(bad)?;
+            if min.is_some_and(|m| v < m) || max.is_some_and(|m| v > m) {
+                return Err(bad());
+            }
+            Ok(Value::Int(v))
+        }
+        ParamType::Float { min, max } => {
+            let v = value.as_f64().ok_or_else(bad)?;
+            if !v.is_finite() || min.is_some_and(|m| v < m) || max.is_some_and(|m| v > m) {
+                return Err(bad());
+            }
+            Ok(Value::Float(v))
+        }
+        ParamType::Bool => value.as_bool().map(Value::Bool).ok_or_else(bad),
+        ParamType::String => value
+            .as_str()
+            .map(|s| Value::String(s.into()))
+            .ok_or_else(bad),
+        ParamType::Path => match value.as_str() {
+            Some(s) if !s.is_empty() => Ok(Value::String(s.into())),
+            _ => Err(bad()),
+        },
+        ParamType::Enum(values) => match value.as_str() {
+            Some(s) if values.contains(&s) => Ok(Value::String(s.into())),
+            _ => Err(bad()),
+        },
+    }
+}
+
+fn split_endpoint(endpoint: &str) -> Option<(&str, &str)> {
+    let (stage, port) = endpoint.split_once('.')?;
+    let ok = |s: &str| !s.is_empty() && !s.contains('.') && !s.chars().any(char::is_whitespace);
+    (ok(stage) && ok(port)).then_some((stage, port))
+}
+
+fn validate_links(
+    ctx: &Ctx,
+    graph: &Graph,
+    stages: &[ValidStage],
+) -> Result<Vec<ResolvedLink>, GraphError> {
+    let mut out: Vec<ResolvedLink> = Vec::with_capacity(graph.links.len());
+    for (i, link) in graph.links.iter().enumerate() {
+        let mut ends = Vec::with_capacity(2);
+        for (is_to, endpoint) in [(false, link.from()), (true, link.to())] {
+            let at = ctx.loc.link(i, is_to);
+            let direction = if is_to { Direction::In } else { Direction::Out };
+            let Some((stage_name, port_name)) = split_endpoint(endpoint) else {
+                return Err(ctx.err(
+                    at,
+                    Problem::MalformedEndpoint {
+                        endpoint: endpoint.into(),
+                    },
+                    "a link endpoint is \"stage.port\", e.g. (\"capture.frames\", \
+                     \"patch-warp.frames\")"
+                        .into(),
+                ));
+            };
+            let Some(stage) = stages.iter().find(|s| s.name == stage_name) else {
+                return Err(ctx.err(
+                    at,
+                    Problem::UnknownStage {
+                        stage: stage_name.into(),
+                        reference: endpoint.into(),
+                    },
+                    format!("stages: {}", list(stages.iter().map(|s| &s.name))),
+                ));
+            };
+            let Some(port) = stage.port(port_name, direction) else {
+                let other = stage.port(port_name, opposite(direction));
+                let hint = match other {
+                    Some(_) => format!(
+                        "\"{endpoint}\" is an {} port; a link goes from an output to an \
+                         input: (\"stage.output\", \"stage.input\"). {} ports of \"{stage_name}\": {}",
+                        opposite(direction),
+                        capital(direction),
+                        port_list(&stage.ports, direction)
+                    ),
+                    None => format!(
+                        "{} ports of \"{stage_name}\" ({}): {}",
+                        capital(direction),
+                        stage.kind_name(),
+                        port_list(&stage.ports, direction)
+                    ),
+                };
+                return Err(ctx.err(
+                    at,
+                    Problem::UnknownPort {
+                        stage: stage_name.into(),
+                        port: port_name.into(),
+                        direction,
+                    },
+                    hint,
+                ));
+            };
+            ends.push((
+                Endpoint {
+                    stage: stage_name.into(),
+                    port: port_name.into(),
+                },
+                port,
+            ));
+        }
+        let (to, to_port) = ends.pop().expect("two endpoints");
+        let (from, from_port) = ends.pop().expect("two endpoints");
+        if from_port.message != to_port.message {
+            return Err(ctx.err(
+                ctx.loc.link(i, true),
+                Problem::TypeMismatch {
+                    from: from.to_string(),
+                    to: to.to_string(),
+                    from_type: from_port.message,
+                    to_type: to_port.message,
+                },
+                format!(
+                    "link \"{from}\" to an input taking {}, or feed \"{to}\" from an output \
+                     sending {}",
+                    from_port.message, to_port.message
+                ),
+            ));
+        }
+        if out.iter().any(|l| l.from == from && l.to == to) {
+            return Err(ctx.err(
+                ctx.loc.link(i, false),
+                Problem::DuplicateLink {
+                    from: from.to_string(),
+                    to: to.to_string(),
+                },
+                "remove one of the two identical links".into(),
+            ));
+        }
+        if !to_port.many {
+            if let Some(first) = out.iter().find(|l| l.to == to) {
+                return Err(ctx.err(
+                    ctx.loc.link(i, true),
+                    Problem::FanIn {
+                        to: to.to_string(),
+                        first: first.from.to_string(),
+                    },
+                    format!(
+                        "remove one of the links into \"{to}\"; to merge streams, add a stage \
+                         with a `many` input"
+                    ),
+                ));
+            }
+        }
+        out.push(ResolvedLink {
+            from,
+            to,
+            message: from_port.message,
+        });
+    }
+    Ok(out)
+}
+
+fn opposite(d: Direction) -> Direction {
+    match d {
+        Direction::In => Direction::Out,
+        Direction::Out => Direction::In,
+    }
+}
+
+fn capital(d: Direction) -> &'static str {
+    match d {
+        Direction::In => "Input",
+        Direction::Out => "Output",
+    }
+}
+
+fn check_inputs(
+    ctx: &Ctx,
+    stages: &[ValidStage],
+    links: &[ResolvedLink],
+) -> Result<(), GraphError> {
+    for (i, stage) in stages.iter().enumerate() {
+        for port in &stage.ports {
+            if port.direction != Direction::In || !port.required {
+                continue;
+            }
+            let fed = links
+                .iter()
+                .any(|l| l.to.stage == stage.name && l.to.port == port.name);
+            if fed {
+                continue;
+            }
+            let sources: Vec<String> = stages
+                .iter()
+                .filter(|s| s.name != stage.name)
+                .flat_map(|s| {
+                    s.ports
+                        .iter()
+                        .filter(|p| p.direction == Direction::Out && p.message == port.message)
+                        .map(move |p| format!("\"{}.{}\"", s.name, p.name))
+                })
+                .collect();
+            return Err(ctx.err(
+                ctx.loc.stage(i),
+                Problem::UnconnectedInput {
+                    stage: stage.name.clone(),
+                    port: port.name.clone(),
+                },
+                format!(
+                    "add a link (\"stage.output\", \"{}.{}\") from an output sending {}: {}",
+                    stage.name,
+                    port.name,
+                    port.message,
+                    list(sources)
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn check_reachable(
+    ctx: &Ctx,
+    stages: &[ValidStage],
+    links: &[ResolvedLink],
+) -> Result<(), GraphError> {
+    let index: HashMap<&str, usize> = stages
+        .iter()
+        .enumerate()
+        .map(|(i, s)| (s.name.as_str(), i))
+        .collect();
+    let mut succ: Vec<Vec<usize>> = vec![Vec::new(); stages.len()];
+    let mut has_input = vec![false; stages.len()];
+    for l in links {
+        let (a, b) = (index[l.from.stage.as_str()], index[l.to.stage.as_str()]);
+        succ[a].push(b);
+        has_input[b] = true;
+    }
+    let mut reached = vec![false; stages.len()];
+    let mut stack: Vec<usize> = (0..stages.len()).filter(|&i| !has_input[i]).collect();
+    for &s in &stack {
+        reached[s] = true;
+    }
+    while let Some(n) = stack.pop() {
+        for &m in &succ[n] {
+            if !reached[m] {
+                reached[m] = true;
+                stack.push(m);
+            }
+        }
+    }
+    let Some(first) = (0..stages.len()).find(|&i| !reached[i]) else {
+        return Ok(());
+    };
+    // Walk predecessors among unreached stages until one repeats: that is a cycle.
+    let mut pred: Vec<Vec<usize>> = vec![Vec::new(); stages.len()];
+    for (a, bs) in succ.iter().enumerate() {
+        for &b in bs {
+            pred[b].push(a);
+        }
+    }
+    let mut walk = vec![first];
+    let mut cur = first;
+    let cycle_start = loop {
+        let Some(&p) = pred[cur].iter().find(|&&p| !reached[p]) else {
+            break None;
+        };
+        if let Some(pos) = walk.iter().position(|&w| w == p) {
+            break Some(pos);
+        }
+        walk.push(p);
+        cur = p;
+    };
+    let mut cycle: Vec<usize> = match cycle_start {
+        Some(pos) => walk[pos..].to_vec(),
+        None => walk.clone(),
+    };
+    cycle.reverse();
+    // Start at the stage that comes first in the file.
+    if let Some(min_pos) = (0..cycle.len()).min_by_key(|&k| cycle[k]) {
+        cycle.rotate_left(min_pos);
+    }
+    if let Some(&c0) = cycle.first() {
+        cycle.push(c0);
+    }
+    let names: Vec<&str> = cycle.iter().map(|&i| stages[i].name.as_str()).collect();
+    let stage = names.first().copied().unwrap_or(&stages[first].name);
+    let stage_index = index[stage];
+    Err(ctx.err(
+        ctx.loc.stage(stage_index),
+        Problem::CycleWithoutSource {
+            stage: stage.to_string(),
+            cycle: names.join(" -> "),
+        },
+        format!(
+            "feed the cycle from a source stage (one with no connected input, e.g. capture: \
+             add a link from {}), or break it",
+            list(
+                stages
+                    .iter()
+                    .enumerate()
+                    .filter(|&(i, _)| !has_input[i])
+                    .map(|(_, s)| format!("\"{}\"", s.name))
+            )
+        ),
+    ))
+}
+
+/// Parses `spec` and applies it (see [`crate::graph::apply_override`]).
+pub(crate) fn apply_override(graph: &mut Graph, spec: &str) -> Result<(), GraphError> {
+    let err = |problem: Problem, hint: String| GraphError::Override {
+        spec: spec.to_string(),
+        problem: Box::new(problem),
+        hint,
+    };
+    let parsed = spec
+        .split_once('=')
+        .and_then(|(key, value)| key.split_once('.').map(|(s, p)| (s, p, value)))
+        .filter(|(s, p, _)| !s.is_empty() && !p.is_empty());
+    let Some((stage_name, param, raw)) = parsed else {
+        return Err(err(
+            Problem::MalformedOverride,
+            "write --set stage.param=value, e.g. --set capture.input=samples/single_face.mp4"
+                .into(),
+        ));
+    };
+    let stage_names: Vec<String> = graph.stages.iter().map(|s| s.name.clone()).collect();
+    let Some(stage) = graph.stages.iter_mut().find(|s| s.name == stage_name) else {
+        return Err(err(
+            Problem::UnknownStage {
+                stage: stage_name.into(),
+                reference: spec.into(),
+            },
+            format!("stages: {}", list(stage_names)),
+        ));
+    };
+    let unquoted = raw
+        .strip_prefix('"')
+        .and_then(|r| r.strip_suffix('"'))
+        .unwrap_or(raw);
+    let value = match (&stage.kind, &stage.exec) {
+        (Some(kind_name), _) => {
+            let Some(kind) = catalogue::kind(kind_name) else {
+                return Err(err(
+                    Problem::UnknownKind {
+                        stage: stage_name.into(),
+                        kind: kind_name.clone(),
+                    },
+                    format!("valid kinds: {}", catalogue::kind_names()),
+                ));
+            };
+            let Some(pspec) = kind.param(param) else {
+                return Err(err(
+                    Problem::UnknownParam {
+                        stage: stage_name.into(),
+                        kind: kind.name.into(),
+                        param: param.into(),
+                    },
+                    format!(
+                        "kind {} takes the parameters: {}",
+                        kind.name,
+                        list(kind.params.iter().map(|p| p.name))
+                    ),
+                ));
+            };
+            let typed = match pspec.ty {
+                ParamType::Int { .. } => raw.trim().parse::<i64>().ok().map(Value::Int),
+                ParamType::Float { .. } => raw.trim().parse::<f64>().ok().map(Value::Float),
+                ParamType::Bool => raw.trim().parse::<bool>().ok().map(Value::Bool),
+                ParamType::String | ParamType::Path | ParamType::Enum(_) => {
+                    Some(Value::String(unquoted.into()))
+                }
+            };
+            let found = format!("{raw:?}");
+            let checked = typed
+                .ok_or(found.clone())
+                .and_then(|v| check_value(pspec, &v).map_err(|_| found.clone()));
+            checked.map_err(|found| {
+                err(
+                    Problem::ParamType {
+                        stage: stage_name.into(),
+                        param: param.into(),
+                        expected: pspec.ty.to_string(),
+                        found,
+                    },
+                    param_hint(pspec),
+                )
+            })?
+        }
+        _ => infer(raw, unquoted),
+    };
+    stage.params.insert(param.to_string(), value);
+    Ok(())
+}
+
+fn infer(raw: &str, unquoted: &str) -> Value {
+    if raw.starts_with('"') {
+        return Value::String(unquoted.into());
+    }
+    if let Ok(b) = raw.parse::<bool>() {
+        Value::Bool(b)
+    } else if let Ok(i) = raw.parse::<i64>() {
+        Value::Int(i)
+    } else if let Some(x) = raw.parse::<f64>().ok().filter(|x| x.is_finite()) {
+        Value::Float(x)
+    } else {
+        Value::String(raw.into())
+    }
+}
+
+impl Restart {
+    /// Whether the stage may be restarted (and so briefly overlap its predecessor).
+    pub fn restarts(&self) -> bool {
+        self.policy == crate::graph::RestartPolicy::OnFailure && self.max_restarts > 0
+    }
+}
