@@ -5,8 +5,9 @@
 //! [`warp`] (shape-free image patches), [`cca`] (the linear map G), [`track`] (the
 //! iterative tracker). Around them: [`frame`] (pixels), [`io`] (file formats), [`fit`]
 //! (fitting the model to 68 landmarks), [`eval`] (accuracy against ground truth),
-//! [`synth`] (ground-truth sequences), [`video`] (OpenCV I/O, feature `video`) and
-//! [`app`] (the commands of the `facetrack` binary).
+//! [`synth`] (ground-truth sequences), [`video`] (OpenCV I/O, feature `video`),
+//! [`app`] (the commands of the `facetrack` binary), and [`graph`] (the `pipeline.ron`
+//! schema and its validator, for the multi-process pipeline).
 #![warn(missing_docs)]
 
 #[cfg(feature = "video")]
@@ -15,6 +16,7 @@ pub mod cca;
 pub mod eval;
 pub mod fit;
 pub mod frame;
+pub mod graph;
 pub mod io;
 pub mod model;
 pub mod synth;

@@ -105,6 +105,21 @@ enum Cmd {
         #[arg(long)]
         model: Option<PathBuf>,
     },
+    /// Check a pipeline graph file (one error with file:line:col and a hint) or print it
+    /// as Graphviz DOT.
+    Graph {
+        /// The graph file (RON), e.g. pipeline.ron.
+        file: PathBuf,
+        /// Validate only (the default).
+        #[arg(long)]
+        check: bool,
+        /// Print the graph as Graphviz DOT.
+        #[arg(long)]
+        dot: bool,
+        /// Override a parameter: stage.param=value (repeatable).
+        #[arg(long = "set")]
+        set: Vec<String>,
+    },
     /// Speed table: warp, CCA update, per-frame tracking, training (medians).
     Bench {
         /// Write the JSON report here.
@@ -222,6 +237,24 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 r.noisy.au_mae_mean,
                 path.display()
             );
+        }
+        Cmd::Graph {
+            file,
+            check: _,
+            dot,
+            set,
+        } => {
+            let g = facetrack::graph::load_with_overrides(&file, &set)?;
+            if dot {
+                print!("{}", facetrack::graph::to_dot(&g));
+            } else {
+                println!(
+                    "{}: valid ({} stages, {} links)",
+                    file.display(),
+                    g.graph.stages.len(),
+                    g.graph.links.len()
+                );
+            }
         }
         Cmd::Bench { json, runs, model } => {
             let r = app::bench::run(model.as_deref(), runs)?;

@@ -203,3 +203,54 @@ fn bad_inputs_give_one_clear_error() {
 fn samples(name: &str) -> PathBuf {
     facetrack::io::samples_dir().join(name)
 }
+
+#[test]
+fn graph_check_and_dot() {
+    let top = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let text = run_ok(
+        bin()
+            .arg("graph")
+            .arg(top.join("pipeline.ron"))
+            .arg("--check"),
+    );
+    assert!(text.contains("valid (7 stages"), "{text}");
+    let dot = run_ok(
+        bin()
+            .arg("graph")
+            .arg(top.join("pipeline.ron"))
+            .arg("--dot"),
+    );
+    assert!(dot.starts_with("digraph facetrack {"), "{dot}");
+    for stage in [
+        "capture",
+        "patch-warp",
+        "pose-cca",
+        "upper-face-cca",
+        "mouth-cca",
+        "reference-update",
+        "sink",
+    ] {
+        assert!(
+            dot.contains(&format!("\"{stage}\" [label=")),
+            "{stage} missing from the DOT"
+        );
+    }
+    let d = tmp("graph");
+    let bad = d.join("bad.ron");
+    std::fs::write(&bad, "(\n  transport: Ipc,\n  stages: [\n    (name: \"capture\", kind: \"camera\"),\n  ],\n  links: [],\n)\n").unwrap();
+    let e = run_err(bin().arg("graph").arg(&bad));
+    assert!(
+        e.contains("bad.ron:4:")
+            && e.contains("unknown stage kind \"camera\"")
+            && e.contains("hint: valid kinds"),
+        "{e}"
+    );
+    let e = run_err(
+        bin()
+            .arg("graph")
+            .arg(top.join("pipeline.ron"))
+            .args(["--set", "capture.pacing=sometimes"]),
+    );
+    assert!(e.contains("capture.pacing"), "{e}");
+    std::fs::remove_dir_all(&d).ok();
+}
