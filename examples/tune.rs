@@ -2,7 +2,7 @@
 //! scenario. Settings come from environment variables (see `config()`), so the defaults
 //! in `TrackerConfig::default()` can be chosen on measurements:
 //! `cargo run --release --example tune` (FRAMES=160 NORM=raw|z RT=1e-4 ROT=12 ...).
-use facetrack::app::{read_background, row, samples_dir};
+use facetrack::app::{default_background, row, samples_dir};
 use facetrack::eval::{evaluate, EvalOptions};
 use facetrack::io::states_csv::Status;
 use facetrack::model::{Camera, FaceModel, N_VERTICES};
@@ -75,6 +75,9 @@ fn config() -> TrackerConfig {
     if let Some(v) = env("HOLD") {
         c.gaze_hold_above = Some(v);
     }
+    if let Some(v) = env("GRAZE") {
+        c.grazing_cos = v;
+    }
     if let Some(v) = env("NUIS") {
         c.sfis[0].nuisance = v;
     }
@@ -100,7 +103,7 @@ fn main() {
     let samples = samples_dir();
     let still = samples.join("takeo.ppm");
     let texture = TextureSource::from_still(&model, &still, still.with_extension("pts")).unwrap();
-    let background = read_background(&samples.join("no_face.mp4")).unwrap();
+    let background = default_background().unwrap();
     let frames = env("FRAMES").map(|v| v as usize);
     let names = std::env::var("SCEN").unwrap_or("yaw-sweep,nod-roll,talk,long".into());
     let mut au_worst = 0.0f64;

@@ -59,9 +59,10 @@ enum Cmd {
         /// Face photo with a 68-point .pts beside it (default: samples/takeo.ppm).
         #[arg(long)]
         texture: Option<PathBuf>,
-        /// Background video or image (default: first frame of samples/no_face.mp4).
+        /// Background video or image, optionally cropped: PATH@x,y,w,h (default: the
+        /// car-seat half of samples/breakingbad.jpg).
         #[arg(long)]
-        background: Option<PathBuf>,
+        background: Option<String>,
         /// Random seed for noise.
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -185,7 +186,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 out,
                 frames,
                 texture: texture.unwrap_or_else(|| samples.join("takeo.ppm")),
-                background: background.unwrap_or_else(|| samples.join("no_face.mp4")),
+                background,
                 model,
                 seed,
             })?;

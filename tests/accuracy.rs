@@ -1,7 +1,7 @@
 //! Tracking accuracy on ground-truth synthetic sequences (shortened scenarios): the
 //! tracker is trained on frame 0 only and must meet the targets on every one.
 
-use facetrack::app::{read_background, row, samples_dir};
+use facetrack::app::{default_background, row, samples_dir};
 use facetrack::eval::{evaluate, EvalOptions, EvalReport};
 use facetrack::frame::Frame;
 use facetrack::io::states_csv::Status;
@@ -14,7 +14,7 @@ fn run(name: &str, frames: usize, config: TrackerConfig) -> EvalReport {
     let samples = samples_dir();
     let still = samples.join("takeo.ppm");
     let texture = TextureSource::from_still(&model, &still, still.with_extension("pts")).unwrap();
-    let background = read_background(&samples.join("no_face.mp4")).unwrap();
+    let background = default_background().unwrap();
     let scenario = synth::scenario(name).unwrap();
     let opts = SynthOptions {
         frames: Some(frames),
@@ -67,19 +67,17 @@ fn run(name: &str, frames: usize, config: TrackerConfig) -> EvalReport {
 }
 
 /// Known gaps against the AU target (0.05), measured on these shortened
-/// scenarios and asserted so that they cannot grow unnoticed. Blinks (eyes closing in 4
-/// frames to 0.8) are where the upper-face SFI loses `eyes_closed` and, with the lids
-/// shut, the gaze; the mouth stretch at ±30° yaw is foreshortened. See the README's
-/// accuracy table for the full-length numbers.
+/// scenarios and asserted so that they cannot grow unnoticed: blinks (the lids close to
+/// 0.8 in 4 frames) are where the upper-face SFI loses `eyes_closed` and, with the lids
+/// shut, the gaze. Every other parameter of every scenario meets the target. See the
+/// README's accuracy table for the full-length numbers.
 const KNOWN_GAPS: &[(&str, &str, f64)] = &[
-    ("yaw-sweep", "mouth_stretch", 0.06),
-    ("talk", "eyes_closed", 0.075),
-    ("talk", "eyeball_yaw_left", 0.17),
-    ("talk", "eyeball_yaw_right", 0.15),
-    ("long", "eyes_closed", 0.12),
-    ("long", "eyeball_yaw_left", 0.20),
-    ("long", "eyeball_yaw_right", 0.19),
-    ("long", "mouth_stretch", 0.06),
+    ("talk", "eyes_closed", 0.07),
+    ("talk", "eyeball_yaw_left", 0.15),
+    ("talk", "eyeball_yaw_right", 0.14),
+    ("long", "eyes_closed", 0.11),
+    ("long", "eyeball_yaw_left", 0.19),
+    ("long", "eyeball_yaw_right", 0.15),
 ];
 
 fn bound(scenario: &str, name: &str, target: f64) -> f64 {

@@ -3,7 +3,7 @@
 //! truth (the sign test); trained models survive a save/load round trip and bad files are
 //! refused with a clear error.
 
-use facetrack::app::{read_background, samples_dir};
+use facetrack::app::{default_background, samples_dir};
 use facetrack::frame::Frame;
 use facetrack::model::{Camera, FaceModel, State};
 use facetrack::synth::{self, render_face, SynthOptions, TextureSource};
@@ -15,7 +15,7 @@ fn setup() -> (FaceModel, TextureSource, Frame, State) {
     let still = samples_dir().join("takeo.ppm");
     let texture = TextureSource::from_still(&model, &still, still.with_extension("pts")).unwrap();
     let opts = SynthOptions::default();
-    let bg = read_background(&samples_dir().join("no_face.mp4")).unwrap();
+    let bg = default_background().unwrap();
     let bg = synth::fit_background(&bg, opts.width, opts.height).unwrap();
     let b0 = synth::start_state(&model, &texture.shape_units, &opts);
     (model, texture, bg, b0)

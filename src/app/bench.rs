@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use super::{read_background, samples_dir, view_of, AppError};
+use super::{default_background, samples_dir, view_of, AppError};
 use crate::frame::Frame;
 use crate::model::{FaceModel, State};
 use crate::synth::{self, SynthOptions, TextureSource};
@@ -76,7 +76,7 @@ pub fn rendered_sequence(
     let samples = samples_dir();
     let still = samples.join("takeo.ppm");
     let texture = TextureSource::from_still(model, &still, still.with_extension("pts"))?;
-    let background = read_background(&samples.join("no_face.mp4"))?;
+    let background = default_background()?;
     let scenario = synth::scenario("yaw-sweep")?;
     let opts = SynthOptions {
         frames: Some(frames),

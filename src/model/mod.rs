@@ -377,6 +377,22 @@ impl FaceModel {
         -area * self.face_sign[face] > 0.0
     }
 
+    /// Cosine between triangle `face`'s outward normal and its direction to the camera,
+    /// for vertices `posed` in camera-aligned model space (see [`FaceModel::posed`]) and
+    /// distance `tz`: 1 facing the camera, 0 seen edge-on, negative facing away.
+    pub fn facing_cos(&self, face: usize, posed: &[Vector3<f64>], tz: f64) -> f64 {
+        let [a, b, c] = self.wfm.faces[face].map(|i| posed[i]);
+        let n = (b - a).cross(&(c - a)) * self.face_sign[face];
+        let centre = (a + b + c) / 3.0;
+        let to_cam = Vector3::new(0.0, 0.0, tz) - centre;
+        let d = n.norm() * to_cam.norm();
+        if d > 0.0 {
+            n.dot(&to_cam) / d
+        } else {
+            0.0
+        }
+    }
+
     /// Width of the neutral model between its outermost vertices (x extent), model units:
     /// the "face width" that translation errors are quoted against.
     pub fn face_width(&self) -> f64 {

@@ -92,6 +92,9 @@ pub struct TrackerConfig {
     pub residual_clamp: Option<f32>,
     /// Zero the residual of pixels whose triangle faces away from the camera.
     pub mask_back_facing: bool,
+    /// Also zero the residual of triangles seen nearly edge-on: those whose normal makes
+    /// a cosine below this with the direction to the camera (0 = back-facing only).
+    pub grazing_cos: f64,
     /// Valid interval of each animation parameter; estimates are clamped into it.
     pub anim_limits: [(f64, f64); N_ANIM],
     /// Gaze is unobservable behind closed lids: while the estimated `eyes_closed` is above
@@ -109,7 +112,8 @@ impl Default for TrackerConfig {
     ///
     /// Chosen on the synthetic scenarios (`examples/tune.rs`, numbers in the README):
     /// training ranges ±6° rotations, ±0.12 tx/ty, ±4 % of tz, ±0.8 for the AUV parameters
-    /// and ±0.5 for eyeball yaw; back-facing triangles masked out of the residual; nuisance
+    /// and ±0.5 for eyeball yaw; triangles seen at a cosine below 0.2 (back-facing or
+    /// nearly edge-on) masked out of the residual and of the reference update; nuisance
     /// training (0.3 of the animation ranges for the pose SFI, 0.1 of the other ranges for
     /// the animation SFIs), which decouples the sequential SFIs; gaze held while
     /// `eyes_closed` > 0.3; animation parameters clamped to [−1, 1.5].
@@ -147,6 +151,7 @@ impl Default for TrackerConfig {
             cca_rel_tol: 1e-4,
             residual_clamp: None,
             mask_back_facing: true,
+            grazing_cos: 0.2,
             anim_limits: [(-1.0, 1.5); N_ANIM],
             gaze_hold_above: Some(0.3),
             passes: 1,
@@ -449,6 +454,23 @@ impl Tracker {
         Ok(t)
     }
 
+    /// Whether triangle `face` is masked at the last projected state: back-facing, or
+    /// (with `grazing_cos` > 0) seen at a cosine below it.
+    fn hidden(
+        model: &FaceModel,
+        config: &TrackerConfig,
+        face: usize,
+        verts: &[Vector3<f64>],
+        pts: &[[f64; 2]],
+        tz: f64,
+    ) -> bool {
+        if config.grazing_cos > 0.0 {
+            model.facing_cos(face, verts, tz) < config.grazing_cos
+        } else {
+            !model.is_front_facing(face, pts)
+        }
+    }
+
     fn project(&mut self, b: &State) {
         self.model.posed(&self.gs, b, &mut self.scratch.verts);
         for (o, q) in self.scratch.pts.iter_mut().zip(&self.scratch.verts) {
@@ -523,6 +545,7 @@ impl Tracker {
         }
         // Reference update with the patches at the final state.
         let norm = self.config.normalisation;
+        let mask = self.config.mask_back_facing;
         self.project(&b);
         let alpha = self.config.alpha as f32;
         let mut residuals = Vec::with_capacity(self.sfis.len());
@@ -534,13 +557,30 @@ impl Tracker {
                 .template
                 .warp(frame, &self.scratch.pts, norm, patch)?
                 .outside;
-            let mut ss = 0.0f64;
-            for (r, x) in sfi.x_ref.iter_mut().zip(patch.iter()) {
-                let d = (x - *r) as f64;
-                ss += d * d;
-                *r = alpha * *r + (1.0 - alpha) * x;
+            // Only the parts of the face that are seen update the reference (and count in
+            // the residual): a hidden triangle's samples are background or occluder.
+            let (mut ss, mut n) = (0.0f64, 0usize);
+            for (face, range) in sfi.template.runs() {
+                if mask
+                    && Self::hidden(
+                        &self.model,
+                        &self.config,
+                        face,
+                        &self.scratch.verts,
+                        &self.scratch.pts,
+                        b[5],
+                    )
+                {
+                    continue;
+                }
+                n += range.len();
+                for (r, x) in sfi.x_ref[range.clone()].iter_mut().zip(&patch[range]) {
+                    let d = (x - *r) as f64;
+                    ss += d * d;
+                    *r = alpha * *r + (1.0 - alpha) * x;
+                }
             }
-            residuals.push((ss / patch.len() as f64).sqrt());
+            residuals.push((ss / n.max(1) as f64).sqrt());
         }
         self.state = b;
         Ok(TrackResult {
@@ -616,7 +656,14 @@ impl Tracker {
             }
             if mask {
                 for (face, range) in sfi.template.runs() {
-                    if !self.model.is_front_facing(face, &self.scratch.pts) {
+                    if Self::hidden(
+                        &self.model,
+                        &self.config,
+                        face,
+                        &self.scratch.verts,
+                        &self.scratch.pts,
+                        b[5],
+                    ) {
                         patch[range].fill(0.0);
                     }
                 }
