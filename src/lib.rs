@@ -7,7 +7,8 @@
 //! (fitting the model to 68 landmarks), [`eval`] (accuracy against ground truth),
 //! [`synth`] (ground-truth sequences), [`video`] (OpenCV I/O, feature `video`),
 //! [`app`] (the commands of the `facetrack` binary), and [`graph`] (the `pipeline.ron`
-//! schema and its validator, for the multi-process pipeline).
+//! schema and its validator, for the multi-process pipeline), [`pipeline`] (the stages of
+//! that pipeline and their in-process runner, feature `video`).
 #![warn(missing_docs)]
 
 #[cfg(feature = "video")]
@@ -19,6 +20,8 @@ pub mod frame;
 pub mod graph;
 pub mod io;
 pub mod model;
+#[cfg(feature = "video")]
+pub mod pipeline;
 pub mod synth;
 pub mod track;
 #[cfg(feature = "video")]

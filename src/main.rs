@@ -121,6 +121,30 @@ enum Cmd {
         #[arg(long = "set")]
         set: Vec<String>,
     },
+    /// Run a pipeline graph; with --in-process, one thread per stage in this process.
+    /// Writes OUT/states.csv (the sink's `out`).
+    Run {
+        /// The graph file (RON).
+        #[arg(default_value = "pipeline.ron")]
+        graph: PathBuf,
+        /// Run every stage as a thread of this process (crossbeam channels), whatever
+        /// the graph's transport.
+        #[arg(long)]
+        in_process: bool,
+        /// Override a parameter: stage.param=value (repeatable, applied after the
+        /// shorthands below).
+        #[arg(long = "set")]
+        set: Vec<String>,
+        /// Shorthand for the capture stage's `input`.
+        #[arg(long)]
+        input: Option<PathBuf>,
+        /// Shorthand for every CCA stage's `init`.
+        #[arg(long)]
+        init: Option<PathBuf>,
+        /// Shorthand for the sink's `out`.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Speed table: warp, CCA update, per-frame tracking, training (medians).
     Bench {
         /// Write the JSON report here.
@@ -256,6 +280,45 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     g.graph.links.len()
                 );
             }
+        }
+        Cmd::Run {
+            graph,
+            in_process,
+            set,
+            input,
+            init,
+            out,
+        } => {
+            let text = std::fs::read_to_string(&graph)
+                .with_context(|| format!("reading {}", graph.display()))?;
+            let parsed = facetrack::graph::parse_syntax(&text, &graph.display().to_string())?;
+            let mut overrides = Vec::new();
+            for s in &parsed.stages {
+                let kind = s.kind.as_deref().unwrap_or("");
+                let shorthand = match kind {
+                    "capture" => input.as_ref().map(|v| ("input", v)),
+                    "sink" => out.as_ref().map(|v| ("out", v)),
+                    k if facetrack::pipeline::stages::sfi_of_kind(k).is_some() => {
+                        init.as_ref().map(|v| ("init", v))
+                    }
+                    _ => None,
+                };
+                if let Some((param, v)) = shorthand {
+                    overrides.push(format!("{}.{param}={}", s.name, v.display()));
+                }
+            }
+            overrides.extend(set);
+            let g = facetrack::graph::load_with_overrides(&graph, &overrides)?;
+            if !in_process && g.graph.transport == facetrack::graph::Transport::Ipc {
+                anyhow::bail!(
+                    "{}: the multi-process (Ipc) runner is not available yet; add --in-process \
+                     to run every stage as a thread of this process",
+                    graph.display()
+                );
+            }
+            let r = facetrack::pipeline::run_in_process(&g, Default::default())?;
+            print!("{}", r.format_table());
+            println!("wrote {}", r.states_csv.display());
         }
         Cmd::Bench { json, runs, model } => {
             let r = app::bench::run(model.as_deref(), runs)?;

@@ -340,72 +340,110 @@ impl Tracker {
         }
         let mut t = Self::untrained(model, shape_units, camera, config, *b0)?;
         let mut sfis = Vec::with_capacity(t.config.sfis.len());
-        for (k, sc) in t.config.sfis.clone().iter().enumerate() {
-            let template = Template::new(model, &sc.spec)?;
-            let n = template.len();
-            let mut x_ref = vec![0.0f32; n];
-            t.warp_into(&template, frame0, b0, &mut x_ref)?;
-            let scale: Vec<f64> = sc
-                .params
-                .iter()
-                .map(|&i| {
-                    if i == 5 {
-                        t.config.ranges[i] * b0[5]
-                    } else {
-                        t.config.ranges[i]
-                    }
-                })
-                .collect();
-            let deltas = perturbations(
-                &scale,
-                &t.config.levels,
-                sc.samples,
-                t.config.seed ^ k as u64,
-            );
-            let m = deltas.len();
-            let p = sc.params.len();
-            let mut q1 = DMatrix::<f64>::zeros(m, n);
-            let mut q2 = DMatrix::<f64>::zeros(m, p);
-            let mut x = vec![0.0f32; n];
-            let mut rng = SplitMix(t.config.seed.wrapping_add(1000 + k as u64));
-            for (row, d) in deltas.iter().enumerate() {
-                let mut b = *b0;
-                if sc.nuisance > 0.0 && row > 0 {
-                    for i in (0..N_STATE).filter(|i| !sc.params.contains(i)) {
-                        let r = if i == 5 {
-                            t.config.ranges[i] * b0[5]
-                        } else {
-                            t.config.ranges[i]
-                        };
-                        b[i] += sc.nuisance * r * (2.0 * rng.uniform() - 1.0);
-                    }
-                }
-                for (j, &i) in sc.params.iter().enumerate() {
-                    b[i] += d[j];
-                    q2[(row, j)] = -d[j];
-                }
-                t.warp_into(&template, frame0, &b, &mut x)?;
-                for c in 0..n {
-                    q1[(row, c)] = (x[c] - x_ref[c]) as f64;
-                }
-            }
-            let opts = CcaOptions {
-                rel_tol: t.config.cca_rel_tol,
-                ..CcaOptions::default()
-            };
-            let g = cca::fit(&q1, &q2, &opts).map_err(|source| TrackError::Cca {
-                sfi: sc.spec.name.clone(),
-                source,
-            })?;
-            sfis.push(TrainedSfi {
-                template,
-                params: sc.params.clone(),
-                g,
-                x_ref,
-            });
+        for k in 0..t.config.sfis.len() {
+            sfis.push(t.train_one(k, frame0, b0)?);
         }
         t.install(sfis);
         Ok(t)
+    }
+
+    /// Trains SFI `k` of `config` alone on frame 0 at state `b0`: exactly what
+    /// [`Tracker::train`] does for that SFI (same perturbations and seeds), so that a
+    /// pipeline stage can train only its own SFI.
+    pub fn train_sfi(
+        model: &FaceModel,
+        frame0: &FrameView<'_>,
+        b0: &State,
+        shape_units: &[f64],
+        camera: Camera,
+        config: TrackerConfig,
+        k: usize,
+    ) -> Result<TrainedSfi, TrackError> {
+        config.validate()?;
+        if b0.iter().any(|v| !v.is_finite()) || b0[5] <= 0.0 {
+            return Err(TrackError::Init(format!(
+                "b0 must be finite with tz > 0, got {b0:?}"
+            )));
+        }
+        if k >= config.sfis.len() {
+            return Err(TrackError::Config(format!(
+                "SFI index {k} out of range: the configuration has {} SFIs",
+                config.sfis.len()
+            )));
+        }
+        let mut t = Self::untrained(model, shape_units, camera, config, *b0)?;
+        t.train_one(k, frame0, b0)
+    }
+
+    fn train_one(
+        &mut self,
+        k: usize,
+        frame0: &FrameView<'_>,
+        b0: &State,
+    ) -> Result<TrainedSfi, TrackError> {
+        let sc = self.config.sfis[k].clone();
+        let template = Template::new(&self.model, &sc.spec)?;
+        let n = template.len();
+        let mut x_ref = vec![0.0f32; n];
+        self.warp_into(&template, frame0, b0, &mut x_ref)?;
+        let scale: Vec<f64> = sc
+            .params
+            .iter()
+            .map(|&i| {
+                if i == 5 {
+                    self.config.ranges[i] * b0[5]
+                } else {
+                    self.config.ranges[i]
+                }
+            })
+            .collect();
+        let deltas = perturbations(
+            &scale,
+            &self.config.levels,
+            sc.samples,
+            self.config.seed ^ k as u64,
+        );
+        let m = deltas.len();
+        let p = sc.params.len();
+        let mut q1 = DMatrix::<f64>::zeros(m, n);
+        let mut q2 = DMatrix::<f64>::zeros(m, p);
+        let mut x = vec![0.0f32; n];
+        let mut rng = SplitMix(self.config.seed.wrapping_add(1000 + k as u64));
+        for (row, d) in deltas.iter().enumerate() {
+            let mut b = *b0;
+            if sc.nuisance > 0.0 && row > 0 {
+                for i in (0..N_STATE).filter(|i| !sc.params.contains(i)) {
+                    let r = if i == 5 {
+                        self.config.ranges[i] * b0[5]
+                    } else {
+                        self.config.ranges[i]
+                    };
+                    b[i] += sc.nuisance * r * (2.0 * rng.uniform() - 1.0);
+                }
+            }
+            for (j, &i) in sc.params.iter().enumerate() {
+                b[i] += d[j];
+                q2[(row, j)] = -d[j];
+            }
+            self.warp_into(&template, frame0, &b, &mut x)?;
+            for c in 0..n {
+                q1[(row, c)] = (x[c] - x_ref[c]) as f64;
+            }
+        }
+        let opts = CcaOptions {
+            rel_tol: self.config.cca_rel_tol,
+            ..CcaOptions::default()
+        };
+        let g = cca::fit(&q1, &q2, &opts).map_err(|source| TrackError::Cca {
+            sfi: sc.spec.name.clone(),
+            source,
+        })?;
+        Ok(TrainedSfi {
+            template,
+            params: sc.params.clone(),
+            g,
+            x_ref,
+        })
     }
 
     fn untrained(
@@ -510,10 +548,23 @@ impl Tracker {
     pub fn track_with(
         &mut self,
         frame: &FrameView<'_>,
-        mut pose_noise: Option<(&mut SplitMix, PoseNoise)>,
+        pose_noise: Option<(&mut SplitMix, PoseNoise)>,
     ) -> Result<TrackResult, TrackError> {
         let prev = self.state;
         let mut b = self.state;
+        self.refine_all(frame, &mut b, pose_noise)?;
+        self.finish_frame(frame, &prev, b)
+    }
+
+    /// The correction part of [`Tracker::track_with`]: every SFI in order (`passes`
+    /// times), from `b` in place; no reference update and no change to the tracker's
+    /// state.
+    pub fn refine_all(
+        &mut self,
+        frame: &FrameView<'_>,
+        b: &mut State,
+        mut pose_noise: Option<(&mut SplitMix, PoseNoise)>,
+    ) -> Result<(), TrackError> {
         let mut clean_pose: Option<[f64; N_POSE]> = None;
         let n_sfi = self.sfis.len();
         for k in (0..self.config.passes.max(1)).flat_map(|_| 0..n_sfi) {
@@ -529,24 +580,55 @@ impl Tracker {
                     }
                 }
             }
-            self.refine_sfi(k, frame, &mut b)?;
+            self.refine_sfi(k, frame, b)?;
         }
         if let Some(pose) = clean_pose {
             b[..N_POSE].copy_from_slice(&pose);
         }
+        Ok(())
+    }
+
+    /// The end of [`Tracker::track_with`] once the SFIs have corrected the frame from
+    /// `prev` to `b`: a non-finite `b` (or `tz <= 0`) keeps `prev` and reports `Lost`
+    /// without a reference update; otherwise [`Tracker::reference_update`] at `b`, and
+    /// `b` becomes the tracker's state.
+    pub fn finish_frame(
+        &mut self,
+        frame: &FrameView<'_>,
+        prev: &State,
+        b: State,
+    ) -> Result<TrackResult, TrackError> {
         if b.iter().any(|v| !v.is_finite()) || b[5] <= 0.0 {
-            self.state = prev;
+            self.state = *prev;
             return Ok(TrackResult {
-                state: prev,
+                state: *prev,
                 residuals: vec![f64::NAN; self.sfis.len()],
                 status: Status::Lost,
                 outside: 0,
             });
         }
-        // Reference update with the patches at the final state.
+        let (residuals, outside) = self.reference_update(frame, &b)?;
+        self.state = b;
+        Ok(TrackResult {
+            state: b,
+            residuals,
+            status: Status::Tracked,
+            outside,
+        })
+    }
+
+    /// The reference update at the final state `b` (the end of [`Tracker::track_with`]):
+    /// warps every SFI's patch at `b`, measures the RMS residual against the current
+    /// reference and updates `x_ref ← α·x_ref + (1 − α)·x̂` on the visible triangles.
+    /// Returns the residuals and the number of samples that fell outside the frame.
+    pub fn reference_update(
+        &mut self,
+        frame: &FrameView<'_>,
+        b: &State,
+    ) -> Result<(Vec<f64>, usize), TrackError> {
         let norm = self.config.normalisation;
         let mask = self.config.mask_back_facing;
-        self.project(&b);
+        self.project(b);
         let alpha = self.config.alpha as f32;
         let mut residuals = Vec::with_capacity(self.sfis.len());
         let mut outside = 0;
@@ -582,13 +664,27 @@ impl Tracker {
             }
             residuals.push((ss / n.max(1) as f64).sqrt());
         }
-        self.state = b;
-        Ok(TrackResult {
-            state: b,
-            residuals,
-            status: Status::Tracked,
-            outside,
-        })
+        Ok((residuals, outside))
+    }
+
+    /// Replaces SFI `k`'s reference patch with `x_ref` (one computed by another
+    /// tracker's [`Tracker::reference_update`], e.g. the pipeline's reference-update
+    /// stage).
+    pub fn set_reference(&mut self, k: usize, x_ref: &[f32]) -> Result<(), TrackError> {
+        let sfi = self
+            .sfis
+            .get_mut(k)
+            .ok_or_else(|| TrackError::Config(format!("no SFI {k} in this tracker")))?;
+        if x_ref.len() != sfi.x_ref.len() {
+            return Err(TrackError::Config(format!(
+                "reference for SFI `{}` has {} values, the template has {}",
+                sfi.template.spec().name,
+                x_ref.len(),
+                sfi.x_ref.len()
+            )));
+        }
+        sfi.x_ref.copy_from_slice(x_ref);
+        Ok(())
     }
 
     /// The current state.
@@ -640,6 +736,35 @@ impl Tracker {
         b: &mut State,
     ) -> Result<(), TrackError> {
         let norm = self.config.normalisation;
+        self.refine_sfi_with(k, b, |sfi, pts, _b, out| {
+            sfi.template
+                .warp_residual(frame, pts, norm, &sfi.x_ref, out)
+                .map(|_| ())
+                .map_err(TrackError::from)
+        })
+    }
+
+    /// [`Tracker::refine_sfi`] with the residual supplied by `residual(sfi, pts, b, out)`:
+    /// it must write `normalise(W(g(b), Y_t)) − x_ref` into `out` (the SFI's length), where
+    /// `pts` are the projected vertices at `b`. `refine_sfi` warps the frame itself; the
+    /// pipeline's unfused CCA stages ask the patch-warp stage for the patch instead.
+    pub fn refine_sfi_with<E, F>(
+        &mut self,
+        k: usize,
+        b: &mut State,
+        mut residual: F,
+    ) -> Result<(), E>
+    where
+        E: From<TrackError>,
+        F: FnMut(&TrainedSfi, &[[f64; 2]], &State, &mut [f32]) -> Result<(), E>,
+    {
+        if k >= self.sfis.len() {
+            return Err(TrackError::Config(format!(
+                "no SFI {k}: the tracker has {}",
+                self.sfis.len()
+            ))
+            .into());
+        }
         let clamp = self.config.residual_clamp;
         let mask = self.config.mask_back_facing;
         let gaze = [b[EYEBALL_YAW_LEFT], b[EYEBALL_YAW_RIGHT]];
@@ -647,8 +772,7 @@ impl Tracker {
             self.project(b);
             let sfi = &self.sfis[k];
             let patch = &mut self.scratch.patch[k];
-            sfi.template
-                .warp_residual(frame, &self.scratch.pts, norm, &sfi.x_ref, patch)?;
+            residual(sfi, &self.scratch.pts, b, patch)?;
             if let Some(c) = clamp {
                 for x in patch.iter_mut() {
                     *x = x.clamp(-c, c);

@@ -1,0 +1,907 @@
+//! The in-process runner: one thread per stage, one bounded crossbeam channel per input
+//! port (capacity: the graph's derived buffer size of the feeding output), blocking
+//! receives only.
+//!
+//! Start-up: the runner opens the capture, reads frame 0, and each CCA stage trains its
+//! own SFI on it ([`CcaStage::train`], the three in parallel). Then every stage runs
+//! until its primary input closes: the capture closes at the end of the input, the
+//! reference-update stage finds no next frame and stops seeding, and the closing
+//! cascades around the loop to the sink. Every frame is accounted for: the run fails
+//! unless the sink wrote exactly as many rows as the capture produced frames.
+//!
+//! In process, SFI-tagged messages (patches, reference updates) are delivered only to
+//! the stage of their SFI, where over shared memory every subscriber would see them and
+//! filter; a request carries its SFI beside the state.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::{bounded, Receiver, Sender};
+use thiserror::Error;
+
+use super::messages::{FinalStateMsg, StateMsg, LINEAGE_CAPTURE, LINEAGE_FINAL, LINEAGE_SINK};
+use super::stages::{
+    sfi_of_kind, Capture, CcaStage, FrameRef, Pacing, Patch, PatchWarp, Person, RefUpdate,
+    ReferenceUpdate, Sink, StageError,
+};
+use crate::graph::{StageSource, ValidGraph, Value};
+use crate::io::init::{Init, InitError};
+use crate::model::{FaceModel, ModelError};
+use crate::track::TrackerConfig;
+
+/// Errors of an in-process run; each names the stage.
+#[derive(Debug, Error)]
+pub enum PipelineError {
+    /// A stage's init file does not exist.
+    #[error("stage `{stage}`: init file `{}` does not exist (parameter `init`)", path.display())]
+    InitMissing {
+        /// The stage.
+        stage: String,
+        /// The path given.
+        path: PathBuf,
+    },
+    /// A stage's init file could not be read.
+    #[error("stage `{stage}`: {source}")]
+    Init {
+        /// The stage.
+        stage: String,
+        /// The init error (names the file).
+        #[source]
+        source: InitError,
+    },
+    /// A stage's model file could not be loaded.
+    #[error("stage `{stage}`: {source}")]
+    Model {
+        /// The stage.
+        stage: String,
+        /// The model error.
+        #[source]
+        source: ModelError,
+    },
+    /// A stage failed.
+    #[error("stage `{stage}`: {source}")]
+    Stage {
+        /// The stage.
+        stage: String,
+        /// What failed.
+        #[source]
+        source: StageError,
+    },
+    /// The graph has something the in-process runner cannot run.
+    #[error("stage `{stage}`: {reason}")]
+    Unsupported {
+        /// The stage.
+        stage: String,
+        /// Why.
+        reason: String,
+    },
+    /// A stage's peer went away while a message was still expected.
+    #[error(
+        "stage `{stage}`: `{port}` closed while a message was expected (another stage stopped)"
+    )]
+    Disconnected {
+        /// The stage.
+        stage: String,
+        /// The port.
+        port: String,
+    },
+    /// A stage thread panicked.
+    #[error("stage `{stage}` panicked")]
+    Panicked {
+        /// The stage.
+        stage: String,
+    },
+    /// Frames went missing between capture and sink.
+    #[error("{frames_in} frames captured but {frames_out} written")]
+    Unaccounted {
+        /// Frames produced by the capture.
+        frames_in: u64,
+        /// Rows written by the sink.
+        frames_out: u64,
+    },
+}
+
+/// Options of [`run_in_process`].
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Also send every final state here (a custom subscriber of `sink.final`); a
+    /// receiver that goes away is ignored.
+    pub final_subscriber: Option<Sender<FinalStateMsg>>,
+}
+
+/// Counts and service times of one stage.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StageReport {
+    /// Stage name.
+    pub name: String,
+    /// Kind.
+    pub kind: String,
+    /// Messages handled (capture: frames produced, frame 0 included; CCA and
+    /// reference-update: states; patch-warp: requests; sink: rows).
+    pub messages: u64,
+    /// Median service time per message, microseconds (from all inputs ready to all
+    /// outputs sent; an unfused CCA stage includes its patch round trips).
+    pub p50_us: f64,
+    /// 99th percentile service time, microseconds.
+    pub p99_us: f64,
+}
+
+/// What a run did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunReport {
+    /// Frames produced by the capture (frame 0 included).
+    pub frames_in: u64,
+    /// Rows written by the sink.
+    pub frames_out: u64,
+    /// Frames tracked as lost.
+    pub lost: u64,
+    /// Where states.csv was written.
+    pub states_csv: PathBuf,
+    /// Training time, seconds (the three SFIs in parallel).
+    pub train_s: f64,
+    /// Tracking wall time, seconds (threads started to all joined).
+    pub track_s: f64,
+    /// Median capture-to-final latency of the tracked frames, microseconds.
+    pub latency_p50_us: f64,
+    /// Per stage, in graph order.
+    pub stages: Vec<StageReport>,
+}
+
+impl RunReport {
+    /// A plain-text table of the per-stage counts and service times.
+    pub fn format_table(&self) -> String {
+        let mut s = format!(
+            "{:<20} {:<22} {:>8} {:>10} {:>10}\n",
+            "stage", "kind", "messages", "p50 µs", "p99 µs"
+        );
+        for r in &self.stages {
+            s += &format!(
+                "{:<20} {:<22} {:>8} {:>10.1} {:>10.1}\n",
+                r.name, r.kind, r.messages, r.p50_us, r.p99_us
+            );
+        }
+        s += &format!(
+            "frames in {}, out {} ({} lost); training {:.3} s, tracking {:.3} s \
+             ({:.2} ms/frame), capture-to-final p50 {:.0} µs\n",
+            self.frames_in,
+            self.frames_out,
+            self.lost,
+            self.train_s,
+            self.track_s,
+            1e3 * self.track_s / (self.frames_in.saturating_sub(1).max(1)) as f64,
+            self.latency_p50_us
+        );
+        s
+    }
+}
+
+/// What travels on an in-process channel.
+#[derive(Debug, Clone)]
+enum Msg {
+    Frame(FrameRef),
+    State(StateMsg),
+    Request { sfi: usize, state: StateMsg },
+    Patch(Patch),
+    Ref(RefUpdate),
+    Final(Box<FinalStateMsg>),
+}
+
+impl Msg {
+    fn sfi(&self) -> Option<usize> {
+        match self {
+            Msg::Patch(p) => Some(p.header.sfi as usize),
+            Msg::Ref(r) => Some(r.header.sfi as usize),
+            _ => None,
+        }
+    }
+}
+
+/// One link's sending end, with the SFI of the stage it feeds.
+#[derive(Debug, Clone)]
+struct Out {
+    target_sfi: Option<usize>,
+    tx: Sender<Msg>,
+}
+
+/// The ports of one stage thread.
+#[derive(Debug, Default)]
+struct Ports {
+    stage: String,
+    inputs: HashMap<String, Receiver<Msg>>,
+    outputs: HashMap<String, Vec<Out>>,
+}
+
+impl Ports {
+    fn input(&mut self, port: &str) -> Option<Inbox> {
+        self.inputs.remove(port).map(|rx| Inbox {
+            stage: self.stage.clone(),
+            port: port.to_string(),
+            rx,
+            held: None,
+        })
+    }
+
+    /// Sends to every link of `port` (SFI-tagged messages only to their SFI's stage).
+    fn send(&self, port: &str, msg: Msg) -> Result<(), PipelineError> {
+        let sfi = msg.sfi();
+        for o in self.outputs.get(port).map(Vec::as_slice).unwrap_or(&[]) {
+            if sfi.is_some() && o.target_sfi.is_some() && sfi != o.target_sfi {
+                continue;
+            }
+            o.tx.send(msg.clone())
+                .map_err(|_| PipelineError::Disconnected {
+                    stage: self.stage.clone(),
+                    port: port.to_string(),
+                })?;
+        }
+        Ok(())
+    }
+}
+
+/// A receiving end; for frames it keeps the last one received.
+struct Inbox {
+    stage: String,
+    port: String,
+    rx: Receiver<Msg>,
+    held: Option<FrameRef>,
+}
+
+impl Inbox {
+    fn protocol(&self, what: String) -> PipelineError {
+        PipelineError::Stage {
+            stage: self.stage.clone(),
+            source: StageError::Protocol(format!("`{}`: {what}", self.port)),
+        }
+    }
+
+    fn closed(&self) -> PipelineError {
+        PipelineError::Disconnected {
+            stage: self.stage.clone(),
+            port: self.port.clone(),
+        }
+    }
+
+    /// The next message; `None` when every sender is gone.
+    fn recv(&self) -> Option<Msg> {
+        self.rx.recv().ok()
+    }
+
+    /// Frame `seq`, skipping older frames; `None` when the input ended first.
+    fn frame(&mut self, seq: u64) -> Result<Option<FrameRef>, PipelineError> {
+        loop {
+            if let Some(f) = &self.held {
+                if f.header.seq == seq {
+                    return Ok(Some(f.clone()));
+                }
+                if f.header.seq > seq {
+                    return Err(self.protocol(format!(
+                        "frame {seq} wanted, frame {} already received",
+                        f.header.seq
+                    )));
+                }
+            }
+            match self.recv() {
+                Some(Msg::Frame(f)) => self.held = Some(f),
+                Some(other) => return Err(self.protocol(format!("unexpected {other:?}"))),
+                None => return Ok(None),
+            }
+        }
+    }
+
+    /// The next frame after the held one; `None` at the end of the input.
+    fn next_frame(&mut self) -> Result<Option<FrameRef>, PipelineError> {
+        match self.recv() {
+            Some(Msg::Frame(f)) => {
+                self.held = Some(f.clone());
+                Ok(Some(f))
+            }
+            Some(other) => Err(self.protocol(format!("unexpected {other:?}"))),
+            None => Ok(None),
+        }
+    }
+}
+
+/// Counts and service times kept by a stage thread.
+#[derive(Debug, Default)]
+struct Stats {
+    messages: u64,
+    service: Vec<Duration>,
+    latencies: Vec<u64>,
+    lost: u64,
+    states_csv: Option<PathBuf>,
+}
+
+impl Stats {
+    fn record(&mut self, since: Instant) {
+        self.messages += 1;
+        self.service.push(since.elapsed());
+    }
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
+fn stage_err(stage: &str) -> impl FnOnce(StageError) -> PipelineError + '_ {
+    move |source| PipelineError::Stage {
+        stage: stage.to_string(),
+        source,
+    }
+}
+
+fn required_input(ports: &mut Ports, port: &str) -> Result<Inbox, PipelineError> {
+    ports.input(port).ok_or_else(|| PipelineError::Unsupported {
+        stage: ports.stage.clone(),
+        reason: format!("input `{port}` must be linked to run in process"),
+    })
+}
+
+fn str_param<'a>(params: &'a BTreeMap<String, Value>, name: &str) -> Option<&'a str> {
+    params.get(name).and_then(Value::as_str)
+}
+
+/// The body of one stage thread.
+type Body = Box<dyn FnOnce(Ports) -> Result<Stats, PipelineError> + Send>;
+
+fn capture_body(mut cap: Capture) -> Body {
+    Box::new(move |ports: Ports| {
+        let mut st = Stats {
+            messages: 1, // frame 0, read by the runner for training
+            ..Stats::default()
+        };
+        loop {
+            let t = Instant::now();
+            let Some(f) = cap.next_frame().map_err(stage_err(&ports.stage))? else {
+                break;
+            };
+            // Service time is the decode; the send may block on a full channel.
+            st.record(t);
+            ports.send("frames", Msg::Frame(f))?;
+        }
+        Ok(st)
+    })
+}
+
+fn cca_body(mut stage: CcaStage, fused: bool) -> Body {
+    Box::new(move |mut ports: Ports| {
+        let mut st = Stats::default();
+        let states = required_input(&mut ports, "state")?;
+        let mut references = ports.input("reference");
+        let mut frames = if fused {
+            Some(required_input(&mut ports, "frames")?)
+        } else {
+            None
+        };
+        let patches = if fused {
+            None
+        } else {
+            Some(required_input(&mut ports, "patches")?)
+        };
+        let sfi = stage.sfi();
+        while let Some(msg) = states.recv() {
+            let Msg::State(state) = msg else {
+                return Err(states.protocol(format!("unexpected {msg:?}")));
+            };
+            if let Some(refs) = references.as_mut() {
+                while stage.reference_needed(state.seq).is_some() {
+                    match refs.recv() {
+                        Some(Msg::Ref(r)) => {
+                            stage.on_reference(&r).map_err(stage_err(&ports.stage))?
+                        }
+                        Some(other) => return Err(refs.protocol(format!("unexpected {other:?}"))),
+                        None => return Err(refs.closed()),
+                    }
+                }
+            } else {
+                // Without a reference link the frame-0 reference is kept.
+                while let Some(seq) = stage.reference_needed(state.seq) {
+                    stage
+                        .on_reference(&RefUpdate {
+                            header: crate::pipeline::messages::RefUpdateHeader {
+                                run_id: state.run_id,
+                                seq,
+                                sfi: sfi as u32,
+                                len: 0,
+                                alpha: 1.0,
+                                _pad: 0,
+                            },
+                            data: Vec::new().into(),
+                        })
+                        .map_err(stage_err(&ports.stage))?;
+                }
+            }
+            let out = if let Some(frames) = frames.as_mut() {
+                let frame = frames.frame(state.seq)?.ok_or_else(|| frames.closed())?;
+                let t = Instant::now();
+                let out = stage
+                    .on_state_fused(state, &frame)
+                    .map_err(stage_err(&ports.stage))?;
+                ports.send("state", Msg::State(out))?;
+                st.record(t);
+                continue;
+            } else {
+                let t = Instant::now();
+                let patches = patches.as_ref().ok_or_else(|| PipelineError::Unsupported {
+                    stage: ports.stage.clone(),
+                    reason: "no patches input".into(),
+                })?;
+                let ports_ref = &ports;
+                let out = stage.on_state_with(state, |req| {
+                    ports_ref
+                        .send("requests", Msg::Request { sfi, state: req })
+                        .map_err(|e| StageError::Protocol(e.to_string()))?;
+                    match patches.recv() {
+                        Some(Msg::Patch(p)) => Ok(p),
+                        Some(other) => Err(StageError::Protocol(format!(
+                            "`patches`: unexpected {other:?}"
+                        ))),
+                        None => Err(StageError::Protocol(
+                            "`patches` closed while a patch was expected".into(),
+                        )),
+                    }
+                });
+                (out.map_err(stage_err(&ports.stage))?, t)
+            };
+            ports.send("state", Msg::State(out.0))?;
+            st.record(out.1);
+        }
+        Ok(st)
+    })
+}
+
+fn patch_warp_body(mut pw: PatchWarp) -> Body {
+    Box::new(move |mut ports: Ports| {
+        let mut st = Stats::default();
+        let requests = required_input(&mut ports, "requests")?;
+        let mut frames = required_input(&mut ports, "frames")?;
+        while let Some(msg) = requests.recv() {
+            let Msg::Request { sfi, state } = msg else {
+                return Err(requests.protocol(format!("unexpected {msg:?}")));
+            };
+            let frame = frames.frame(state.seq)?.ok_or_else(|| frames.closed())?;
+            let t = Instant::now();
+            let p = pw
+                .on_request(sfi, &state, &frame)
+                .map_err(stage_err(&ports.stage))?;
+            ports.send("patches", Msg::Patch(p))?;
+            st.record(t);
+        }
+        Ok(st)
+    })
+}
+
+fn reference_update_body(mut ru: ReferenceUpdate, frame0: FrameRef) -> Body {
+    Box::new(move |mut ports: Ports| {
+        let mut st = Stats::default();
+        let states = required_input(&mut ports, "state")?;
+        let mut frames = required_input(&mut ports, "frames")?;
+        let init = ru.init_final(&frame0.header);
+        ports.send("final", Msg::Final(Box::new(init)))?;
+        let mut current = frames.next_frame()?;
+        while let Some(frame) = current {
+            let seed = ru.seed(&frame.header).map_err(stage_err(&ports.stage))?;
+            ports.send("state", Msg::State(seed))?;
+            let state = match states.recv() {
+                Some(Msg::State(s)) => s,
+                Some(other) => return Err(states.protocol(format!("unexpected {other:?}"))),
+                None => return Err(states.closed()),
+            };
+            let frame = frames.frame(state.seq)?.ok_or_else(|| frames.closed())?;
+            let t = Instant::now();
+            let out = ru
+                .on_state(state, &frame)
+                .map_err(stage_err(&ports.stage))?;
+            for r in out.references {
+                ports.send("reference", Msg::Ref(r))?;
+            }
+            let f = out.final_state;
+            if f.state.lineage[LINEAGE_CAPTURE] > 0 {
+                st.latencies.push(
+                    f.state.lineage[LINEAGE_FINAL].saturating_sub(f.state.lineage[LINEAGE_CAPTURE]),
+                );
+            }
+            if f.state.status == super::messages::status_code(crate::io::states_csv::Status::Lost) {
+                st.lost += 1;
+            }
+            ports.send("final", Msg::Final(Box::new(f)))?;
+            st.record(t);
+            current = frames.next_frame()?;
+        }
+        Ok(st)
+    })
+}
+
+fn sink_body(mut sink: Sink, subscriber: Option<Sender<FinalStateMsg>>) -> Body {
+    Box::new(move |mut ports: Ports| {
+        let mut st = Stats::default();
+        let finals = required_input(&mut ports, "final")?;
+        while let Some(msg) = finals.recv() {
+            let Msg::Final(mut f) = msg else {
+                return Err(finals.protocol(format!("unexpected {msg:?}")));
+            };
+            let t = Instant::now();
+            sink.on_final(&f).map_err(stage_err(&ports.stage))?;
+            f.state.lineage[LINEAGE_SINK] = super::messages::monotonic_ns();
+            if let Some(s) = &subscriber {
+                let _ = s.send(*f);
+            }
+            ports.send("final", Msg::Final(f))?;
+            st.record(t);
+        }
+        st.states_csv = Some(sink.finish().map_err(stage_err(&ports.stage))?);
+        Ok(st)
+    })
+}
+
+/// Loads the model of a stage (`model` parameter, or the default search).
+fn stage_model(
+    stage: &str,
+    params: &BTreeMap<String, Value>,
+    cache: &mut HashMap<Option<String>, FaceModel>,
+) -> Result<FaceModel, PipelineError> {
+    let key = str_param(params, "model").map(str::to_string);
+    if let Some(m) = cache.get(&key) {
+        return Ok(m.clone());
+    }
+    let m = FaceModel::load_default(key.as_deref().map(Path::new)).map_err(|source| {
+        PipelineError::Model {
+            stage: stage.to_string(),
+            source,
+        }
+    })?;
+    cache.insert(key, m.clone());
+    Ok(m)
+}
+
+fn read_init(stage: &str, params: &BTreeMap<String, Value>) -> Result<Init, PipelineError> {
+    let path = PathBuf::from(str_param(params, "init").unwrap_or_default());
+    if !path.is_file() {
+        return Err(PipelineError::InitMissing {
+            stage: stage.to_string(),
+            path,
+        });
+    }
+    Init::read(&path).map_err(|source| PipelineError::Init {
+        stage: stage.to_string(),
+        source,
+    })
+}
+
+fn run_id() -> u64 {
+    super::messages::monotonic_ns() ^ ((std::process::id() as u64) << 40)
+}
+
+/// Runs `graph` in this process (whatever its `transport` says) and returns the counts
+/// and timings. Every built-in kind runs; `exec` stages cannot (they are programs).
+/// Each of `pose-cca`, `upper-face-cca` and `mouth-cca` (fused or not) must appear once,
+/// with the same init file contents, and there must be one capture, one
+/// reference-update and one sink.
+pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport, PipelineError> {
+    let run_id = run_id();
+    let mut models = HashMap::new();
+    // Check what can run and read every init file before opening anything.
+    let mut by_kind: HashMap<&str, Vec<usize>> = HashMap::new();
+    let mut cca: Vec<Option<(usize, Init)>> = vec![None, None, None];
+    for (i, s) in graph.stages.iter().enumerate() {
+        let kind = match &s.source {
+            StageSource::Kind(k) => k.name,
+            StageSource::Exec(p) => {
+                return Err(PipelineError::Unsupported {
+                    stage: s.name.clone(),
+                    reason: format!(
+                        "`exec` stages ({}) run only with the multi-process transport",
+                        p.display()
+                    ),
+                })
+            }
+        };
+        by_kind.entry(kind).or_default().push(i);
+        if let Some(k) = sfi_of_kind(kind) {
+            if cca[k].is_some() {
+                return Err(PipelineError::Unsupported {
+                    stage: s.name.clone(),
+                    reason: format!("a second stage for SFI {k}"),
+                });
+            }
+            cca[k] = Some((i, read_init(&s.name, &s.params)?));
+        }
+    }
+    let one = |kind: &str| -> Result<usize, PipelineError> {
+        match by_kind.get(kind).map(Vec::as_slice) {
+            Some([i]) => Ok(*i),
+            Some(many) => Err(PipelineError::Unsupported {
+                stage: graph.stages[many[1]].name.clone(),
+                reason: format!("the in-process runner takes one `{kind}` stage"),
+            }),
+            None => Err(PipelineError::Unsupported {
+                stage: graph.file.clone(),
+                reason: format!("the graph has no `{kind}` stage"),
+            }),
+        }
+    };
+    let capture_i = one("capture")?;
+    let ref_i = one("reference-update")?;
+    let sink_i = one("sink")?;
+    let cca: Vec<(usize, Init)> = cca
+        .into_iter()
+        .enumerate()
+        .map(|(k, c)| {
+            c.ok_or_else(|| PipelineError::Unsupported {
+                stage: graph.file.clone(),
+                reason: format!("the graph has no CCA stage for SFI {k}"),
+            })
+        })
+        .collect::<Result<_, _>>()?;
+    for (i, init) in &cca[1..] {
+        if *init != cca[0].1 {
+            return Err(PipelineError::Unsupported {
+                stage: graph.stages[*i].name.clone(),
+                reason: format!(
+                    "its init file differs from that of `{}`: the stages must track one person",
+                    graph.stages[cca[0].0].name
+                ),
+            });
+        }
+    }
+
+    // Capture: open, and read frame 0 for training.
+    let cap_stage = &graph.stages[capture_i];
+    let input = PathBuf::from(str_param(&cap_stage.params, "input").unwrap_or_default());
+    let pacing = match str_param(&cap_stage.params, "pacing") {
+        Some("realtime") => Pacing::Realtime,
+        _ => Pacing::AsFastAsPossible,
+    };
+    let max_frames = cap_stage
+        .params
+        .get("max_frames")
+        .and_then(Value::as_int)
+        .map(|m| m.max(1) as u64);
+    let mut capture =
+        Capture::open(&input, run_id, max_frames, pacing).map_err(stage_err(&cap_stage.name))?;
+    let frame0 = capture
+        .next_frame()
+        .map_err(stage_err(&cap_stage.name))?
+        .ok_or_else(|| PipelineError::Stage {
+            stage: cap_stage.name.clone(),
+            source: StageError::Protocol(format!("{}: the video has no frames", input.display())),
+        })?;
+
+    // Train every SFI on frame 0, in parallel.
+    let t_train = Instant::now();
+    let mut people = Vec::new();
+    let mut configs = Vec::new();
+    for (i, init) in &cca {
+        let s = &graph.stages[*i];
+        let model = stage_model(&s.name, &s.params, &mut models)?;
+        people.push(Person::new(
+            model,
+            init.clone(),
+            frame0.header.width as usize,
+            frame0.header.height as usize,
+        ));
+        let mut c = TrackerConfig::default();
+        if let Some(n) = s.params.get("iterations").and_then(Value::as_int) {
+            c.iterations = n.max(1) as usize;
+        }
+        configs.push(c);
+    }
+    let view0 = frame0.view().map_err(|e| PipelineError::Stage {
+        stage: cap_stage.name.clone(),
+        source: e.into(),
+    })?;
+    let trained: Vec<Result<CcaStage, PipelineError>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..3)
+            .map(|k| {
+                let (person, config, view0) = (&people[k], configs[k].clone(), &view0);
+                let name = graph.stages[cca[k].0].name.clone();
+                scope.spawn(move || {
+                    CcaStage::train(k, person, view0, config, run_id).map_err(stage_err(&name))
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .zip(&cca)
+            .map(|(h, (i, _))| {
+                h.join().unwrap_or_else(|_| {
+                    Err(PipelineError::Panicked {
+                        stage: graph.stages[*i].name.clone(),
+                    })
+                })
+            })
+            .collect()
+    });
+    let cca_stages: Vec<CcaStage> = trained.into_iter().collect::<Result<_, _>>()?;
+    let train_s = t_train.elapsed().as_secs_f64();
+    let person = &people[0];
+
+    // Reference update, patch-warp and sink over the same person.
+    let ref_stage = &graph.stages[ref_i];
+    let mut ref_config = TrackerConfig::default();
+    if let Some(a) = ref_stage.params.get("alpha").and_then(Value::as_f64) {
+        ref_config.alpha = a;
+    }
+    let ref_person = Person {
+        model: stage_model(&ref_stage.name, &ref_stage.params, &mut models)?,
+        ..person.clone()
+    };
+    let ru_tracker = ref_person
+        .tracker(
+            ref_config,
+            cca_stages.iter().map(|c| c.trained().clone()).collect(),
+        )
+        .map_err(|e| PipelineError::Stage {
+            stage: ref_stage.name.clone(),
+            source: e.into(),
+        })?;
+    let sink_stage = &graph.stages[sink_i];
+    let out = PathBuf::from(str_param(&sink_stage.params, "out").unwrap_or_default());
+    let jsonl = sink_stage
+        .params
+        .get("jsonl")
+        .and_then(Value::as_bool)
+        .unwrap_or(false);
+    let sink =
+        Sink::create(&out, jsonl, Some(ru_tracker.clone())).map_err(stage_err(&sink_stage.name))?;
+    let ru = ReferenceUpdate::new(ru_tracker, run_id);
+
+    let mut bodies: Vec<Option<Body>> = (0..graph.stages.len()).map(|_| None).collect();
+    bodies[capture_i] = Some(capture_body(capture));
+    bodies[ref_i] = Some(reference_update_body(ru, frame0));
+    bodies[sink_i] = Some(sink_body(sink, opts.final_subscriber.clone()));
+    for ((i, _), stage) in cca.iter().zip(cca_stages) {
+        let fused = graph.stages[*i].kind_name().ends_with("-fused");
+        bodies[*i] = Some(cca_body(stage, fused));
+    }
+    if let Some(pws) = by_kind.get("patch-warp") {
+        for &i in pws {
+            let s = &graph.stages[i];
+            let p = Person {
+                model: stage_model(&s.name, &s.params, &mut models)?,
+                ..person.clone()
+            };
+            let pw =
+                PatchWarp::new(&p, TrackerConfig::default(), run_id).map_err(stage_err(&s.name))?;
+            bodies[i] = Some(patch_warp_body(pw));
+        }
+    }
+
+    // Channels: one per linked input port, bounded by the feeding outputs' buffers.
+    let mut ports: Vec<Ports> = graph
+        .stages
+        .iter()
+        .map(|s| Ports {
+            stage: s.name.clone(),
+            ..Ports::default()
+        })
+        .collect();
+    let index: HashMap<&str, usize> = graph
+        .stages
+        .iter()
+        .enumerate()
+        .map(|(i, s)| (s.name.as_str(), i))
+        .collect();
+    let mut senders: HashMap<(usize, String), Sender<Msg>> = HashMap::new();
+    for l in &graph.links {
+        let (Some(&from), Some(&to)) = (
+            index.get(l.from.stage.as_str()),
+            index.get(l.to.stage.as_str()),
+        ) else {
+            continue;
+        };
+        let key = (to, l.to.port.clone());
+        let tx = match senders.get(&key) {
+            Some(tx) => tx.clone(),
+            None => {
+                let cap = graph
+                    .links_to(&l.to.stage, &l.to.port)
+                    .filter_map(|f| graph.limits.service(&f.from.stage, &f.from.port))
+                    .map(|s| s.buffer)
+                    .max()
+                    .unwrap_or(2)
+                    .max(1);
+                let (tx, rx) = bounded(cap);
+                ports[to].inputs.insert(l.to.port.clone(), rx);
+                senders.insert(key, tx.clone());
+                tx
+            }
+        };
+        let target_sfi = sfi_of_kind(graph.stages[to].kind_name());
+        ports[from]
+            .outputs
+            .entry(l.from.port.clone())
+            .or_default()
+            .push(Out { target_sfi, tx });
+    }
+    drop(senders);
+
+    // One thread per stage.
+    let t_run = Instant::now();
+    let mut handles = Vec::new();
+    for (i, (body, p)) in bodies.into_iter().zip(ports).enumerate() {
+        let Some(body) = body else {
+            continue;
+        };
+        let name = graph.stages[i].name.clone();
+        let h = std::thread::Builder::new()
+            .name(name.clone())
+            .spawn(move || body(p))
+            .map_err(|e| PipelineError::Stage {
+                stage: name.clone(),
+                source: StageError::Protocol(format!("cannot start its thread: {e}")),
+            })?;
+        handles.push((i, h));
+    }
+    let mut results = Vec::new();
+    for (i, h) in handles {
+        let r = h.join().unwrap_or_else(|_| {
+            Err(PipelineError::Panicked {
+                stage: graph.stages[i].name.clone(),
+            })
+        });
+        results.push((i, r));
+    }
+    let track_s = t_run.elapsed().as_secs_f64();
+
+    // The first real error wins over the disconnections it caused.
+    if let Some(e) = results
+        .iter()
+        .position(|(_, r)| matches!(r, Err(e) if !matches!(e, PipelineError::Disconnected { .. })))
+        .or_else(|| results.iter().position(|(_, r)| r.is_err()))
+    {
+        if let (_, Err(err)) = results.swap_remove(e) {
+            return Err(err);
+        }
+    }
+    let mut report = RunReport {
+        frames_in: 0,
+        frames_out: 0,
+        lost: 0,
+        states_csv: out.join("states.csv"),
+        train_s,
+        track_s,
+        latency_p50_us: 0.0,
+        stages: Vec::new(),
+    };
+    results.sort_by_key(|(i, _)| *i);
+    for (i, r) in results {
+        let Ok(st) = r else { continue };
+        let s = &graph.stages[i];
+        let mut us: Vec<f64> = st.service.iter().map(|d| d.as_secs_f64() * 1e6).collect();
+        us.sort_by(f64::total_cmp);
+        if i == capture_i {
+            report.frames_in = st.messages;
+        }
+        if i == sink_i {
+            report.frames_out = st.messages;
+            if let Some(p) = st.states_csv {
+                report.states_csv = p;
+            }
+        }
+        if i == ref_i {
+            report.lost = st.lost;
+            let mut lat: Vec<f64> = st.latencies.iter().map(|v| *v as f64 / 1e3).collect();
+            lat.sort_by(f64::total_cmp);
+            report.latency_p50_us = percentile(&lat, 0.5);
+        }
+        report.stages.push(StageReport {
+            name: s.name.clone(),
+            kind: s.kind_name().to_string(),
+            messages: st.messages,
+            p50_us: percentile(&us, 0.5),
+            p99_us: percentile(&us, 0.99),
+        });
+    }
+    if report.frames_in != report.frames_out {
+        return Err(PipelineError::Unaccounted {
+            frames_in: report.frames_in,
+            frames_out: report.frames_out,
+        });
+    }
+    Ok(report)
+}

@@ -1,0 +1,35 @@
+//! The tracker as a pipeline of stages (`pipeline.ron`, see [`crate::graph`]): capture,
+//! patch-warp, one CCA stage per SFI (pose, upper face, mouth; `-fused` kinds warp their
+//! own SFI), reference-update and sink.
+//!
+//! - [`messages`]: every message on a link — `#[repr(C)]`, `Copy`, fixed-size headers
+//!   without pointers (ready to be iceoryx2 `ZeroCopySend` payloads), their slices, and
+//!   the validation that never trusts a size written in a header.
+//! - [`stages`]: the stage logic as plain structs, independent of the transport, thin
+//!   over the tracker ([`crate::track::Tracker`]).
+//! - [`inprocess`]: [`run_in_process`], one thread per stage over bounded crossbeam
+//!   channels.
+//!
+//! # Frame protocol
+//!
+//! For frame `t ≥ 1`: reference-update seeds `b(t−1)` to the first CCA stage; each CCA
+//! stage first applies the reference update of frame `t − 1` (for `t ≥ 2`), then runs
+//! its iterations (asking patch-warp for one patch per iteration, or warping the frame
+//! itself when fused) and passes the state on; reference-update closes the frame exactly
+//! as [`crate::track::Tracker::track`] does (lost check, residuals, `x̂` per SFI), sends
+//! the reference updates and the final state, and seeds `t + 1` once that frame exists.
+//! The per-frame states are therefore those of `facetrack track` (the equivalence test
+//! compares them). Frame 0 trains every SFI and is written as the `init` row.
+
+pub mod inprocess;
+pub mod messages;
+pub mod stages;
+
+pub use inprocess::{run_in_process, PipelineError, RunOptions, RunReport, StageReport};
+pub use messages::{
+    FinalStateMsg, FrameHeader, MessageError, PatchHeader, RefUpdateHeader, StateMsg,
+};
+pub use stages::{
+    Capture, CcaStage, FrameRef, Patch, PatchWarp, Person, RefUpdate, ReferenceUpdate, Sink,
+    StageError,
+};

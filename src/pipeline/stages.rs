@@ -1,0 +1,714 @@
+//! The stage logic, independent of the transport: each stage is a struct whose methods
+//! take the messages of its input ports and return those of its output ports. The
+//! in-process runner ([`super::inprocess`]) and the multi-process one call the same
+//! methods; the numerical work is always the tracker's own ([`Tracker::train_sfi`],
+//! [`Tracker::refine_sfi`], [`Tracker::refine_sfi_with`], [`Tracker::finish_frame`],
+//! [`Tracker::set_reference`], [`Template::warp`]).
+//!
+//! | stage | input → output |
+//! | --- | --- |
+//! | [`Capture`] | video file → [`FrameRef`] (gray, seq, capture time) |
+//! | [`PatchWarp`] | request [`StateMsg`] + [`FrameRef`] → [`Patch`] |
+//! | [`CcaStage`] | [`StateMsg`] + ([`FrameRef`] fused, or [`Patch`]es) + [`RefUpdate`] → [`StateMsg`] |
+//! | [`ReferenceUpdate`] | [`StateMsg`] + [`FrameRef`] → [`FinalStateMsg`], [`RefUpdate`]s, seed [`StateMsg`] |
+//! | [`Sink`] | [`FinalStateMsg`] → states.csv (+ states.jsonl), the same message |
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use thiserror::Error;
+
+use super::messages::{
+    format_code, frame_view, status_code, validate_patch, validate_ref_update, FinalStateMsg,
+    FrameHeader, MessageError, PatchHeader, RefUpdateHeader, StateMsg, LINEAGE_CAPTURE,
+    LINEAGE_FINAL, LINEAGE_SEED, LINEAGE_SFI, N_SFI,
+};
+use crate::app::row;
+use crate::frame::{Frame, FrameView};
+use crate::io::init::Init;
+use crate::io::states_csv::{CsvError, StatesWriter, Status};
+use crate::model::{Camera, FaceModel, ModelError, State, N_VERTICES};
+use crate::track::{TrackError, Tracker, TrackerConfig, TrainedSfi};
+use crate::video::{VideoError, VideoReader};
+use crate::warp::{Template, WarpError};
+
+/// Errors of the stage logic (the runner adds the stage's name).
+#[derive(Debug, Error)]
+pub enum StageError {
+    /// The video could not be opened or decoded.
+    #[error(transparent)]
+    Video(#[from] VideoError),
+    /// The tracker failed.
+    #[error(transparent)]
+    Track(#[from] TrackError),
+    /// A warp failed.
+    #[error(transparent)]
+    Warp(#[from] WarpError),
+    /// The model file could not be loaded.
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    /// Writing states.csv failed.
+    #[error(transparent)]
+    Csv(#[from] CsvError),
+    /// A message was malformed.
+    #[error(transparent)]
+    Message(#[from] MessageError),
+    /// A file could not be written.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The OS error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// Messages arrived out of the protocol's order.
+    #[error("protocol: {0}")]
+    Protocol(String),
+}
+
+/// A frame in process: its header and the shared pixels.
+#[derive(Debug, Clone)]
+pub struct FrameRef {
+    /// The header (what would travel over shared memory).
+    pub header: FrameHeader,
+    /// The pixels.
+    pub frame: Arc<Frame>,
+}
+
+impl FrameRef {
+    /// Wraps `frame` as frame `seq` of run `run_id`, captured at `t_capture_ns`.
+    pub fn new(run_id: u64, seq: u64, t_capture_ns: u64, frame: Frame) -> Self {
+        let header = FrameHeader {
+            run_id,
+            seq,
+            t_capture_ns,
+            width: frame.width as u32,
+            height: frame.height as u32,
+            stride: frame.stride as u32,
+            format: format_code(frame.format),
+            payload_len: frame.data.len() as u64,
+        };
+        Self {
+            header,
+            frame: Arc::new(frame),
+        }
+    }
+
+    /// A view checked against the header ([`frame_view`]).
+    pub fn view(&self) -> Result<FrameView<'_>, MessageError> {
+        frame_view(&self.header, &self.frame.data)
+    }
+}
+
+/// A patch in process: header and shared values.
+#[derive(Debug, Clone)]
+pub struct Patch {
+    /// The header.
+    pub header: PatchHeader,
+    /// The normalised patch.
+    pub data: Arc<[f32]>,
+}
+
+/// A reference update in process: header and the shared new reference `x_ref`.
+#[derive(Debug, Clone)]
+pub struct RefUpdate {
+    /// The header.
+    pub header: RefUpdateHeader,
+    /// The updated `x_ref` (empty for a lost frame).
+    pub data: Arc<[f32]>,
+}
+
+/// The SFI index of a CCA kind (`pose-cca` 0, `upper-face-cca` 1, `mouth-cca` 2, with or
+/// without `-fused`).
+pub fn sfi_of_kind(kind: &str) -> Option<usize> {
+    match kind.strip_suffix("-fused").unwrap_or(kind) {
+        "pose-cca" => Some(0),
+        "upper-face-cca" => Some(1),
+        "mouth-cca" => Some(2),
+        _ => None,
+    }
+}
+
+/// What every model-side stage needs: the model, the person (init file) and the camera.
+#[derive(Debug, Clone)]
+pub struct Person {
+    /// The Candide-3 model.
+    pub model: FaceModel,
+    /// The init file's contents.
+    pub init: Init,
+    /// The camera (the init's, or the default for the video size).
+    pub camera: Camera,
+}
+
+impl Person {
+    /// The person of `init`, with the camera for frames of `width`×`height` when the init
+    /// file has none (as `facetrack track` does).
+    pub fn new(model: FaceModel, init: Init, width: usize, height: usize) -> Self {
+        let camera = init
+            .camera
+            .unwrap_or_else(|| Camera::for_image(width, height));
+        Self {
+            model,
+            init,
+            camera,
+        }
+    }
+
+    /// The init state b0.
+    pub fn b0(&self) -> State {
+        self.init.state()
+    }
+
+    /// A tracker over `sfis` (built from stored parts, no training).
+    pub fn tracker(
+        &self,
+        config: TrackerConfig,
+        sfis: Vec<TrainedSfi>,
+    ) -> Result<Tracker, TrackError> {
+        Tracker::from_parts(
+            &self.model,
+            &self.init.shape_units,
+            self.camera,
+            config,
+            self.b0(),
+            sfis,
+        )
+    }
+}
+
+/// How the capture stage paces frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pacing {
+    /// The next frame as soon as the pipeline takes it.
+    AsFastAsPossible,
+    /// At the file's frame rate (frames are never dropped in process).
+    Realtime,
+}
+
+/// The capture stage: decodes a video into gray frames with sequence numbers and
+/// capture timestamps.
+#[derive(Debug)]
+pub struct Capture {
+    reader: VideoReader,
+    run_id: u64,
+    seq: u64,
+    max_frames: Option<u64>,
+    pacing: Pacing,
+    start: Option<Instant>,
+}
+
+impl Capture {
+    /// Opens `input`; at most `max_frames` frames (frame 0 included) will be produced.
+    pub fn open(
+        input: &Path,
+        run_id: u64,
+        max_frames: Option<u64>,
+        pacing: Pacing,
+    ) -> Result<Self, StageError> {
+        Ok(Self {
+            reader: VideoReader::open(input)?,
+            run_id,
+            seq: 0,
+            max_frames,
+            pacing,
+            start: None,
+        })
+    }
+
+    /// The next frame, `None` at the end of the input (or after `max_frames`).
+    pub fn next_frame(&mut self) -> Result<Option<FrameRef>, StageError> {
+        if self.max_frames.is_some_and(|m| self.seq >= m) {
+            return Ok(None);
+        }
+        if self.pacing == Pacing::Realtime {
+            let fps = self.reader.info().fps;
+            let start = *self.start.get_or_insert_with(Instant::now);
+            if fps > 0.0 {
+                let due = start + Duration::from_secs_f64(self.seq as f64 / fps);
+                if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                    std::thread::sleep(wait);
+                }
+            }
+        }
+        let Some(frame) = self.reader.read_gray()? else {
+            return Ok(None);
+        };
+        let f = FrameRef::new(
+            self.run_id,
+            self.seq,
+            super::messages::monotonic_ns(),
+            frame,
+        );
+        self.seq += 1;
+        Ok(Some(f))
+    }
+
+    /// Frames produced so far.
+    pub fn frames(&self) -> u64 {
+        self.seq
+    }
+}
+
+/// A CCA stage: owns the trained SFI `k` (its G and x_ref) and runs its iterations on
+/// (frame, state).
+#[derive(Debug, Clone)]
+pub struct CcaStage {
+    sfi: usize,
+    tracker: Tracker,
+    run_id: u64,
+    /// Frames whose reference update has been applied (0: the frame-0 reference).
+    applied_through: u64,
+}
+
+impl CcaStage {
+    /// Trains SFI `k` of `config` alone on frame 0 at the person's b0 (what one stage
+    /// process does at start; in process, the runner trains the three in parallel).
+    pub fn train(
+        k: usize,
+        person: &Person,
+        frame0: &FrameView<'_>,
+        config: TrackerConfig,
+        run_id: u64,
+    ) -> Result<Self, StageError> {
+        let trained = Tracker::train_sfi(
+            &person.model,
+            frame0,
+            &person.b0(),
+            &person.init.shape_units,
+            person.camera,
+            config.clone(),
+            k,
+        )?;
+        Self::from_trained(k, person, config, trained, run_id)
+    }
+
+    /// A stage over an already trained SFI `k`.
+    pub fn from_trained(
+        k: usize,
+        person: &Person,
+        config: TrackerConfig,
+        trained: TrainedSfi,
+        run_id: u64,
+    ) -> Result<Self, StageError> {
+        if config.passes > 1 {
+            return Err(StageError::Protocol(format!(
+                "the pipeline runs each SFI once per frame; passes = {} is not supported",
+                config.passes
+            )));
+        }
+        Ok(Self {
+            sfi: k,
+            tracker: person.tracker(config, vec![trained])?,
+            run_id,
+            applied_through: 0,
+        })
+    }
+
+    /// The SFI index.
+    pub fn sfi(&self) -> usize {
+        self.sfi
+    }
+
+    /// The trained SFI (template, G, current x_ref).
+    pub fn trained(&self) -> &TrainedSfi {
+        &self.tracker.sfis()[0]
+    }
+
+    /// The frame whose reference update must be applied before state `seq` is
+    /// processed, if it has not been yet.
+    pub fn reference_needed(&self, seq: u64) -> Option<u64> {
+        let need = seq.saturating_sub(1);
+        (need > self.applied_through).then_some(self.applied_through + 1)
+    }
+
+    /// Applies the reference update of one frame (they must come in frame order).
+    pub fn on_reference(&mut self, r: &RefUpdate) -> Result<(), StageError> {
+        let n = self.trained().x_ref.len();
+        validate_ref_update(&r.header, r.data.len(), self.sfi, n)?;
+        if r.header.run_id != self.run_id || r.header.seq != self.applied_through + 1 {
+            return Err(StageError::Protocol(format!(
+                "reference update of frame {} (run {:#x}) after frame {}",
+                r.header.seq, r.header.run_id, self.applied_through
+            )));
+        }
+        if !r.data.is_empty() {
+            self.tracker.set_reference(0, &r.data)?;
+        }
+        self.applied_through = r.header.seq;
+        Ok(())
+    }
+
+    fn check_state(&self, state: &StateMsg) -> Result<(), StageError> {
+        state.validate(self.run_id)?;
+        if let Some(s) = self.reference_needed(state.seq) {
+            return Err(StageError::Protocol(format!(
+                "state {} arrived before the reference update of frame {s}",
+                state.seq
+            )));
+        }
+        Ok(())
+    }
+
+    fn finish(&self, mut state: StateMsg, b: State) -> StateMsg {
+        state.b = b;
+        state.stage_iter = self.tracker.config().iterations as u32;
+        state.lineage[LINEAGE_SFI + self.sfi] = super::messages::monotonic_ns();
+        state
+    }
+
+    /// Fused kind: corrects `state` on `frame` (its own warp), returns the new state.
+    pub fn on_state_fused(
+        &mut self,
+        state: StateMsg,
+        frame: &FrameRef,
+    ) -> Result<StateMsg, StageError> {
+        self.check_state(&state)?;
+        if frame.header.seq != state.seq {
+            return Err(StageError::Protocol(format!(
+                "state {} given frame {}",
+                state.seq, frame.header.seq
+            )));
+        }
+        let view = frame.view()?;
+        let mut b = state.b;
+        self.tracker.refine_sfi(0, &view, &mut b)?;
+        Ok(self.finish(state, b))
+    }
+
+    /// Unfused kind: corrects `state` with patches from patch-warp. For each iteration
+    /// `request(msg)` is called with the request (the current state, `stage_iter` = the
+    /// iteration) and must return patch-warp's answer.
+    pub fn on_state_with<R>(
+        &mut self,
+        state: StateMsg,
+        mut request: R,
+    ) -> Result<StateMsg, StageError>
+    where
+        R: FnMut(StateMsg) -> Result<Patch, StageError>,
+    {
+        self.check_state(&state)?;
+        let sfi = self.sfi;
+        let mut iter = 0u32;
+        let mut b = state.b;
+        self.tracker
+            .refine_sfi_with(0, &mut b, |trained, _pts, b, out: &mut [f32]| {
+                let mut req = state;
+                req.b = *b;
+                req.stage_iter = iter;
+                let p = request(req)?;
+                validate_patch(&p.header, p.data.len(), out.len())?;
+                if p.header.sfi as usize != sfi
+                    || p.header.seq != state.seq
+                    || p.header.stage_iter != iter
+                {
+                    return Err(StageError::Protocol(format!(
+                        "asked SFI {sfi} frame {} iteration {iter}, got SFI {} frame {} iteration {}",
+                        state.seq, p.header.sfi, p.header.seq, p.header.stage_iter
+                    )));
+                }
+                for ((o, x), r) in out.iter_mut().zip(p.data.iter()).zip(&trained.x_ref) {
+                    *o = x - r;
+                }
+                iter += 1;
+                Ok(())
+            })?;
+        Ok(self.finish(state, b))
+    }
+}
+
+/// The patch-warp stage: warps the patch a CCA stage asks for, at the state of its
+/// request, from the frame of that request.
+#[derive(Debug, Clone)]
+pub struct PatchWarp {
+    projector: Tracker,
+    templates: Vec<Template>,
+    run_id: u64,
+}
+
+impl PatchWarp {
+    /// A warper for the SFIs of `config`, projecting with the person's geometry.
+    pub fn new(person: &Person, config: TrackerConfig, run_id: u64) -> Result<Self, StageError> {
+        let templates = config
+            .sfis
+            .iter()
+            .map(|s| Template::new(&person.model, &s.spec))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Self {
+            projector: person.tracker(config, Vec::new())?,
+            templates,
+            run_id,
+        })
+    }
+
+    /// The patch of SFI `sfi` at `req.b` from `frame`.
+    pub fn on_request(
+        &mut self,
+        sfi: usize,
+        req: &StateMsg,
+        frame: &FrameRef,
+    ) -> Result<Patch, StageError> {
+        req.validate(self.run_id)?;
+        if frame.header.seq != req.seq {
+            return Err(StageError::Protocol(format!(
+                "request for frame {} given frame {}",
+                req.seq, frame.header.seq
+            )));
+        }
+        let template = self.templates.get(sfi).ok_or_else(|| {
+            StageError::Protocol(format!("request for SFI {sfi}: there are {N_SFI}"))
+        })?;
+        let view = frame.view()?;
+        let pts = self.projector.project_vertices(&req.b);
+        let mut out = vec![0.0f32; template.len()];
+        let stats = template.warp(&view, &pts, self.projector.config().normalisation, &mut out)?;
+        Ok(Patch {
+            header: PatchHeader {
+                run_id: self.run_id,
+                seq: req.seq,
+                sfi: sfi as u32,
+                stage_iter: req.stage_iter,
+                len: out.len() as u32,
+                outside: stats.outside as u32,
+            },
+            data: out.into(),
+        })
+    }
+}
+
+/// What the reference-update stage sends after a frame.
+#[derive(Debug, Clone)]
+pub struct FrameOutputs {
+    /// One update per SFI, in SFI order (empty `data` for a lost frame).
+    pub references: Vec<RefUpdate>,
+    /// The frame's final state.
+    pub final_state: FinalStateMsg,
+}
+
+/// The reference-update stage: owns b(t−1), closes each frame (lost check, residuals,
+/// `x̂` per SFI) and seeds the next.
+#[derive(Debug, Clone)]
+pub struct ReferenceUpdate {
+    tracker: Tracker,
+    run_id: u64,
+    last_seq: u64,
+}
+
+impl ReferenceUpdate {
+    /// A stage over `tracker`, whose SFIs hold the frame-0 references (their G are not
+    /// used) and whose config's α is the one to send.
+    pub fn new(tracker: Tracker, run_id: u64) -> Self {
+        Self {
+            tracker,
+            run_id,
+            last_seq: 0,
+        }
+    }
+
+    fn final_msg(&mut self, state: StateMsg) -> FinalStateMsg {
+        let pts = self.tracker.project_vertices(&state.b);
+        let mut vertices = [[0f32; 2]; N_VERTICES];
+        for (o, p) in vertices.iter_mut().zip(&pts) {
+            *o = [p[0] as f32, p[1] as f32];
+        }
+        FinalStateMsg { state, vertices }
+    }
+
+    /// The final state of frame 0: b0, status `Init`, residuals 0.
+    pub fn init_final(&mut self, frame0: &FrameHeader) -> FinalStateMsg {
+        let mut s = StateMsg::new(self.run_id, 0, *self.tracker.b0());
+        s.status = status_code(Status::Init);
+        s.lineage[LINEAGE_CAPTURE] = frame0.t_capture_ns;
+        s.lineage[LINEAGE_FINAL] = super::messages::monotonic_ns();
+        self.final_msg(s)
+    }
+
+    /// The seed of `frame` (the state of the previous frame).
+    pub fn seed(&self, frame: &FrameHeader) -> Result<StateMsg, StageError> {
+        if frame.seq != self.last_seq + 1 {
+            return Err(StageError::Protocol(format!(
+                "seed for frame {} after frame {}",
+                frame.seq, self.last_seq
+            )));
+        }
+        let mut s = StateMsg::new(self.run_id, frame.seq, *self.tracker.state());
+        s.lineage[LINEAGE_CAPTURE] = frame.t_capture_ns;
+        s.lineage[LINEAGE_SEED] = super::messages::monotonic_ns();
+        Ok(s)
+    }
+
+    /// Closes the frame: `state` (after the last SFI) on `frame`.
+    pub fn on_state(
+        &mut self,
+        state: StateMsg,
+        frame: &FrameRef,
+    ) -> Result<FrameOutputs, StageError> {
+        state.validate(self.run_id)?;
+        if state.seq != self.last_seq + 1 || frame.header.seq != state.seq {
+            return Err(StageError::Protocol(format!(
+                "state {} with frame {} after frame {}",
+                state.seq, frame.header.seq, self.last_seq
+            )));
+        }
+        let view = frame.view()?;
+        let prev = *self.tracker.state();
+        let res = self.tracker.finish_frame(&view, &prev, state.b)?;
+        let alpha = self.tracker.config().alpha as f32;
+        let mut references = Vec::with_capacity(self.tracker.sfis().len());
+        for k in 0..self.tracker.sfis().len() {
+            let data: Arc<[f32]> = if res.status == Status::Tracked {
+                self.tracker.sfis()[k].x_ref.as_slice().into()
+            } else {
+                Arc::from(Vec::new())
+            };
+            references.push(RefUpdate {
+                header: RefUpdateHeader {
+                    run_id: self.run_id,
+                    seq: state.seq,
+                    sfi: k as u32,
+                    len: data.len() as u32,
+                    alpha,
+                    _pad: 0,
+                },
+                data,
+            });
+        }
+        let mut out = state;
+        out.b = res.state;
+        out.status = status_code(res.status);
+        out.residuals = [0.0; N_SFI];
+        for (o, r) in out.residuals.iter_mut().zip(&res.residuals) {
+            *o = *r;
+        }
+        out.lineage[LINEAGE_FINAL] = super::messages::monotonic_ns();
+        self.last_seq = state.seq;
+        Ok(FrameOutputs {
+            references,
+            final_state: self.final_msg(out),
+        })
+    }
+}
+
+/// The sink: writes states.csv (the rows of `facetrack track`), optionally
+/// states.jsonl, and hands each final state back for republishing.
+pub struct Sink {
+    writer: StatesWriter<BufWriter<File>>,
+    jsonl: Option<(PathBuf, BufWriter<File>)>,
+    projector: Option<Tracker>,
+    path: PathBuf,
+    rows: u64,
+    next_seq: u64,
+}
+
+impl std::fmt::Debug for Sink {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Sink")
+            .field("path", &self.path)
+            .field("rows", &self.rows)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Sink {
+    /// Creates `out/states.csv` (and `out/states.jsonl`). With a `projector` (a tracker
+    /// of the same person) the vertex columns are projected again in f64 from the state,
+    /// so the rows are byte-identical to `facetrack track`'s; without one they come from
+    /// the message's f32 vertices.
+    pub fn create(out: &Path, jsonl: bool, projector: Option<Tracker>) -> Result<Self, StageError> {
+        std::fs::create_dir_all(out).map_err(|source| StageError::Io {
+            path: out.to_path_buf(),
+            source,
+        })?;
+        let path = out.join("states.csv");
+        let writer = StatesWriter::create(&path)?;
+        let jsonl = if jsonl {
+            let p = out.join("states.jsonl");
+            let f = File::create(&p).map_err(|source| StageError::Io {
+                path: p.clone(),
+                source,
+            })?;
+            Some((p, BufWriter::new(f)))
+        } else {
+            None
+        };
+        Ok(Self {
+            writer,
+            jsonl,
+            projector,
+            path,
+            rows: 0,
+            next_seq: 0,
+        })
+    }
+
+    /// Writes one final state (they must come in frame order, from 0).
+    pub fn on_final(&mut self, m: &FinalStateMsg) -> Result<(), StageError> {
+        let s = &m.state;
+        let status = s.status()?;
+        if s.seq != self.next_seq {
+            return Err(StageError::Protocol(format!(
+                "final state of frame {} when frame {} was expected",
+                s.seq, self.next_seq
+            )));
+        }
+        let pts: Vec<[f64; 2]> = match self.projector.as_mut() {
+            Some(t) => t.project_vertices(&s.b),
+            None => m
+                .vertices
+                .iter()
+                .map(|v| [v[0] as f64, v[1] as f64])
+                .collect(),
+        };
+        self.writer
+            .write(&row(s.seq, status, &s.b, &s.residuals, &pts))?;
+        if let Some((p, w)) = self.jsonl.as_mut() {
+            let line = serde_json::json!({
+                "frame": s.seq,
+                "status": status.as_str(),
+                "b": s.b.to_vec(),
+                "residuals": s.residuals.to_vec(),
+                "lineage_ns": s.lineage.to_vec(),
+            });
+            writeln!(w, "{line}").map_err(|source| StageError::Io {
+                path: p.clone(),
+                source,
+            })?;
+        }
+        self.rows += 1;
+        self.next_seq += 1;
+        Ok(())
+    }
+
+    /// Rows written.
+    pub fn rows(&self) -> u64 {
+        self.rows
+    }
+
+    /// Flushes the files; returns the path of states.csv.
+    pub fn finish(mut self) -> Result<PathBuf, StageError> {
+        self.writer.flush()?;
+        if let Some((p, w)) = self.jsonl.as_mut() {
+            w.flush().map_err(|source| StageError::Io {
+                path: p.clone(),
+                source,
+            })?;
+        }
+        Ok(self.path)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kinds_map_to_sfis() {
+        assert_eq!(sfi_of_kind("pose-cca"), Some(0));
+        assert_eq!(sfi_of_kind("upper-face-cca-fused"), Some(1));
+        assert_eq!(sfi_of_kind("mouth-cca"), Some(2));
+        assert_eq!(sfi_of_kind("sink"), None);
+    }
+}

@@ -1,0 +1,203 @@
+//! The pipeline computes what the library tracker computes: on a synthetic talk sequence
+//! the per-frame states of `facetrack track` and of the in-process graphs (the
+//! seven-stage `pipelines/in-process.ron` with patch-warp, and the fused
+//! `pipelines/fused.ron`) agree to 1e-5 on every parameter of every frame, and
+//! states.csv has one line per input frame. A missing init file is one clear error.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use facetrack::graph;
+use facetrack::io::states_csv::{read_states, StateRow};
+use facetrack::pipeline::{run_in_process, PipelineError, RunOptions};
+
+const FRAMES: usize = 60;
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_facetrack"))
+}
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("ft-pipe-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn run_ok(cmd: &mut Command) -> String {
+    let out = cmd.output().unwrap();
+    let text =
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{cmd:?} failed:\n{text}");
+    text
+}
+
+/// The synthetic sequence and the library tracker's states on it, made once.
+struct Reference {
+    video: PathBuf,
+    init: PathBuf,
+    states: Vec<StateRow>,
+}
+
+fn reference() -> &'static Reference {
+    static R: OnceLock<Reference> = OnceLock::new();
+    R.get_or_init(|| {
+        let d = tmp("ref");
+        let syn = d.join("syn");
+        run_ok(
+            bin()
+                .args(["synth", "--scenario", "talk", "--frames"])
+                .arg(FRAMES.to_string())
+                .arg("--out")
+                .arg(&syn),
+        );
+        let trk = d.join("trk");
+        run_ok(
+            bin()
+                .arg("track")
+                .arg("--input")
+                .arg(syn.join("video.avi"))
+                .arg("--init")
+                .arg(syn.join("init.ron"))
+                .arg("--out")
+                .arg(&trk),
+        );
+        Reference {
+            video: syn.join("video.avi"),
+            init: syn.join("init.ron"),
+            states: read_states(&trk.join("states.csv")).unwrap(),
+        }
+    })
+}
+
+fn overrides(g: &Path, video: &Path, init: &Path, out: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(g).unwrap();
+    let parsed = graph::parse_syntax(&text, &g.display().to_string()).unwrap();
+    let mut v = Vec::new();
+    for s in &parsed.stages {
+        match s.kind.as_deref() {
+            Some("capture") => v.push(format!("{}.input={}", s.name, video.display())),
+            Some("sink") => v.push(format!("{}.out={}", s.name, out.display())),
+            Some(k) if k.contains("-cca") => v.push(format!("{}.init={}", s.name, init.display())),
+            _ => {}
+        }
+    }
+    v
+}
+
+/// Largest |Δ| over every parameter and residual of every frame; asserts the rows
+/// line up (frame numbers, statuses).
+fn max_delta(a: &[StateRow], b: &[StateRow]) -> f64 {
+    assert_eq!(a.len(), b.len(), "row counts");
+    let mut worst = 0.0f64;
+    for (x, y) in a.iter().zip(b) {
+        assert_eq!(x.frame, y.frame);
+        assert_eq!(x.status, y.status, "frame {}", x.frame);
+        for (i, (p, q)) in x.state.iter().zip(&y.state).enumerate() {
+            let d = (p - q).abs();
+            assert!(d <= 1e-5, "frame {} parameter {i}: {p} vs {q}", x.frame);
+            worst = worst.max(d);
+        }
+        for (p, q) in x.vertices.iter().zip(&y.vertices) {
+            assert!((p[0] - q[0]).abs() <= 1e-3 && (p[1] - q[1]).abs() <= 1e-3);
+        }
+    }
+    worst
+}
+
+fn check_graph(file: &str, tag: &str) {
+    let r = reference();
+    let out = tmp(tag);
+    let g = root().join(file);
+    let vg = graph::load_with_overrides(&g, &overrides(&g, &r.video, &r.init, &out)).unwrap();
+    let report = run_in_process(&vg, RunOptions::default()).unwrap();
+    print!("{file}:\n{}", report.format_table());
+    assert_eq!(report.frames_in, FRAMES as u64);
+    assert_eq!(report.frames_out, FRAMES as u64);
+    let text = std::fs::read_to_string(&report.states_csv).unwrap();
+    assert_eq!(
+        text.lines().count(),
+        FRAMES + 1,
+        "header + one line per frame"
+    );
+    let states = read_states(&report.states_csv).unwrap();
+    let d = max_delta(&r.states, &states);
+    println!("{file}: max |Δ| library vs pipeline = {d:e}");
+}
+
+#[test]
+fn seven_stage_graph_with_patch_warp_matches_the_library() {
+    check_graph("pipelines/in-process.ron", "seven");
+}
+
+#[test]
+fn fused_graph_matches_the_library() {
+    check_graph("pipelines/fused.ron", "fused");
+}
+
+#[test]
+fn cli_run_in_process_matches_the_library() {
+    let r = reference();
+    let out = tmp("cli");
+    let text = run_ok(
+        bin()
+            .arg("run")
+            .arg(root().join("pipelines/fused.ron"))
+            .arg("--in-process")
+            .arg("--input")
+            .arg(&r.video)
+            .arg("--init")
+            .arg(&r.init)
+            .arg("--out")
+            .arg(&out)
+            .args(["--set", "sink.jsonl=true"]),
+    );
+    assert!(text.contains("pose-cca"), "{text}");
+    assert!(text.contains("wrote"), "{text}");
+    let states = read_states(&out.join("states.csv")).unwrap();
+    max_delta(&r.states, &states);
+    let jsonl = std::fs::read_to_string(out.join("states.jsonl")).unwrap();
+    assert_eq!(jsonl.lines().count(), FRAMES);
+}
+
+#[test]
+fn missing_init_file_is_one_clear_error_naming_stage_and_file() {
+    let r = reference();
+    let out = tmp("noinit");
+    let g = root().join("pipelines/in-process.ron");
+    let mut ov = overrides(&g, &r.video, &r.init, &out);
+    ov.push("upper-face-cca.init=/nonexistent/person.init.ron".into());
+    let vg = graph::load_with_overrides(&g, &ov).unwrap();
+    let err = run_in_process(&vg, RunOptions::default()).unwrap_err();
+    assert!(matches!(err, PipelineError::InitMissing { .. }), "{err:?}");
+    let msg = err.to_string();
+    assert!(msg.contains("upper-face-cca"), "{msg}");
+    assert!(msg.contains("/nonexistent/person.init.ron"), "{msg}");
+    // Through the CLI: non-zero exit, one line on stderr, no panic.
+    let o = bin()
+        .arg("run")
+        .arg(&g)
+        .arg("--in-process")
+        .arg("--input")
+        .arg(&r.video)
+        .arg("--init")
+        .arg(&r.init)
+        .arg("--out")
+        .arg(&out)
+        .args(["--set", "mouth-cca.init=missing.init.ron"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(
+        stderr.contains("mouth-cca") && stderr.contains("missing.init.ron"),
+        "{stderr}"
+    );
+    assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+}
