@@ -167,28 +167,9 @@ pub fn format_from_code(c: u32) -> Option<PixelFormat> {
     }
 }
 
-/// Header of one frame (graph type `Frame`); the pixels follow as `payload_len` bytes,
-/// rows `stride` bytes apart.
-#[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub struct FrameHeader {
-    /// Run identifier, the same on every message of one run.
-    pub run_id: u64,
-    /// Frame number, from 0.
-    pub seq: u64,
-    /// `CLOCK_MONOTONIC` ns when the frame was decoded.
-    pub t_capture_ns: u64,
-    /// Width, pixels.
-    pub width: u32,
-    /// Height, pixels.
-    pub height: u32,
-    /// Row stride, bytes.
-    pub stride: u32,
-    /// Pixel format code ([`FORMAT_GRAY8`], [`FORMAT_BGR8`]).
-    pub format: u32,
-    /// Pixel bytes that follow the header.
-    pub payload_len: u64,
-}
+/// Header of one frame (graph type `Frame`): the iceoryx2 user header of a frame sample,
+/// shared with the in-process transport (defined in [`crate::pipeline::ipc`]).
+pub use crate::pipeline::ipc::FrameHeader;
 
 /// Checks a frame header against the `payload_len` bytes that actually arrived: known
 /// format, sides in `1..=MAX_FRAME_SIDE`, stride at least one row, the header's

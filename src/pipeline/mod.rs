@@ -9,6 +9,10 @@
 //!   over the tracker ([`crate::track::Tracker`]).
 //! - [`inprocess`]: [`run_in_process`], one thread per stage over bounded crossbeam
 //!   channels.
+//! - [`ipc`]: the iceoryx2 0.10 shared-memory transport (run-id namespaced services,
+//!   zero-copy frames whose headers are checked on receipt, typed messages, WaitSet-based
+//!   waiting, dead-node cleanup); [`bench_ipc`]: its ping-pong baseline (`ipc-bench`).
+//!   The multi-process launcher that uses them is not written yet.
 //!
 //! # Frame protocol
 //!
@@ -21,7 +25,9 @@
 //! The per-frame states are therefore those of `facetrack track` (the equivalence test
 //! compares them). Frame 0 trains every SFI and is written as the `init` row.
 
+pub mod bench_ipc;
 pub mod inprocess;
+pub mod ipc;
 pub mod messages;
 pub mod stages;
 
