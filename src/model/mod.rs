@@ -393,6 +393,23 @@ impl FaceModel {
         }
     }
 
+    /// Whether triangle `face` is seen at a cosine of at least `min_cos` (> 0), as
+    /// [`FaceModel::facing_cos`] but without a square root or a division (hot path).
+    #[inline]
+    pub fn faces_camera_within(
+        &self,
+        face: usize,
+        posed: &[Vector3<f64>],
+        tz: f64,
+        min_cos: f64,
+    ) -> bool {
+        let [a, b, c] = self.wfm.faces[face].map(|i| posed[i]);
+        let n = (b - a).cross(&(c - a)) * self.face_sign[face];
+        let to_cam = Vector3::new(0.0, 0.0, 3.0 * tz) - (a + b + c);
+        let d = n.dot(&to_cam);
+        d > 0.0 && d * d >= min_cos * min_cos * n.norm_squared() * to_cam.norm_squared()
+    }
+
     /// Width of the neutral model between its outermost vertices (x extent), model units:
     /// the "face width" that translation errors are quoted against.
     pub fn face_width(&self) -> f64 {
@@ -528,6 +545,35 @@ mod tests {
         m.project(&gs, &b, &cam, &mut pts);
         let n = m.front_facing(&pts).iter().filter(|&&f| f).count();
         assert!(n < 10, "{n} triangles still front-facing when turned away");
+    }
+
+    #[test]
+    fn facing_cosine_follows_yaw() {
+        let m = model();
+        let gs = m.shape(&[]);
+        let mut b = [0.0; N_STATE];
+        b[5] = 10.0;
+        let mut posed = vec![Vector3::zeros(); N_VERTICES];
+        // Triangle 0 (0, 11, 1) on the forehead; at 60° yaw its cosine drops.
+        m.posed(&gs, &b, &mut posed);
+        let c0 = m.facing_cos(0, &posed, b[5]);
+        b[1] = 60f64.to_radians();
+        m.posed(&gs, &b, &mut posed);
+        let c60 = m.facing_cos(0, &posed, b[5]);
+        assert!(c0 > 0.3 && c60 < c0 - 0.2, "{c0} {c60}");
+        // The fast test agrees with the cosine on every triangle, both ways.
+        for f in 0..m.faces().len() {
+            let c = m.facing_cos(f, &posed, b[5]);
+            for t in [0.1, 0.2, 0.5] {
+                if (c - t).abs() > 1e-9 {
+                    assert_eq!(
+                        m.faces_camera_within(f, &posed, b[5], t),
+                        c >= t,
+                        "face {f} cos {c} t {t}"
+                    );
+                }
+            }
+        }
     }
 
     #[test]

@@ -503,7 +503,7 @@ impl Tracker {
         tz: f64,
     ) -> bool {
         if config.grazing_cos > 0.0 {
-            model.facing_cos(face, verts, tz) < config.grazing_cos
+            !model.faces_camera_within(face, verts, tz, config.grazing_cos)
         } else {
             !model.is_front_facing(face, pts)
         }
