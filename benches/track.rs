@@ -1,14 +1,19 @@
 //! Criterion benches of the tracker's hot paths on a rendered yaw-sweep sequence:
 //! the pose SFI warp, one CCA update, and one whole frame of tracking.
 use criterion::{criterion_group, criterion_main, Criterion};
-use facetrack::app::bench::rendered_sequence;
+use facetrack::app::{rendered_sequence, RenderedSequence};
 use facetrack::model::{Camera, FaceModel};
 use facetrack::track::{Tracker, TrackerConfig};
 use facetrack::warp::Normalisation;
 
 fn benches(c: &mut Criterion) {
     let model = FaceModel::load_default(None).unwrap();
-    let (frames, states, texture) = rendered_sequence(&model, 40).unwrap();
+    let RenderedSequence {
+        frames,
+        states,
+        texture,
+        ..
+    } = rendered_sequence(&model, "yaw-sweep", Some(40)).unwrap();
     let f0 = frames[0].view().unwrap();
     let cam = Camera::for_image(f0.width(), f0.height());
     let tracker = Tracker::train(

@@ -2,11 +2,10 @@
 //! scenario. Settings come from environment variables (see `config()`), so the defaults
 //! in `TrackerConfig::default()` can be chosen on measurements:
 //! `cargo run --release --example tune` (FRAMES=160 NORM=raw|z RT=1e-4 ROT=12 ...).
-use facetrack::app::{default_background, row, samples_dir};
+use facetrack::app::{rendered_sequence, row};
 use facetrack::eval::{evaluate, EvalOptions};
 use facetrack::io::states_csv::Status;
-use facetrack::model::{Camera, FaceModel, N_VERTICES};
-use facetrack::synth::{self, SynthOptions, TextureSource};
+use facetrack::model::{FaceModel, N_VERTICES};
 use facetrack::track::{Tracker, TrackerConfig};
 use facetrack::warp::Normalisation;
 
@@ -100,38 +99,12 @@ thread_local!(static LAST: std::cell::RefCell<String> = const { std::cell::RefCe
 
 fn main() {
     let model = FaceModel::load_default(None).unwrap();
-    let samples = samples_dir();
-    let still = samples.join("takeo.ppm");
-    let texture = TextureSource::from_still(&model, &still, still.with_extension("pts")).unwrap();
-    let background = default_background().unwrap();
     let frames = env("FRAMES").map(|v| v as usize);
     let names = std::env::var("SCEN").unwrap_or("yaw-sweep,nod-roll,talk,long".into());
     let mut au_worst = 0.0f64;
     for name in names.split(',') {
-        let scenario = synth::scenario(name).unwrap();
-        let mut opts = SynthOptions {
-            frames,
-            ..SynthOptions::default()
-        };
-        if let Some(v) = env("FACEPX") {
-            opts.face_width_px = v;
-        }
-        let mut video = Vec::new();
-        let mut truth = Vec::new();
-        synth::generate(
-            &model,
-            &scenario,
-            &texture,
-            &background,
-            &opts,
-            |_, f, b| {
-                video.push(f.view().unwrap().to_gray());
-                truth.push(*b);
-                Ok::<(), std::convert::Infallible>(())
-            },
-        )
-        .unwrap();
-        let camera = Camera::for_image(opts.width, opts.height);
+        let seq = rendered_sequence(&model, name, frames).unwrap();
+        let (video, truth, camera, texture) = (&seq.frames, &seq.states, seq.camera, &seq.texture);
         let gs = model.shape(&texture.shape_units);
         let t0 = std::time::Instant::now();
         let mut tracker = Tracker::train(
@@ -146,7 +119,7 @@ fn main() {
         let train = t0.elapsed().as_secs_f64();
         let mut pts = vec![[0.0; 2]; N_VERTICES];
         let (mut g, mut e) = (Vec::new(), Vec::new());
-        for (i, (f, b)) in video.iter().zip(&truth).enumerate() {
+        for (i, (f, b)) in video.iter().zip(truth).enumerate() {
             model.project(&gs, b, &camera, &mut pts);
             g.push(row(i as u64, Status::Gt, b, &[0.0; 3], &pts));
             let oracle = std::env::var("ORACLE").unwrap_or_default();

@@ -1,47 +1,22 @@
 //! Tracking accuracy on ground-truth synthetic sequences (shortened scenarios): the
 //! tracker is trained on frame 0 only and must meet the targets on every one.
 
-use facetrack::app::{default_background, row, samples_dir};
+use facetrack::app::{rendered_sequence, row};
 use facetrack::eval::{evaluate, EvalOptions, EvalReport};
-use facetrack::frame::Frame;
 use facetrack::io::states_csv::Status;
-use facetrack::model::{Camera, FaceModel, State, N_VERTICES};
-use facetrack::synth::{self, SynthOptions, TextureSource};
+use facetrack::model::{FaceModel, N_VERTICES};
 use facetrack::track::{Tracker, TrackerConfig};
 
 fn run(name: &str, frames: usize, config: TrackerConfig) -> EvalReport {
     let model = FaceModel::load_default(None).unwrap();
-    let samples = samples_dir();
-    let still = samples.join("takeo.ppm");
-    let texture = TextureSource::from_still(&model, &still, still.with_extension("pts")).unwrap();
-    let background = default_background().unwrap();
-    let scenario = synth::scenario(name).unwrap();
-    let opts = SynthOptions {
-        frames: Some(frames),
-        ..SynthOptions::default()
-    };
-    let mut video: Vec<Frame> = Vec::new();
-    let mut truth: Vec<State> = Vec::new();
-    synth::generate(
-        &model,
-        &scenario,
-        &texture,
-        &background,
-        &opts,
-        |_, f, b| {
-            video.push(f.view().unwrap().to_gray());
-            truth.push(*b);
-            Ok::<(), std::convert::Infallible>(())
-        },
-    )
-    .unwrap();
-    let camera = Camera::for_image(opts.width, opts.height);
-    let gs = model.shape(&texture.shape_units);
+    let seq = rendered_sequence(&model, name, Some(frames)).unwrap();
+    let (video, truth, camera) = (&seq.frames, &seq.states, seq.camera);
+    let gs = model.shape(&seq.texture.shape_units);
     let mut tracker = Tracker::train(
         &model,
         &video[0].view().unwrap(),
         &truth[0],
-        &texture.shape_units,
+        &seq.texture.shape_units,
         camera,
         config,
     )
@@ -49,7 +24,7 @@ fn run(name: &str, frames: usize, config: TrackerConfig) -> EvalReport {
     let mut pts = vec![[0.0; 2]; N_VERTICES];
     let mut gt_rows = Vec::new();
     let mut est_rows = Vec::new();
-    for (i, (f, b)) in video.iter().zip(&truth).enumerate() {
+    for (i, (f, b)) in video.iter().zip(truth).enumerate() {
         model.project(&gs, b, &camera, &mut pts);
         gt_rows.push(row(i as u64, Status::Gt, b, &[0.0; 3], &pts));
         let (state, status, res) = if i == 0 {

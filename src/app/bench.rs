@@ -5,10 +5,8 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use super::{default_background, samples_dir, view_of, AppError};
-use crate::frame::Frame;
-use crate::model::{FaceModel, State};
-use crate::synth::{self, SynthOptions, TextureSource};
+use super::{rendered_sequence, view_of, AppError, RenderedSequence};
+use crate::model::FaceModel;
 use crate::track::{Tracker, TrackerConfig};
 
 /// The paper's per-frame tracking time, milliseconds.
@@ -68,35 +66,16 @@ fn time<F: FnMut()>(runs: usize, mut f: F) -> Vec<f64> {
         .collect()
 }
 
-/// Renders `frames` gray frames of the `yaw-sweep` scenario with their states.
-pub fn rendered_sequence(
-    model: &FaceModel,
-    frames: usize,
-) -> Result<(Vec<Frame>, Vec<State>, TextureSource), AppError> {
-    let samples = samples_dir();
-    let still = samples.join("takeo.ppm");
-    let texture = TextureSource::from_still(model, &still, still.with_extension("pts"))?;
-    let background = default_background()?;
-    let scenario = synth::scenario("yaw-sweep")?;
-    let opts = SynthOptions {
-        frames: Some(frames),
-        ..SynthOptions::default()
-    };
-    let mut out = Vec::new();
-    let mut states = Vec::new();
-    synth::generate(model, &scenario, &texture, &background, &opts, |_, f, b| {
-        out.push(view_of(f)?.to_gray());
-        states.push(*b);
-        Ok::<(), AppError>(())
-    })?;
-    Ok((out, states, texture))
-}
-
 /// Runs the benchmark (`runs` repetitions per median).
 pub fn run(model_path: Option<&std::path::Path>, runs: usize) -> Result<BenchReport, AppError> {
     let runs = runs.max(5);
     let model = FaceModel::load_default(model_path)?;
-    let (frames, states, texture) = rendered_sequence(&model, 100)?;
+    let RenderedSequence {
+        frames,
+        states,
+        texture,
+        ..
+    } = rendered_sequence(&model, "yaw-sweep", Some(100))?;
     let f0 = view_of(&frames[0])?;
     let camera = crate::model::Camera::for_image(f0.width(), f0.height());
     let config = TrackerConfig::default();

@@ -390,6 +390,51 @@ pub fn synth_scenario(args: &SynthArgs) -> Result<SynthSummary, AppError> {
     })
 }
 
+/// A synthetic sequence rendered in memory: gray frames, their true states, the texture
+/// (with the person's shape units) and the camera.
+#[derive(Debug, Clone)]
+pub struct RenderedSequence {
+    /// Packed gray frames.
+    pub frames: Vec<Frame>,
+    /// The ground-truth state of each frame.
+    pub states: Vec<State>,
+    /// The texture source (takeo, fitted through its landmarks).
+    pub texture: crate::synth::TextureSource,
+    /// The camera of the frames.
+    pub camera: Camera,
+}
+
+/// Renders `scenario` (optionally shortened to `frames`) with the default texture and
+/// background, in memory: what the tests, the benchmarks and the parameter study share.
+pub fn rendered_sequence(
+    model: &FaceModel,
+    scenario: &str,
+    frames: Option<usize>,
+) -> Result<RenderedSequence, AppError> {
+    let still = samples_dir().join("takeo.ppm");
+    let texture =
+        crate::synth::TextureSource::from_still(model, &still, still.with_extension("pts"))?;
+    let background = default_background()?;
+    let scenario = crate::synth::scenario(scenario)?;
+    let opts = crate::synth::SynthOptions {
+        frames,
+        ..crate::synth::SynthOptions::default()
+    };
+    let mut out = Vec::new();
+    let mut states = Vec::new();
+    crate::synth::generate(model, &scenario, &texture, &background, &opts, |_, f, b| {
+        out.push(view_of(f)?.to_gray());
+        states.push(*b);
+        Ok::<(), AppError>(())
+    })?;
+    Ok(RenderedSequence {
+        frames: out,
+        states,
+        texture,
+        camera: Camera::for_image(opts.width, opts.height),
+    })
+}
+
 /// Result of the sensitivity experiment.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct SensitivityReport {

@@ -299,6 +299,16 @@ pub struct PoseNoise {
     pub trans: f64,
 }
 
+/// Checks that an initial state is usable: finite, in front of the camera.
+fn check_b0(b0: &State) -> Result<(), TrackError> {
+    if b0.iter().any(|v| !v.is_finite()) || b0[5] <= 0.0 {
+        return Err(TrackError::Init(format!(
+            "b0 must be finite with tz > 0, got {b0:?}"
+        )));
+    }
+    Ok(())
+}
+
 /// Reusable buffers of the tracking loop.
 #[derive(Debug, Clone)]
 struct Scratch {
@@ -333,11 +343,7 @@ impl Tracker {
         config: TrackerConfig,
     ) -> Result<Self, TrackError> {
         config.validate()?;
-        if b0.iter().any(|v| !v.is_finite()) || b0[5] <= 0.0 {
-            return Err(TrackError::Init(format!(
-                "b0 must be finite with tz > 0, got {b0:?}"
-            )));
-        }
+        check_b0(b0)?;
         let mut t = Self::untrained(model, shape_units, camera, config, *b0)?;
         let mut sfis = Vec::with_capacity(t.config.sfis.len());
         for k in 0..t.config.sfis.len() {
@@ -360,11 +366,7 @@ impl Tracker {
         k: usize,
     ) -> Result<TrainedSfi, TrackError> {
         config.validate()?;
-        if b0.iter().any(|v| !v.is_finite()) || b0[5] <= 0.0 {
-            return Err(TrackError::Init(format!(
-                "b0 must be finite with tz > 0, got {b0:?}"
-            )));
-        }
+        check_b0(b0)?;
         if k >= config.sfis.len() {
             return Err(TrackError::Config(format!(
                 "SFI index {k} out of range: the configuration has {} SFIs",
