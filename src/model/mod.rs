@@ -195,6 +195,9 @@ pub struct FaceModel {
     pub sha256: String,
     /// Dense animation bases, one per tracked parameter: `N_VERTICES` displacements each.
     pub anim_basis: Vec<Vec<Vector3<f64>>>,
+    /// The same animation bases, sparse: only the vertices each parameter moves (the hot
+    /// path of the tracker, which poses the model 18 times per frame).
+    pub anim_sparse: Vec<Vec<(usize, Vector3<f64>)>>,
     /// Dense shape bases, one per shape unit.
     pub shape_basis: Vec<Vec<Vector3<f64>>>,
     /// The parameter map used.
@@ -272,6 +275,17 @@ impl FaceModel {
                 })?;
             anim_basis.push(dense(unit, N_VERTICES, p.scale));
         }
+        let anim_sparse = anim_basis
+            .iter()
+            .map(|basis: &Vec<Vector3<f64>>| {
+                basis
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, d)| d.norm_squared() > 0.0)
+                    .map(|(i, d)| (i, *d))
+                    .collect()
+            })
+            .collect();
         let shape_basis = wfm
             .shape_units
             .iter()
@@ -295,6 +309,7 @@ impl FaceModel {
             source,
             sha256,
             anim_basis,
+            anim_sparse,
             shape_basis,
             params,
             face_sign,
@@ -333,10 +348,10 @@ impl FaceModel {
     /// `g_s + A·τ_a` into `out` (model frame, before pose).
     pub fn animate(&self, gs: &[Vector3<f64>], tau: &[f64], out: &mut [Vector3<f64>]) {
         out.copy_from_slice(gs);
-        for (t, basis) in tau.iter().zip(&self.anim_basis) {
+        for (t, basis) in tau.iter().zip(&self.anim_sparse) {
             if *t != 0.0 {
-                for (o, d) in out.iter_mut().zip(basis) {
-                    *o += d * *t;
+                for (i, d) in basis {
+                    out[*i] += d * *t;
                 }
             }
         }
