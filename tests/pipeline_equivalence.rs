@@ -5,36 +5,19 @@
 //! states.csv has one line per input frame. A missing init file is one clear error.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::sync::OnceLock;
 
 use facetrack::graph;
 use facetrack::io::states_csv::{read_states, StateRow};
 use facetrack::pipeline::{run_in_process, PipelineError, RunOptions};
 
-const FRAMES: usize = 60;
+mod common;
+use common::{bin, run_ok, tmp};
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_facetrack"))
-}
+const FRAMES: usize = 60;
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("ft-pipe-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn run_ok(cmd: &mut Command) -> String {
-    let out = cmd.output().unwrap();
-    let text =
-        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "{cmd:?} failed:\n{text}");
-    text
 }
 
 /// The synthetic sequence and the library tracker's states on it, made once.
