@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 mod common;
-use common::{bin, run_err, run_ok, tmp};
+use common::{bin, run_err, run_ok, tmp, track_cmd};
 
 #[test]
 fn synth_track_eval_round_trip() {
@@ -20,16 +20,11 @@ fn synth_track_eval_round_trip() {
         assert!(syn.join(f).is_file(), "{f} missing");
     }
     let trk = d.join("trk");
-    let text = run_ok(
-        bin()
-            .arg("track")
-            .arg("--input")
-            .arg(syn.join("video.avi"))
-            .arg("--init")
-            .arg(syn.join("init.ron"))
-            .arg("--out")
-            .arg(&trk),
-    );
+    let text = run_ok(&mut track_cmd(
+        &syn.join("video.avi"),
+        &syn.join("init.ron"),
+        &trk,
+    ));
     assert!(text.contains("tracked 40 frames (0 lost)"), "{text}");
     let states = std::fs::read_to_string(trk.join("states.csv")).unwrap();
     let lines: Vec<&str> = states.lines().collect();
@@ -69,26 +64,12 @@ fn synth_track_eval_round_trip() {
     let model = d.join("model.ftm");
     let trk2 = d.join("trk2");
     run_ok(
-        bin()
-            .arg("track")
-            .arg("--input")
-            .arg(syn.join("video.avi"))
-            .arg("--init")
-            .arg(syn.join("init.ron"))
-            .arg("--out")
-            .arg(&trk)
+        track_cmd(&syn.join("video.avi"), &syn.join("init.ron"), &trk)
             .arg("--save-model")
             .arg(&model),
     );
     run_ok(
-        bin()
-            .arg("track")
-            .arg("--input")
-            .arg(syn.join("video.avi"))
-            .arg("--init")
-            .arg(syn.join("init.ron"))
-            .arg("--out")
-            .arg(&trk2)
+        track_cmd(&syn.join("video.avi"), &syn.join("init.ron"), &trk2)
             .arg("--load-model")
             .arg(&model),
     );
@@ -109,16 +90,7 @@ fn bad_inputs_give_one_clear_error() {
     )
     .unwrap();
     // Missing video.
-    let e = run_err(
-        bin()
-            .arg("track")
-            .arg("--input")
-            .arg(d.join("nope.mp4"))
-            .arg("--init")
-            .arg(&init)
-            .arg("--out")
-            .arg(&d),
-    );
+    let e = run_err(&mut track_cmd(&d.join("nope.mp4"), &init, &d));
     assert!(e.contains("nope.mp4"), "{e}");
     // Malformed init file: names file, line and column.
     let bad = d.join("bad.ron");
@@ -128,27 +100,11 @@ fn bad_inputs_give_one_clear_error() {
     )
     .unwrap();
     let video = samples("single_face.mp4");
-    let e = run_err(
-        bin()
-            .arg("track")
-            .arg("--input")
-            .arg(&video)
-            .arg("--init")
-            .arg(&bad)
-            .arg("--out")
-            .arg(&d),
-    );
+    let e = run_err(&mut track_cmd(&video, &bad, &d));
     assert!(e.contains("bad.ron:2:"), "{e}");
     // Missing model file.
     let e = run_err(
-        bin()
-            .arg("track")
-            .arg("--input")
-            .arg(&video)
-            .arg("--init")
-            .arg(&init)
-            .arg("--out")
-            .arg(&d)
+        track_cmd(&video, &init, &d)
             .arg("--model")
             .arg(d.join("none.wfm")),
     );

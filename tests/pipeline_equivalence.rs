@@ -12,7 +12,7 @@ use facetrack::io::states_csv::{read_states, StateRow};
 use facetrack::pipeline::{run_in_process, PipelineError, RunOptions};
 
 mod common;
-use common::{bin, run_ok, tmp};
+use common::{bin, run_ok, tmp, track_cmd};
 
 const FRAMES: usize = 60;
 
@@ -40,16 +40,11 @@ fn reference() -> &'static Reference {
                 .arg(&syn),
         );
         let trk = d.join("trk");
-        run_ok(
-            bin()
-                .arg("track")
-                .arg("--input")
-                .arg(syn.join("video.avi"))
-                .arg("--init")
-                .arg(syn.join("init.ron"))
-                .arg("--out")
-                .arg(&trk),
-        );
+        run_ok(&mut track_cmd(
+            &syn.join("video.avi"),
+            &syn.join("init.ron"),
+            &trk,
+        ));
         Reference {
             video: syn.join("video.avi"),
             init: syn.join("init.ron"),

@@ -27,6 +27,22 @@ fn render(model: &FaceModel, tex: &TextureSource, bg: &Frame, b: &State) -> Fram
     f.view().unwrap().to_gray()
 }
 
+/// Frame 0 rendered at `b0` and the default tracker trained on it.
+fn trained(model: &FaceModel, tex: &TextureSource, bg: &Frame, b0: &State) -> (Frame, Tracker) {
+    let f0 = render(model, tex, bg, b0);
+    let cam = Camera::for_image(640, 480);
+    let tracker = Tracker::train(
+        model,
+        &f0.view().unwrap(),
+        b0,
+        &tex.shape_units,
+        cam,
+        TrackerConfig::default(),
+    )
+    .unwrap();
+    (f0, tracker)
+}
+
 #[test]
 fn warp_of_a_rendered_frame_reproduces_the_texture_patch() {
     let (model, tex, bg, b0) = setup();
@@ -92,17 +108,7 @@ fn warp_of_a_rendered_frame_reproduces_the_texture_patch() {
 #[test]
 fn one_perturbed_frame_is_corrected_towards_the_truth() {
     let (model, tex, bg, b0) = setup();
-    let f0 = render(&model, &tex, &bg, &b0);
-    let cam = Camera::for_image(640, 480);
-    let tracker = Tracker::train(
-        &model,
-        &f0.view().unwrap(),
-        &b0,
-        &tex.shape_units,
-        cam,
-        TrackerConfig::default(),
-    )
-    .unwrap();
+    let (f0, tracker) = trained(&model, &tex, &bg, &b0);
     // Each parameter alone: start off by +Δ (and −Δ) on the same frame; tracking must
     // bring the estimate at least 80 % of the way back, with the right sign.
     let deltas: [(usize, f64); 15] = [
@@ -145,17 +151,7 @@ fn one_perturbed_frame_is_corrected_towards_the_truth() {
 #[test]
 fn trained_models_round_trip_and_bad_files_are_refused() {
     let (model, tex, bg, b0) = setup();
-    let f0 = render(&model, &tex, &bg, &b0);
-    let cam = Camera::for_image(640, 480);
-    let tracker = Tracker::train(
-        &model,
-        &f0.view().unwrap(),
-        &b0,
-        &tex.shape_units,
-        cam,
-        TrackerConfig::default(),
-    )
-    .unwrap();
+    let (_, tracker) = trained(&model, &tex, &bg, &b0);
     let dir = std::env::temp_dir().join(format!("ft-store-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let p = dir.join("model.ftm");

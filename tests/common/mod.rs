@@ -1,7 +1,7 @@
 //! Helpers shared by the integration tests that drive the `facetrack` binary.
 #![allow(dead_code)]
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 
 /// The `facetrack` binary under test.
@@ -15,6 +15,19 @@ pub fn tmp(name: &str) -> PathBuf {
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
+}
+
+/// `facetrack track --input VIDEO --init INIT --out OUT`.
+pub fn track_cmd(video: &Path, init: &Path, out: &Path) -> Command {
+    let mut c = bin();
+    c.arg("track")
+        .arg("--input")
+        .arg(video)
+        .arg("--init")
+        .arg(init)
+        .arg("--out")
+        .arg(out);
+    c
 }
 
 /// Runs `cmd`, asserts success, returns stdout followed by stderr.
