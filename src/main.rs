@@ -121,7 +121,7 @@ enum Cmd {
         #[arg(long = "set")]
         set: Vec<String>,
     },
-    /// Run a pipeline graph; with --in-process, one thread per stage in this process.
+    /// Run a pipeline graph: one process per stage (iceoryx2); with --in-process, one thread per stage in this process.
     /// Writes OUT/states.csv (the sink's `out`).
     Run {
         /// The graph file (RON).
@@ -144,6 +144,10 @@ enum Cmd {
         /// Shorthand for the sink's `out`.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Write DIR/report.json and DIR/trace.json (Chrome trace events, opens in
+        /// Perfetto); multi-process runs.
+        #[arg(long, value_name = "DIR")]
+        profile: Option<PathBuf>,
     },
     /// Speed table: warp, CCA update, per-frame tracking, training (medians).
     Bench {
@@ -288,6 +292,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             input,
             init,
             out,
+            profile,
         } => {
             let text = std::fs::read_to_string(&graph)
                 .with_context(|| format!("reading {}", graph.display()))?;
@@ -309,16 +314,37 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             overrides.extend(set);
             let g = facetrack::graph::load_with_overrides(&graph, &overrides)?;
-            if !in_process && g.graph.transport == facetrack::graph::Transport::Ipc {
-                anyhow::bail!(
-                    "{}: the multi-process (Ipc) runner is not available yet; add --in-process \
-                     to run every stage as a thread of this process",
-                    graph.display()
+            if in_process || g.graph.transport == facetrack::graph::Transport::InProcess {
+                let r = facetrack::pipeline::run_in_process(&g, Default::default())?;
+                print!("{}", r.format_table());
+                println!("wrote {}", r.states_csv.display());
+            } else {
+                let opts = facetrack::pipeline::launcher::LaunchOptions {
+                    sets: overrides,
+                    profile_dir: profile.clone(),
+                    stage_dir: None,
+                    verbose: true,
+                };
+                let r = match facetrack::pipeline::launcher::launch(&graph, &opts) {
+                    Err(facetrack::pipeline::launcher::LaunchError::Interrupted(reason)) => {
+                        eprintln!("facetrack: interrupted ({reason:?}); every stage was stopped");
+                        return Err(Interrupted.into());
+                    }
+                    r => r?,
+                };
+                print!("{}", r.profile.format_table());
+                println!(
+                    "run {}: {} frames captured, {} written",
+                    r.run, r.frames_in, r.frames_out
                 );
+                if let Some(dir) = &profile {
+                    println!(
+                        "wrote {} and {}",
+                        dir.join("report.json").display(),
+                        dir.join("trace.json").display()
+                    );
+                }
             }
-            let r = facetrack::pipeline::run_in_process(&g, Default::default())?;
-            print!("{}", r.format_table());
-            println!("wrote {}", r.states_csv.display());
         }
         Cmd::Bench { json, runs, model } => {
             let r = app::bench::run(model.as_deref(), runs)?;
@@ -334,9 +360,22 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// A run stopped by Ctrl-C (exit status 130).
+#[derive(Debug)]
+struct Interrupted;
+
+impl std::fmt::Display for Interrupted {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("interrupted")
+    }
+}
+
+impl std::error::Error for Interrupted {}
+
 fn main() -> ExitCode {
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
+        Err(e) if e.is::<Interrupted>() => ExitCode::from(130),
         Err(e) => {
             eprintln!("facetrack: error: {e:#}");
             ExitCode::FAILURE

@@ -108,6 +108,20 @@ fn check_graph(file: &str, tag: &str) {
     println!("{file}: max |Δ| library vs pipeline = {d:e}");
 }
 
+/// `facetrack run FILE` on the reference sequence, writing to `out`.
+fn run_cmd(file: &str, r: &Reference, out: &Path) -> std::process::Command {
+    let mut c = bin();
+    c.arg("run")
+        .arg(root().join(file))
+        .arg("--input")
+        .arg(&r.video)
+        .arg("--init")
+        .arg(&r.init)
+        .arg("--out")
+        .arg(out);
+    c
+}
+
 #[test]
 fn seven_stage_graph_with_patch_warp_matches_the_library() {
     check_graph("pipelines/in-process.ron", "seven");
@@ -123,16 +137,8 @@ fn cli_run_in_process_matches_the_library() {
     let r = reference();
     let out = tmp("cli");
     let text = run_ok(
-        bin()
-            .arg("run")
-            .arg(root().join("pipelines/fused.ron"))
+        run_cmd("pipelines/fused.ron", r, &out)
             .arg("--in-process")
-            .arg("--input")
-            .arg(&r.video)
-            .arg("--init")
-            .arg(&r.init)
-            .arg("--out")
-            .arg(&out)
             .args(["--set", "sink.jsonl=true"]),
     );
     assert!(text.contains("pose-cca"), "{text}");
@@ -178,4 +184,47 @@ fn missing_init_file_is_one_clear_error_naming_stage_and_file() {
         "{stderr}"
     );
     assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+}
+
+/// (c) of the equivalence: the default seven-process graph (`pipeline.ron`, one process
+/// per stage over iceoryx2) and the fused one give the library's states.
+fn check_multi_process(file: &str, tag: &str) {
+    let r = reference();
+    let out = tmp(tag);
+    let prof = tmp(&format!("{tag}-profile"));
+    let text = run_ok(run_cmd(file, r, &out).arg("--profile").arg(&prof));
+    println!("{file}:\n{text}");
+    assert!(
+        text.contains(&format!("{FRAMES} frames captured, {FRAMES} written")),
+        "{text}"
+    );
+    let states = read_states(&out.join("states.csv")).unwrap();
+    let d = max_delta(&r.states, &states);
+    println!("{file} between processes: max |Δ| library vs pipeline = {d:e}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(prof.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["frames"], FRAMES as u64);
+    let stages = report["stages"].as_array().unwrap();
+    assert_eq!(
+        stages.len(),
+        vg_stage_count(file),
+        "one profile per stage: {report}"
+    );
+    let trace: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(prof.join("trace.json")).unwrap()).unwrap();
+    assert!(trace["traceEvents"].as_array().unwrap().len() > FRAMES * stages.len());
+}
+
+fn vg_stage_count(file: &str) -> usize {
+    graph::load(&root().join(file)).unwrap().stages.len()
+}
+
+#[test]
+fn seven_process_graph_matches_the_library() {
+    check_multi_process("pipeline.ron", "mp-seven");
+}
+
+#[test]
+fn fused_multi_process_graph_matches_the_library() {
+    check_multi_process("pipelines/fused.ron", "mp-fused");
 }

@@ -3,7 +3,7 @@
 //!
 //! | kind | inputs | outputs | params |
 //! | --- | --- | --- | --- |
-//! | `capture` | – | `frames: Frame` | `input` Path (required), `pacing` Enum (`as-fast-as-possible`), `width`/`height` Int, `fps` Float, `max_frames` Int |
+//! | `capture` | `done: FinalState` (optional feedback) | `frames: Frame` | `input` Path (required), `pacing` Enum (`as-fast-as-possible`), `width`/`height` Int, `fps` Float, `max_frames` Int, `max_in_flight` Int (2) |
 //! | `patch-warp` | `frames: Frame`, `requests: State` (many) | `patches: Patch` | `model` Path |
 //! | `pose-cca`, `upper-face-cca`, `mouth-cca` | `state: State`, `patches: Patch`, `reference: RefUpdate` (optional) | `state: State`, `requests: State` | `model` Path, `init` Path (required), `trained` Path, `iterations` Int (5) |
 //! | `pose-cca-fused`, `upper-face-cca-fused`, `mouth-cca-fused` | `state: State`, `frames: Frame`, `reference: RefUpdate` (optional) | `state: State` | as the unfused kinds |
@@ -353,11 +353,22 @@ pub static KINDS: &[KindSpec] = &[
     KindSpec {
         name: "capture",
         doc: "reads a video file or camera and publishes its frames",
-        ports: &[output(
-            "frames",
-            MessageType::Frame,
-            "every decoded frame, in order",
-        )],
+        ports: &[
+            PortSpec {
+                required: false,
+                ..input(
+                    "done",
+                    MessageType::FinalState,
+                    "final states coming back (link sink.final here): between processes \
+                     the capture keeps at most `max_in_flight` frames ahead of them",
+                )
+            },
+            output(
+                "frames",
+                MessageType::Frame,
+                "every decoded frame, in order",
+            ),
+        ],
         params: &[
             param(
                 "input",
@@ -398,6 +409,16 @@ pub static KINDS: &[KindSpec] = &[
                 INT_POS,
                 ParamDefault::Optional,
                 "stop after this many frames",
+            ),
+            param(
+                "max_in_flight",
+                ParamType::Int {
+                    min: Some(1),
+                    max: Some(64),
+                },
+                ParamDefault::Int(2),
+                "frames published but not yet back on `done` (between processes); \
+                 realtime pacing drops a frame rather than exceed it",
             ),
         ],
     },

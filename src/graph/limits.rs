@@ -3,10 +3,10 @@
 //!
 //! | limit | derived as |
 //! | --- | --- |
-//! | subscribers | links leaving the port, + `external_subscribers` (default 1) on `FinalState` outputs |
+//! | subscribers | links leaving the port, + `external_subscribers` (default 2: the launcher's progress display and one standalone subscriber) on `FinalState` outputs, + on a `Frame` output the unfused CCA stages whose patch-warp it feeds (they read frame 0 to train) |
 //! | publishers | 1, or 2 when the stage restarts on failure (the restarted process can open the service before the dead one is cleaned up) |
 //! | loans | 2 for `Frame` (decode the next frame while the last is sent), else 1 |
-//! | buffer | `Frame`: the stages downstream of the publisher (frames in flight), at least 2; `Patch`: one per subscriber (each sees every requester's patch), at least 2; `State`, `RefUpdate`: 2; `FinalState`: 8 (sinks writing to disk lag) |
+//! | buffer | `Frame`: the stages downstream of the publisher (frames in flight), at least 2; `Patch`: one per subscriber (each sees every requester's patch), at least 2; `State`: 2; `RefUpdate`: 3 (each subscriber sees one update per SFI per frame); `FinalState`: 8 (sinks writing to disk lag) |
 //! | history | 1 for `State`, `RefUpdate` and `FinalState` (a restarted subscriber gets the latest), else 0 |
 //! | max slice length | `Frame` from `capture`: width·height·3 bytes when both params are given; else unknown (size from the opened video) |
 //!
@@ -88,7 +88,7 @@ pub(crate) fn derive(
     links: &[ResolvedLink],
 ) -> Result<Limits, (String, usize, usize)> {
     let ov = graph.limits.clone().unwrap_or_default();
-    let external = ov.external_subscribers.unwrap_or(1);
+    let external = ov.external_subscribers.unwrap_or(2);
     let mut services = Vec::new();
     for stage in stages {
         for port in stage.ports.iter().filter(|p| p.direction == Direction::Out) {
@@ -97,16 +97,18 @@ pub(crate) fn derive(
                 .filter(|l| l.from.stage == stage.name && l.from.port == port.name)
                 .count();
             let subscribers = fanout
-                + if port.message == MessageType::FinalState {
-                    external
-                } else {
-                    0
+                + match port.message {
+                    MessageType::FinalState => external,
+                    MessageType::Frame => training_readers(&stage.name, &port.name, stages, links),
+                    _ => 0,
                 };
             let publishers = if stage.restart.restarts() { 2 } else { 1 };
             let (loans, buffer, history) = match port.message {
                 MessageType::Frame => (2, downstream(&stage.name, links).max(2), 0),
                 MessageType::Patch => (1, subscribers.max(2), 0),
-                MessageType::State | MessageType::RefUpdate => (1, 2, 1),
+                MessageType::State => (1, 2, 1),
+                // Every CCA stage sees the updates of all three SFIs of a frame.
+                MessageType::RefUpdate => (1, 3, 1),
                 MessageType::FinalState => (1, 8, 1),
             };
             let max_slice_len = match (&stage.source, port.message) {
@@ -184,6 +186,33 @@ pub(crate) fn derive(
         services,
         max_nodes: stages.len() + externals + 1,
     })
+}
+
+/// The unfused CCA stages that train on the frames of `stage.port`: those whose
+/// `requests` go to a stage fed by that output.
+fn training_readers(
+    stage: &str,
+    port: &str,
+    stages: &[ValidStage],
+    links: &[ResolvedLink],
+) -> usize {
+    let fed: HashSet<&str> = links
+        .iter()
+        .filter(|l| l.from.stage == stage && l.from.port == port)
+        .map(|l| l.to.stage.as_str())
+        .collect();
+    stages
+        .iter()
+        .filter(|s| {
+            matches!(&s.source, StageSource::Kind(k)
+                if matches!(k.name, "pose-cca" | "upper-face-cca" | "mouth-cca"))
+                && links.iter().any(|l| {
+                    l.from.stage == s.name
+                        && l.from.port == "requests"
+                        && fed.contains(l.to.stage.as_str())
+                })
+        })
+        .count()
 }
 
 /// The number of stages reachable from `stage` along links.

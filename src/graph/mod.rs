@@ -373,7 +373,8 @@ pub struct LimitOverrides {
     pub buffer_size: Option<usize>,
     /// Largest `Frame` pixel slice, bytes.
     pub max_frame_bytes: Option<usize>,
-    /// External (non-graph) subscribers allowed on every `FinalState` output (default 1).
+    /// External (non-graph) subscribers allowed on every `FinalState` output (default 2:
+    /// the launcher's progress display and one standalone subscriber).
     pub external_subscribers: Option<usize>,
 }
 

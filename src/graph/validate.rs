@@ -727,7 +727,15 @@ fn check_reachable(
     for l in links {
         let (a, b) = (index[l.from.stage.as_str()], index[l.to.stage.as_str()]);
         succ[a].push(b);
-        has_input[b] = true;
+        // A link into an optional input (e.g. capture's `done` feedback) does not stop a
+        // stage from being a source.
+        let required = stages[b]
+            .ports
+            .iter()
+            .any(|p| p.direction == Direction::In && p.name == l.to.port && p.required);
+        if required {
+            has_input[b] = true;
+        }
     }
     let mut reached = vec![false; stages.len()];
     let mut stack: Vec<usize> = (0..stages.len()).filter(|&i| !has_input[i]).collect();

@@ -341,7 +341,7 @@ fn required_input(ports: &mut Ports, port: &str) -> Result<Inbox, PipelineError>
     })
 }
 
-fn str_param<'a>(params: &'a BTreeMap<String, Value>, name: &str) -> Option<&'a str> {
+pub(crate) fn str_param<'a>(params: &'a BTreeMap<String, Value>, name: &str) -> Option<&'a str> {
     params.get(name).and_then(Value::as_str)
 }
 
@@ -539,7 +539,7 @@ fn sink_body(mut sink: Sink, subscriber: Option<Sender<FinalStateMsg>>) -> Body 
 }
 
 /// Loads the model of a stage (`model` parameter, or the default search).
-fn stage_model(
+pub(crate) fn stage_model(
     stage: &str,
     params: &BTreeMap<String, Value>,
     cache: &mut HashMap<Option<String>, FaceModel>,
@@ -558,7 +558,10 @@ fn stage_model(
     Ok(m)
 }
 
-fn read_init(stage: &str, params: &BTreeMap<String, Value>) -> Result<Init, PipelineError> {
+pub(crate) fn read_init(
+    stage: &str,
+    params: &BTreeMap<String, Value>,
+) -> Result<Init, PipelineError> {
     let path = PathBuf::from(str_param(params, "init").unwrap_or_default());
     if !path.is_file() {
         return Err(PipelineError::InitMissing {
@@ -788,6 +791,11 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
         .collect();
     let mut senders: HashMap<(usize, String), Sender<Msg>> = HashMap::new();
     for l in &graph.links {
+        // The capture's `done` feedback paces it between processes; in process the
+        // bounded channels do.
+        if graph.stages[index[l.to.stage.as_str()]].kind_name() == "capture" {
+            continue;
+        }
         let (Some(&from), Some(&to)) = (
             index.get(l.from.stage.as_str()),
             index.get(l.to.stage.as_str()),

@@ -46,6 +46,7 @@
 //! mask in one place and the references bit-identical to the library's. A lost frame
 //! has no reference update: its message has `len = 0` and only keeps that order.
 
+use iceoryx2::prelude::ZeroCopySend;
 use thiserror::Error;
 
 use crate::frame::{required_len, FrameView, PixelFormat};
@@ -66,6 +67,9 @@ pub const LINEAGE_SFI: usize = 2;
 pub const LINEAGE_FINAL: usize = 5;
 /// Lineage slot: the sink wrote the final state.
 pub const LINEAGE_SINK: usize = 6;
+/// Lineage slot of a request to patch-warp: when the CCA stage sent it (unused on
+/// state links).
+pub const LINEAGE_REQUEST: usize = 7;
 
 /// Largest frame side accepted from a header, pixels.
 pub const MAX_FRAME_SIDE: u32 = 16384;
@@ -226,7 +230,8 @@ pub fn frame_view<'a>(h: &FrameHeader, payload: &'a [u8]) -> Result<FrameView<'a
 /// A tracker state on a `State` link (graph type `State`), also the request a CCA stage
 /// sends to patch-warp.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("facetrack::StateMsg")]
 pub struct StateMsg {
     /// Run identifier.
     pub run_id: u64,
@@ -289,7 +294,8 @@ impl StateMsg {
 /// Header of a patch (graph type `Patch`), patch-warp's answer to one request; the
 /// normalised patch follows as `len` `f32` values.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[type_name("facetrack::PatchHeader")]
 pub struct PatchHeader {
     /// Run identifier.
     pub run_id: u64,
@@ -337,7 +343,8 @@ pub fn validate_patch(
 /// Header of a reference update (graph type `RefUpdate`); the updated `x_ref` follows as
 /// `len` `f32` values (`len = 0`: the frame was lost, keep the reference).
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("facetrack::RefUpdateHeader")]
 pub struct RefUpdateHeader {
     /// Run identifier.
     pub run_id: u64,
@@ -389,7 +396,8 @@ pub fn validate_ref_update(
 /// The final state of a frame (graph type `FinalState`): the state and the image
 /// position of every Candide-3 vertex at it.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("facetrack::FinalStateMsg")]
 pub struct FinalStateMsg {
     /// The state, residuals, status and lineage.
     pub state: StateMsg,
@@ -404,9 +412,116 @@ impl FinalStateMsg {
     }
 }
 
+/// Capacity, in `f32` values, of the shared-memory patch and reference messages: the
+/// largest template that fits the pose SFI's 96x72 grid.
+pub const MAX_SFI_VALUES: usize = 96 * 72;
+
+/// A patch as one fixed-size shared-memory sample (`Patch` links between processes): the
+/// header and room for [`MAX_SFI_VALUES`] values, of which `header.len` are used.
+#[repr(C)]
+#[derive(Clone, Copy, ZeroCopySend)]
+#[type_name("facetrack::PatchMsg")]
+pub struct PatchMsg {
+    /// The header.
+    pub header: PatchHeader,
+    /// The values; only the first `header.len` are meaningful.
+    pub values: [f32; MAX_SFI_VALUES],
+}
+
+/// A reference update as one fixed-size shared-memory sample (`RefUpdate` links between
+/// processes), laid out like [`PatchMsg`].
+#[repr(C)]
+#[derive(Clone, Copy, ZeroCopySend)]
+#[type_name("facetrack::RefUpdateMsg")]
+pub struct RefUpdateMsg {
+    /// The header.
+    pub header: RefUpdateHeader,
+    /// The values; only the first `header.len` are meaningful.
+    pub values: [f32; MAX_SFI_VALUES],
+}
+
+impl std::fmt::Debug for PatchMsg {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PatchMsg")
+            .field("header", &self.header)
+            .finish_non_exhaustive()
+    }
+}
+
+impl std::fmt::Debug for RefUpdateMsg {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RefUpdateMsg")
+            .field("header", &self.header)
+            .finish_non_exhaustive()
+    }
+}
+
+impl PatchMsg {
+    /// An empty message (all zero), to fill in place.
+    pub fn zeroed() -> Box<Self> {
+        Box::new(Self {
+            header: PatchHeader::default(),
+            values: [0.0; MAX_SFI_VALUES],
+        })
+    }
+
+    /// The used values, after checking `header.len` against the capacity (never trusted:
+    /// a length past the capacity is an error, not a read out of bounds).
+    pub fn values(&self) -> Result<&[f32], MessageError> {
+        self.values
+            .get(..self.header.len as usize)
+            .ok_or_else(|| MessageError::Patch {
+                seq: self.header.seq,
+                sfi: self.header.sfi,
+                reason: format!(
+                    "header says {} values, a message holds at most {MAX_SFI_VALUES}",
+                    self.header.len
+                ),
+            })
+    }
+}
+
+impl RefUpdateMsg {
+    /// An empty message (all zero), to fill in place.
+    pub fn zeroed() -> Box<Self> {
+        Box::new(Self {
+            header: RefUpdateHeader::default(),
+            values: [0.0; MAX_SFI_VALUES],
+        })
+    }
+
+    /// The used values, after checking `header.len` against the capacity.
+    pub fn values(&self) -> Result<&[f32], MessageError> {
+        self.values
+            .get(..self.header.len as usize)
+            .ok_or_else(|| MessageError::RefUpdate {
+                seq: self.header.seq,
+                sfi: self.header.sfi,
+                reason: format!(
+                    "header says {} values, a message holds at most {MAX_SFI_VALUES}",
+                    self.header.len
+                ),
+            })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn shared_memory_messages_never_trust_their_length() {
+        let mut p = PatchMsg::zeroed();
+        p.header.len = 10;
+        assert_eq!(p.values().unwrap().len(), 10);
+        p.header.len = MAX_SFI_VALUES as u32 + 1;
+        assert!(p.values().is_err());
+        let mut r = RefUpdateMsg::zeroed();
+        r.header.len = u32::MAX;
+        assert!(r.values().is_err());
+        assert_eq!(std::mem::size_of::<FinalStateMsg>(), 1144);
+        assert_eq!(std::mem::size_of::<StateMsg>(), 240);
+    }
 
     fn gray(seq: u64, w: u32, h: u32, stride: u32, len: u64) -> FrameHeader {
         FrameHeader {

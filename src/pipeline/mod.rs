@@ -12,7 +12,9 @@
 //! - [`ipc`]: the iceoryx2 0.10 shared-memory transport (run-id namespaced services,
 //!   zero-copy frames whose headers are checked on receipt, typed messages, WaitSet-based
 //!   waiting, dead-node cleanup); [`bench_ipc`]: its ping-pong baseline (`ipc-bench`).
-//!   The multi-process launcher that uses them is not written yet.
+//! - [`process`]: one stage as its own process (what every `stages/` executable runs) and
+//!   the stage protocol; [`launcher`]: `facetrack run`, which starts one process per
+//!   stage, waits for them, and gathers their [`profile`]s into report.json / trace.json.
 //!
 //! # Frame protocol
 //!
@@ -28,7 +30,10 @@
 pub mod bench_ipc;
 pub mod inprocess;
 pub mod ipc;
+pub mod launcher;
 pub mod messages;
+pub mod process;
+pub mod profile;
 pub mod stages;
 
 pub use inprocess::{run_in_process, PipelineError, RunOptions, RunReport, StageReport};

@@ -23,7 +23,7 @@ use thiserror::Error;
 
 use super::messages::{
     format_code, frame_view, status_code, validate_patch, validate_ref_update, FinalStateMsg,
-    FrameHeader, MessageError, PatchHeader, RefUpdateHeader, StateMsg, LINEAGE_CAPTURE,
+    FrameHeader, MessageError, PatchHeader, PatchMsg, RefUpdateHeader, StateMsg, LINEAGE_CAPTURE,
     LINEAGE_FINAL, LINEAGE_SEED, LINEAGE_SFI, N_SFI,
 };
 use crate::app::row;
@@ -101,6 +101,74 @@ impl FrameRef {
     /// A view checked against the header ([`frame_view`]).
     pub fn view(&self) -> Result<FrameView<'_>, MessageError> {
         frame_view(&self.header, &self.frame.data)
+    }
+}
+
+/// Anything that carries a frame to a stage: its header and its pixel bytes. In process a
+/// [`FrameRef`]; between processes the shared-memory sample itself
+/// ([`super::ipc::Frame`]), read in place.
+pub trait FrameInput {
+    /// The header (never trusted: [`FrameInput::view`] checks it).
+    fn frame_header(&self) -> &FrameHeader;
+    /// The pixel bytes that arrived.
+    fn payload(&self) -> &[u8];
+    /// A view checked against the header ([`frame_view`]).
+    fn checked_view(&self) -> Result<FrameView<'_>, MessageError> {
+        frame_view(self.frame_header(), self.payload())
+    }
+}
+
+impl FrameInput for FrameRef {
+    fn frame_header(&self) -> &FrameHeader {
+        &self.header
+    }
+    fn payload(&self) -> &[u8] {
+        &self.frame.data
+    }
+}
+
+impl FrameInput for super::ipc::Frame {
+    fn frame_header(&self) -> &FrameHeader {
+        self.header()
+    }
+    fn payload(&self) -> &[u8] {
+        self.bytes()
+    }
+}
+
+/// Anything that carries a patch: in process a [`Patch`], between processes a
+/// [`PatchMsg`].
+pub trait PatchInput {
+    /// The header.
+    fn patch_header(&self) -> &PatchHeader;
+    /// The values that arrived (for a fixed-size message, checked against its capacity).
+    fn patch_values(&self) -> Result<&[f32], MessageError>;
+}
+
+impl PatchInput for Patch {
+    fn patch_header(&self) -> &PatchHeader {
+        &self.header
+    }
+    fn patch_values(&self) -> Result<&[f32], MessageError> {
+        Ok(&self.data)
+    }
+}
+
+impl PatchInput for PatchMsg {
+    fn patch_header(&self) -> &PatchHeader {
+        &self.header
+    }
+    fn patch_values(&self) -> Result<&[f32], MessageError> {
+        self.values()
+    }
+}
+
+impl<P: PatchInput> PatchInput for Box<P> {
+    fn patch_header(&self) -> &PatchHeader {
+        (**self).patch_header()
+    }
+    fn patch_values(&self) -> Result<&[f32], MessageError> {
+        (**self).patch_values()
     }
 }
 
@@ -327,18 +395,27 @@ impl CcaStage {
 
     /// Applies the reference update of one frame (they must come in frame order).
     pub fn on_reference(&mut self, r: &RefUpdate) -> Result<(), StageError> {
+        self.on_reference_parts(&r.header, &r.data)
+    }
+
+    /// [`CcaStage::on_reference`] from a header and the values that arrived.
+    pub fn on_reference_parts(
+        &mut self,
+        header: &RefUpdateHeader,
+        data: &[f32],
+    ) -> Result<(), StageError> {
         let n = self.trained().x_ref.len();
-        validate_ref_update(&r.header, r.data.len(), self.sfi, n)?;
-        if r.header.run_id != self.run_id || r.header.seq != self.applied_through + 1 {
+        validate_ref_update(header, data.len(), self.sfi, n)?;
+        if header.run_id != self.run_id || header.seq != self.applied_through + 1 {
             return Err(StageError::Protocol(format!(
                 "reference update of frame {} (run {:#x}) after frame {}",
-                r.header.seq, r.header.run_id, self.applied_through
+                header.seq, header.run_id, self.applied_through
             )));
         }
-        if !r.data.is_empty() {
-            self.tracker.set_reference(0, &r.data)?;
+        if !data.is_empty() {
+            self.tracker.set_reference(0, data)?;
         }
-        self.applied_through = r.header.seq;
+        self.applied_through = header.seq;
         Ok(())
     }
 
@@ -364,16 +441,17 @@ impl CcaStage {
     pub fn on_state_fused(
         &mut self,
         state: StateMsg,
-        frame: &FrameRef,
+        frame: &impl FrameInput,
     ) -> Result<StateMsg, StageError> {
         self.check_state(&state)?;
-        if frame.header.seq != state.seq {
+        if frame.frame_header().seq != state.seq {
             return Err(StageError::Protocol(format!(
                 "state {} given frame {}",
-                state.seq, frame.header.seq
+                state.seq,
+                frame.frame_header().seq
             )));
         }
-        let view = frame.view()?;
+        let view = frame.checked_view()?;
         let mut b = state.b;
         self.tracker.refine_sfi(0, &view, &mut b)?;
         Ok(self.finish(state, b))
@@ -382,13 +460,14 @@ impl CcaStage {
     /// Unfused kind: corrects `state` with patches from patch-warp. For each iteration
     /// `request(msg)` is called with the request (the current state, `stage_iter` = the
     /// iteration) and must return patch-warp's answer.
-    pub fn on_state_with<R>(
+    pub fn on_state_with<R, P>(
         &mut self,
         state: StateMsg,
         mut request: R,
     ) -> Result<StateMsg, StageError>
     where
-        R: FnMut(StateMsg) -> Result<Patch, StageError>,
+        R: FnMut(StateMsg) -> Result<P, StageError>,
+        P: PatchInput,
     {
         self.check_state(&state)?;
         let sfi = self.sfi;
@@ -400,17 +479,19 @@ impl CcaStage {
                 req.b = *b;
                 req.stage_iter = iter;
                 let p = request(req)?;
-                validate_patch(&p.header, p.data.len(), out.len())?;
-                if p.header.sfi as usize != sfi
-                    || p.header.seq != state.seq
-                    || p.header.stage_iter != iter
+                let (h, data) = (p.patch_header(), p.patch_values()?);
+                validate_patch(h, data.len(), out.len())?;
+                if h.run_id != state.run_id
+                    || h.sfi as usize != sfi
+                    || h.seq != state.seq
+                    || h.stage_iter != iter
                 {
                     return Err(StageError::Protocol(format!(
                         "asked SFI {sfi} frame {} iteration {iter}, got SFI {} frame {} iteration {}",
-                        state.seq, p.header.sfi, p.header.seq, p.header.stage_iter
+                        state.seq, h.sfi, h.seq, h.stage_iter
                     )));
                 }
-                for ((o, x), r) in out.iter_mut().zip(p.data.iter()).zip(&trained.x_ref) {
+                for ((o, x), r) in out.iter_mut().zip(data.iter()).zip(&trained.x_ref) {
                     *o = x - r;
                 }
                 iter += 1;
@@ -449,32 +530,57 @@ impl PatchWarp {
         &mut self,
         sfi: usize,
         req: &StateMsg,
-        frame: &FrameRef,
+        frame: &impl FrameInput,
     ) -> Result<Patch, StageError> {
+        let len = self.patch_len(sfi)?;
+        let mut out = vec![0.0f32; len];
+        let header = self.warp_into(sfi, req, frame, &mut out)?;
+        Ok(Patch {
+            header,
+            data: out.into(),
+        })
+    }
+
+    /// The number of values of SFI `sfi`'s patch.
+    pub fn patch_len(&self, sfi: usize) -> Result<usize, StageError> {
+        self.templates.get(sfi).map(Template::len).ok_or_else(|| {
+            StageError::Protocol(format!("request for SFI {sfi}: there are {N_SFI}"))
+        })
+    }
+
+    /// Warps the patch of SFI `sfi` at `req.b` from `frame` into `out` (at least
+    /// [`PatchWarp::patch_len`] long; the first that many values are written) and returns
+    /// its header.
+    pub fn warp_into(
+        &mut self,
+        sfi: usize,
+        req: &StateMsg,
+        frame: &impl FrameInput,
+        out: &mut [f32],
+    ) -> Result<PatchHeader, StageError> {
         req.validate(self.run_id)?;
-        if frame.header.seq != req.seq {
+        if frame.frame_header().seq != req.seq {
             return Err(StageError::Protocol(format!(
                 "request for frame {} given frame {}",
-                req.seq, frame.header.seq
+                req.seq,
+                frame.frame_header().seq
             )));
         }
-        let template = self.templates.get(sfi).ok_or_else(|| {
-            StageError::Protocol(format!("request for SFI {sfi}: there are {N_SFI}"))
+        let len = self.patch_len(sfi)?;
+        let out = out.get_mut(..len).ok_or_else(|| {
+            StageError::Protocol(format!("SFI {sfi} has {len} values, the buffer is shorter"))
         })?;
-        let view = frame.view()?;
+        let template = &self.templates[sfi];
+        let view = frame.checked_view()?;
         let pts = self.projector.project_vertices(&req.b);
-        let mut out = vec![0.0f32; template.len()];
-        let stats = template.warp(&view, &pts, self.projector.config().normalisation, &mut out)?;
-        Ok(Patch {
-            header: PatchHeader {
-                run_id: self.run_id,
-                seq: req.seq,
-                sfi: sfi as u32,
-                stage_iter: req.stage_iter,
-                len: out.len() as u32,
-                outside: stats.outside as u32,
-            },
-            data: out.into(),
+        let stats = template.warp(&view, &pts, self.projector.config().normalisation, out)?;
+        Ok(PatchHeader {
+            run_id: self.run_id,
+            seq: req.seq,
+            sfi: sfi as u32,
+            stage_iter: req.stage_iter,
+            len: len as u32,
+            outside: stats.outside as u32,
         })
     }
 }
@@ -544,16 +650,17 @@ impl ReferenceUpdate {
     pub fn on_state(
         &mut self,
         state: StateMsg,
-        frame: &FrameRef,
+        frame: &impl FrameInput,
     ) -> Result<FrameOutputs, StageError> {
         state.validate(self.run_id)?;
-        if state.seq != self.last_seq + 1 || frame.header.seq != state.seq {
+        let frame_seq = frame.frame_header().seq;
+        if state.seq != self.last_seq + 1 || frame_seq != state.seq {
             return Err(StageError::Protocol(format!(
-                "state {} with frame {} after frame {}",
-                state.seq, frame.header.seq, self.last_seq
+                "state {} with frame {frame_seq} after frame {}",
+                state.seq, self.last_seq
             )));
         }
-        let view = frame.view()?;
+        let view = frame.checked_view()?;
         let prev = *self.tracker.state();
         let res = self.tracker.finish_frame(&view, &prev, state.b)?;
         let alpha = self.tracker.config().alpha as f32;

@@ -365,6 +365,52 @@ impl Tracker {
         config: TrackerConfig,
         k: usize,
     ) -> Result<TrainedSfi, TrackError> {
+        let mut t = Self::untrained_for_sfi(model, b0, shape_units, camera, config, k)?;
+        t.train_one(k, frame0, b0)
+    }
+
+    /// SFI `k`'s template and frame-0 reference `x_ref = W(g(b0), Y_0)`, without training
+    /// (its G maps everything to zero): what a stage that only updates references needs.
+    /// The reference is the one [`Tracker::train_sfi`] computes, bit for bit.
+    pub fn reference_sfi(
+        model: &FaceModel,
+        frame0: &FrameView<'_>,
+        b0: &State,
+        shape_units: &[f64],
+        camera: Camera,
+        config: TrackerConfig,
+        k: usize,
+    ) -> Result<TrainedSfi, TrackError> {
+        let mut t = Self::untrained_for_sfi(model, b0, shape_units, camera, config, k)?;
+        let sc = t.config.sfis[k].clone();
+        let template = Template::new(&t.model, &sc.spec)?;
+        let n = template.len();
+        let mut x_ref = vec![0.0f32; n];
+        t.warp_into(&template, frame0, b0, &mut x_ref)?;
+        let p = sc.params.len();
+        Ok(TrainedSfi {
+            template,
+            params: sc.params,
+            g: LinearMap {
+                n_inputs: n,
+                n_outputs: p,
+                gt: vec![0.0; n * p],
+                rank: 0,
+                correlations: Vec::new(),
+            },
+            x_ref,
+        })
+    }
+
+    /// An untrained tracker after checking `config`, `b0` and the SFI index `k`.
+    fn untrained_for_sfi(
+        model: &FaceModel,
+        b0: &State,
+        shape_units: &[f64],
+        camera: Camera,
+        config: TrackerConfig,
+        k: usize,
+    ) -> Result<Self, TrackError> {
         config.validate()?;
         check_b0(b0)?;
         if k >= config.sfis.len() {
@@ -373,8 +419,7 @@ impl Tracker {
                 config.sfis.len()
             )));
         }
-        let mut t = Self::untrained(model, shape_units, camera, config, *b0)?;
-        t.train_one(k, frame0, b0)
+        Self::untrained(model, shape_units, camera, config, *b0)
     }
 
     fn train_one(

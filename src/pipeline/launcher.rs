@@ -1,0 +1,597 @@
+//! `facetrack run` between processes: one process per stage, over iceoryx2.
+//!
+//! 1. Validates the graph (with the run's overrides) and checks what the multi-process
+//!    run needs (one `capture`, its `done` input linked).
+//! 2. Picks a fresh [`RunId`]: every service of the run is named `facetrack/<run>/…`, so
+//!    two runs at once never see each other. Creating the launcher's own node removes the
+//!    resources of dead nodes left by killed runs (logged).
+//! 3. Starts every stage but the capture ([`super::process`] protocol: built-in kinds run
+//!    the `facetrack-<kind>` executables next to this program, or in
+//!    `FACETRACK_STAGE_DIR`; `exec` stages the graph's program), and waits until each has
+//!    printed `ready`; then starts the capture, so that frame 0 reaches every stage.
+//! 4. While the run goes, shows progress (frames, fps) from the sink's final states,
+//!    forwards every stage's output prefixed with its name, and watches the processes:
+//!    a stage that exits with an error stops the run (shutdown event to every stage, a
+//!    kill after a grace period) and the run fails naming it and its error. Ctrl-C does
+//!    the same and exits 130.
+//! 5. At the end, gathers each stage's profile into a [`RunProfile`] (the printed table;
+//!    report.json and trace.json with `--profile DIR`) and checks that every captured
+//!    frame reached the sink.
+//!
+//! The only timed wake-up is the launcher's own 4 Hz check of its children (exit status
+//! and progress line); the stages wait on events only.
+
+use std::collections::HashMap;
+use std::io::{BufRead, BufReader, IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::{unbounded, Receiver, Sender};
+use thiserror::Error;
+
+use super::ipc::{IpcError, IpcNode, RunId, ShutdownReason, Subscriber, Waiter, Wake};
+use super::messages::FinalStateMsg;
+use super::process::{service_config, PROFILE_PREFIX, READY_LINE};
+use super::profile::{ProfileError, RunProfile, StageProfile};
+use crate::graph::{GraphError, StageSource, ValidGraph, Value};
+
+/// Errors of a multi-process run.
+#[derive(Debug, Error)]
+pub enum LaunchError {
+    /// The graph is invalid.
+    #[error(transparent)]
+    Graph(#[from] GraphError),
+    /// The graph cannot run between processes.
+    #[error("{file}: {reason}")]
+    Unsupported {
+        /// The graph file.
+        file: String,
+        /// Why, and what to change.
+        reason: String,
+    },
+    /// A stage executable is missing.
+    #[error(
+        "stage `{stage}`: executable {} not found; build the stages (`cargo build --release`) \
+         or set FACETRACK_STAGE_DIR to the folder holding facetrack-{kind}",
+        path.display()
+    )]
+    MissingExecutable {
+        /// The stage.
+        stage: String,
+        /// Its kind.
+        kind: String,
+        /// Where it was looked for.
+        path: PathBuf,
+    },
+    /// A stage could not be started.
+    #[error("stage `{stage}`: cannot start {}: {source}", path.display())]
+    Spawn {
+        /// The stage.
+        stage: String,
+        /// The program.
+        path: PathBuf,
+        /// The OS error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A stage failed.
+    #[error("stage `{stage}` failed ({status}): {message}")]
+    StageFailed {
+        /// The stage.
+        stage: String,
+        /// Its exit status.
+        status: String,
+        /// Its last error line.
+        message: String,
+    },
+    /// A stage did not become ready in time.
+    #[error("stage `{stage}` did not print `ready` within {seconds} s")]
+    NotReady {
+        /// The stage.
+        stage: String,
+        /// The timeout.
+        seconds: u64,
+    },
+    /// The user interrupted the run.
+    #[error("interrupted ({0:?}); every stage was stopped")]
+    Interrupted(ShutdownReason),
+    /// Frames went missing between capture and sink.
+    #[error("{frames_in} frames captured but {frames_out} written by the sink")]
+    Unaccounted {
+        /// Frames produced by the capture.
+        frames_in: u64,
+        /// Rows written by the sink.
+        frames_out: u64,
+    },
+    /// The transport failed in the launcher.
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    /// Writing the profile failed.
+    #[error(transparent)]
+    Profile(#[from] ProfileError),
+}
+
+/// Options of [`launch`].
+#[derive(Debug, Clone, Default)]
+pub struct LaunchOptions {
+    /// Overrides `stage.param=value`, applied in order (every stage gets them too).
+    pub sets: Vec<String>,
+    /// Write report.json and trace.json here (and keep per-message trace events).
+    pub profile_dir: Option<PathBuf>,
+    /// Where the built-in stage executables are (default: `FACETRACK_STAGE_DIR`, else
+    /// the folder of the running program).
+    pub stage_dir: Option<PathBuf>,
+    /// Print progress and the stages' output on stderr.
+    pub verbose: bool,
+}
+
+/// What a multi-process run did.
+#[derive(Debug, Clone)]
+pub struct LaunchReport {
+    /// The run id (in every service name).
+    pub run: RunId,
+    /// Frames produced by the capture.
+    pub frames_in: u64,
+    /// Rows written by the sink.
+    pub frames_out: u64,
+    /// Every stage's profile, the end-to-end numbers and the table.
+    pub profile: RunProfile,
+    /// Wall time from the first stage started to the last one ended, seconds.
+    pub wall_s: f64,
+    /// The stages' stdout lines other than the protocol's (stage, line), in order.
+    pub stdout_lines: Vec<(String, String)>,
+}
+
+/// The executable of built-in `kind`: `facetrack-<kind without -fused>`.
+pub fn stage_executable(dir: &Path, kind: &str) -> PathBuf {
+    dir.join(format!(
+        "facetrack-{}",
+        kind.strip_suffix("-fused").unwrap_or(kind)
+    ))
+}
+
+/// The folder of the built-in stage executables.
+pub fn default_stage_dir() -> PathBuf {
+    if let Some(d) = std::env::var_os("FACETRACK_STAGE_DIR") {
+        return PathBuf::from(d);
+    }
+    std::env::current_exe()
+        .ok()
+        .and_then(|p| p.parent().map(Path::to_path_buf))
+        .unwrap_or_else(|| PathBuf::from("."))
+}
+
+enum Event {
+    Ready(usize),
+    Profile(usize, Box<StageProfile>),
+    Stdout(usize, String),
+    Stderr(usize, String),
+}
+
+struct Running {
+    name: String,
+    child: Child,
+    status: Option<std::process::ExitStatus>,
+    last_error: String,
+}
+
+fn reader<R: std::io::Read + Send + 'static>(
+    i: usize,
+    stream: R,
+    tx: Sender<Event>,
+    stdout: bool,
+) -> std::thread::JoinHandle<()> {
+    std::thread::spawn(move || {
+        for line in BufReader::new(stream).lines() {
+            let Ok(line) = line else { break };
+            let ev = if !stdout {
+                Event::Stderr(i, line)
+            } else if line == READY_LINE {
+                Event::Ready(i)
+            } else if let Some(json) = line.strip_prefix(PROFILE_PREFIX) {
+                match StageProfile::from_json_line(json) {
+                    Ok(p) => Event::Profile(i, Box::new(p)),
+                    Err(e) => Event::Stderr(i, format!("unreadable profile line: {e}")),
+                }
+            } else {
+                Event::Stdout(i, line)
+            };
+            if tx.send(ev).is_err() {
+                break;
+            }
+        }
+    })
+}
+
+/// The command line of stage `name` (the [`super::process`] protocol).
+fn stage_command(
+    graph_path: &Path,
+    graph: &ValidGraph,
+    index: usize,
+    run: RunId,
+    opts: &LaunchOptions,
+    stage_dir: &Path,
+) -> Result<Command, LaunchError> {
+    let s = &graph.stages[index];
+    let program = match &s.source {
+        StageSource::Kind(k) => {
+            let p = stage_executable(stage_dir, k.name);
+            if !p.is_file() {
+                return Err(LaunchError::MissingExecutable {
+                    stage: s.name.clone(),
+                    kind: k.name.strip_suffix("-fused").unwrap_or(k.name).to_string(),
+                    path: p,
+                });
+            }
+            p
+        }
+        StageSource::Exec(p) => p.clone(),
+    };
+    let mut cmd = Command::new(&program);
+    cmd.arg("--graph")
+        .arg(graph_path)
+        .arg("--stage")
+        .arg(&s.name)
+        .arg("--run")
+        .arg(run.to_string());
+    for set in &opts.sets {
+        cmd.arg("--set").arg(set);
+    }
+    if opts.profile_dir.is_some() {
+        cmd.arg("--trace");
+    }
+    if matches!(s.source, StageSource::Exec(_)) {
+        for (k, v) in &s.params {
+            cmd.arg("--param").arg(format!("{k}={}", value_text(v)));
+        }
+        for p in s
+            .ports
+            .iter()
+            .filter(|p| p.direction == crate::graph::Direction::In)
+        {
+            for l in graph.links_to(&s.name, &p.name) {
+                let service = super::ipc::service_name(run, &l.from.stage, &l.from.port)?;
+                cmd.arg("--input").arg(format!("{}={service}", p.name));
+            }
+        }
+    }
+    cmd.env("FACETRACK_RUN_ID", run.to_string())
+        .env("FACETRACK_STAGE", &s.name)
+        .env("FACETRACK_GRAPH", graph_path)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    Ok(cmd)
+}
+
+fn value_text(v: &Value) -> String {
+    match v {
+        Value::Bool(b) => b.to_string(),
+        Value::Int(i) => i.to_string(),
+        Value::Float(x) => x.to_string(),
+        Value::String(s) => s.clone(),
+    }
+}
+
+/// Runs the graph at `graph_path` with one process per stage; see the module
+/// documentation.
+pub fn launch(graph_path: &Path, opts: &LaunchOptions) -> Result<LaunchReport, LaunchError> {
+    super::process::quiet_iceoryx2();
+    let graph = crate::graph::load_with_overrides(graph_path, &opts.sets)?;
+    let unsupported = |reason: String| LaunchError::Unsupported {
+        file: graph.file.clone(),
+        reason,
+    };
+    let captures: Vec<usize> = (0..graph.stages.len())
+        .filter(|&i| graph.stages[i].kind_name() == "capture")
+        .collect();
+    let [capture] = captures[..] else {
+        return Err(unsupported(format!(
+            "a multi-process run needs exactly one `capture` stage, the graph has {}",
+            captures.len()
+        )));
+    };
+    let capture_name = graph.stages[capture].name.clone();
+    if graph.links_to(&capture_name, "done").next().is_none() {
+        return Err(unsupported(format!(
+            "between processes the capture paces itself on the final states coming back: \
+             add the link (\"sink.final\", \"{capture_name}.done\")"
+        )));
+    }
+    let sink = graph.stages.iter().position(|s| s.kind_name() == "sink");
+    let stage_dir = opts.stage_dir.clone().unwrap_or_else(default_stage_dir);
+
+    let run = RunId::generate();
+    let node = IpcNode::new(run, "launcher", graph.limits.max_nodes)?;
+    let cleaned = node.startup_cleanup();
+    if cleaned.removed > 0 {
+        eprintln!(
+            "facetrack run: removed the stale resources of {} dead node(s) of earlier runs",
+            cleaned.removed
+        );
+    }
+    // Progress: the sink's republished final states (one of the external subscribers).
+    let progress: Option<Subscriber<FinalStateMsg>> = match sink {
+        Some(i) => {
+            let name = &graph.stages[i].name;
+            let cfg = service_config(&graph, name, "final");
+            Some(node.subscriber::<FinalStateMsg>(name, "final", &cfg)?)
+        }
+        None => None,
+    };
+    let waiter = Waiter::new()?;
+    let _w1 = progress.as_ref().map(|p| waiter.watch(p)).transpose()?;
+    let _w2 = waiter.watch_shutdown(&node)?;
+
+    let (tx, rx) = unbounded::<Event>();
+    let mut running: Vec<Option<Running>> = (0..graph.stages.len()).map(|_| None).collect();
+    let mut readers = Vec::new();
+    let t_start = Instant::now();
+    let spawn = |i: usize,
+                 running: &mut Vec<Option<Running>>,
+                 readers: &mut Vec<std::thread::JoinHandle<()>>|
+     -> Result<(), LaunchError> {
+        let s = &graph.stages[i];
+        let mut cmd = stage_command(graph_path, &graph, i, run, opts, &stage_dir)?;
+        let mut child = cmd.spawn().map_err(|source| LaunchError::Spawn {
+            stage: s.name.clone(),
+            path: PathBuf::from(cmd.get_program()),
+            source,
+        })?;
+        if let Some(out) = child.stdout.take() {
+            readers.push(reader(i, out, tx.clone(), true));
+        }
+        if let Some(err) = child.stderr.take() {
+            readers.push(reader(i, err, tx.clone(), false));
+        }
+        running[i] = Some(Running {
+            name: s.name.clone(),
+            child,
+            status: None,
+            last_error: String::new(),
+        });
+        Ok(())
+    };
+
+    let mut state = LoopState {
+        profiles: HashMap::new(),
+        stdout_lines: Vec::new(),
+        ready: vec![false; graph.stages.len()],
+        failure: None,
+        verbose: opts.verbose,
+    };
+    let result = (|| -> Result<(), LaunchError> {
+        for i in (0..graph.stages.len()).filter(|&i| i != capture) {
+            spawn(i, &mut running, &mut readers)?;
+        }
+        wait_ready(&rx, &mut running, &mut state, |i| i != capture)?;
+        spawn(capture, &mut running, &mut readers)?;
+        Ok(())
+    })();
+    let mut interrupted = None;
+    if let Err(e) = result {
+        state.failure.get_or_insert(e);
+    }
+
+    // The run: wait for every process to end.
+    let mut frames_seen = 0u64;
+    let mut last_print = Instant::now();
+    let mut shutdown_at: Option<Instant> = None;
+    let is_tty = std::io::stderr().is_terminal();
+    if state.failure.is_some() {
+        let _ = node.request_shutdown();
+        shutdown_at = Some(Instant::now());
+    }
+    loop {
+        let wake = waiter.wait(Some(Duration::from_millis(250)))?;
+        if let Wake::Shutdown(reason) = wake {
+            if reason != ShutdownReason::Requested && interrupted.is_none() {
+                interrupted = Some(reason);
+                let _ = node.request_shutdown();
+                shutdown_at.get_or_insert_with(Instant::now);
+            }
+        }
+        if let Some(p) = &progress {
+            while let Ok(Some(_)) = p.receive() {
+                frames_seen += 1;
+            }
+        }
+        drain_events(&rx, &mut running, &mut state);
+        let mut all_done = true;
+        for r in running.iter_mut().flatten() {
+            if r.status.is_none() {
+                match r.child.try_wait() {
+                    Ok(Some(st)) => {
+                        r.status = Some(st);
+                        if !st.success() && state.failure.is_none() && interrupted.is_none() {
+                            state.failure = Some(LaunchError::StageFailed {
+                                stage: r.name.clone(),
+                                status: st.to_string(),
+                                message: r.last_error.clone(),
+                            });
+                        }
+                    }
+                    Ok(None) => all_done = false,
+                    Err(_) => {}
+                }
+            }
+        }
+        if (state.failure.is_some() || interrupted.is_some()) && shutdown_at.is_none() {
+            let _ = node.request_shutdown();
+            shutdown_at = Some(Instant::now());
+        }
+        if let Some(t) = shutdown_at {
+            if t.elapsed() > Duration::from_secs(5) {
+                for r in running.iter_mut().flatten() {
+                    if r.status.is_none() {
+                        let _ = r.child.kill();
+                    }
+                }
+            }
+        }
+        if opts.verbose && is_tty && last_print.elapsed() > Duration::from_millis(500) {
+            let fps = frames_seen as f64 / t_start.elapsed().as_secs_f64().max(1e-9);
+            eprint!("\rframes {frames_seen:>6}  {fps:>7.1} fps");
+            let _ = std::io::stderr().flush();
+            last_print = Instant::now();
+        }
+        if all_done {
+            break;
+        }
+    }
+    if opts.verbose && is_tty {
+        eprintln!();
+    }
+    let wall_s = t_start.elapsed().as_secs_f64();
+    drop(tx);
+    for h in readers {
+        let _ = h.join();
+    }
+    drain_events(&rx, &mut running, &mut state);
+    // A stage killed before its error line: report what is known.
+    if let Some(reason) = interrupted {
+        return Err(LaunchError::Interrupted(reason));
+    }
+    if let Some(e) = state.failure.take() {
+        return Err(e);
+    }
+
+    let mut stages = Vec::new();
+    for (i, _) in graph.stages.iter().enumerate() {
+        if let Some(p) = state.profiles.remove(&i) {
+            stages.push(p);
+        }
+    }
+    let frames_in = stages
+        .iter()
+        .find(|p| p.stage == capture_name)
+        .map(|p| p.frames)
+        .unwrap_or(0);
+    let frames_out = sink
+        .and_then(|i| stages.iter().find(|p| p.stage == graph.stages[i].name))
+        .map(|p| p.frames)
+        .unwrap_or(0);
+    let profile = RunProfile {
+        stages,
+        frames: frames_out,
+        wall_s,
+        transport: "Ipc".into(),
+        graph: graph.file.clone(),
+    };
+    if let Some(dir) = &opts.profile_dir {
+        profile.write(dir)?;
+    }
+    if sink.is_some() && frames_in != frames_out {
+        return Err(LaunchError::Unaccounted {
+            frames_in,
+            frames_out,
+        });
+    }
+    Ok(LaunchReport {
+        run,
+        frames_in,
+        frames_out,
+        profile,
+        wall_s,
+        stdout_lines: state.stdout_lines,
+    })
+}
+
+struct LoopState {
+    profiles: HashMap<usize, StageProfile>,
+    stdout_lines: Vec<(String, String)>,
+    ready: Vec<bool>,
+    failure: Option<LaunchError>,
+    verbose: bool,
+}
+
+fn handle(ev: Event, running: &mut [Option<Running>], st: &mut LoopState) {
+    let name = |i: usize, running: &[Option<Running>]| {
+        running[i]
+            .as_ref()
+            .map(|r| r.name.clone())
+            .unwrap_or_default()
+    };
+    match ev {
+        Event::Ready(i) => st.ready[i] = true,
+        Event::Profile(i, p) => {
+            st.profiles.insert(i, *p);
+        }
+        Event::Stdout(i, line) => {
+            let n = name(i, running);
+            if st.verbose {
+                println!("[{n}] {line}");
+            }
+            st.stdout_lines.push((n, line));
+        }
+        Event::Stderr(i, line) => {
+            let n = name(i, running);
+            if line.starts_with("error:") || line.starts_with("stopped:") {
+                if let Some(r) = running[i].as_mut() {
+                    r.last_error = line.clone();
+                }
+            }
+            if line.contains("No config file was loaded") {
+                return;
+            }
+            eprintln!("[{n}] {line}");
+        }
+    }
+}
+
+fn drain_events(rx: &Receiver<Event>, running: &mut [Option<Running>], st: &mut LoopState) {
+    while let Ok(ev) = rx.try_recv() {
+        handle(ev, running, st);
+    }
+}
+
+/// Waits until every stage `want(i)` printed `ready`; fails if one exits first.
+fn wait_ready(
+    rx: &Receiver<Event>,
+    running: &mut [Option<Running>],
+    st: &mut LoopState,
+    want: impl Fn(usize) -> bool,
+) -> Result<(), LaunchError> {
+    const TIMEOUT_S: u64 = 60;
+    let deadline = Instant::now() + Duration::from_secs(TIMEOUT_S);
+    loop {
+        if (0..running.len()).all(|i| !want(i) || running[i].is_none() || st.ready[i]) {
+            return Ok(());
+        }
+        match rx.recv_timeout(Duration::from_millis(100)) {
+            Ok(ev) => handle(ev, running, st),
+            Err(_) => {
+                let exited = running.iter_mut().enumerate().find_map(|(i, r)| {
+                    let r = r.as_mut()?;
+                    let status = r.child.try_wait().ok().flatten()?;
+                    r.status = Some(status);
+                    Some((i, status))
+                });
+                if let Some((i, status)) = exited {
+                    // Collect its last words before reporting.
+                    std::thread::sleep(Duration::from_millis(100));
+                    while let Ok(ev) = rx.try_recv() {
+                        handle(ev, running, st);
+                    }
+                    let r = running[i].as_ref();
+                    return Err(LaunchError::StageFailed {
+                        stage: r.map(|r| r.name.clone()).unwrap_or_default(),
+                        status: status.to_string(),
+                        message: r.map(|r| r.last_error.clone()).unwrap_or_default(),
+                    });
+                }
+                if Instant::now() > deadline {
+                    let stage = (0..running.len())
+                        .find(|&i| want(i) && !st.ready[i])
+                        .and_then(|i| running[i].as_ref().map(|r| r.name.clone()))
+                        .unwrap_or_default();
+                    return Err(LaunchError::NotReady {
+                        stage,
+                        seconds: TIMEOUT_S,
+                    });
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,970 @@
+//! One stage as its own process, over the iceoryx2 transport ([`super::ipc`]): what every
+//! executable in `stages/` runs ([`stage_main`]), with the stage logic of
+//! [`super::stages`] — the same methods the in-process runner calls.
+//!
+//! # The stage protocol (also for `exec` stages)
+//!
+//! The launcher ([`super::launcher`]) starts a stage as
+//!
+//! ```text
+//! PROGRAM --graph FILE --stage NAME --run RUN_ID [--set stage.param=value]... [--trace]
+//!         [--param key=value]... [--input PORT=SERVICE]...
+//! ```
+//!
+//! with the environment `FACETRACK_RUN_ID`, `FACETRACK_STAGE` and `FACETRACK_GRAPH`.
+//! `--set` are the run's overrides (every process validates the same graph); `--param`
+//! and `--input` spell out the stage's parameters and the iceoryx2 service of each linked
+//! input, so that an `exec` stage never has to read RON. A stage creates all its ports,
+//! then prints the line `ready` on stdout; at exit a built-in stage prints one line
+//! `profile {json}` ([`StageProfile`]). Every other stdout or stderr line is shown to the
+//! user prefixed with the stage's name. The run ends when the capture has seen every
+//! frame come back on its `done` input and requests the run's shutdown
+//! ([`IpcNode::request_shutdown`]); a stage woken by it between frames exits 0.
+//!
+//! # Waiting
+//!
+//! Each input that a stage waits on has its own [`Waiter`] (the input and the shutdown
+//! event), so a stage blocked on one input is never woken by traffic on another — an
+//! idle CCA stage does not wake for the other stages' patches. No polling anywhere.
+//!
+//! # Frame 0
+//!
+//! Every model-side stage builds its person from the init file of the graph's CCA stages
+//! (the `init` parameter, identical for all of them) and the size of frame 0: the CCA
+//! stages train their SFI on frame 0 (an unfused one reads it from the frame service that
+//! feeds its patch-warp, then stops reading frames), reference-update takes the frame-0
+//! references ([`Tracker::reference_sfi`], bit-identical to the trained ones), patch-warp
+//! its camera.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::str::FromStr;
+
+use thiserror::Error;
+
+use super::inprocess::{read_init, stage_model, str_param, PipelineError};
+use super::ipc::{
+    FrameMeta, FrameSubscriber, IpcError, IpcNode, Message, PixelFormat as WirePixelFormat,
+    Publisher, RunId, ServiceConfig, ShutdownReason, Subscriber, Waiter, Wake,
+};
+use super::messages::{
+    format_code, monotonic_ns, FinalStateMsg, PatchMsg, RefUpdateMsg, StateMsg, LINEAGE_CAPTURE,
+    LINEAGE_REQUEST, LINEAGE_SINK, N_LINEAGE,
+};
+use super::profile::{ProfileError, Recorder, StageProfile};
+use super::stages::{
+    sfi_of_kind, Capture, CcaStage, FrameInput, Pacing, PatchWarp, Person, ReferenceUpdate, Sink,
+    StageError,
+};
+use crate::graph::{GraphError, StageSource, ValidGraph, ValidStage, Value};
+use crate::io::init::Init;
+use crate::track::{Tracker, TrackerConfig};
+
+/// The line a stage prints on stdout once all its ports exist.
+pub const READY_LINE: &str = "ready";
+/// The prefix of the line with the stage's [`StageProfile`] (JSON), printed at exit.
+pub const PROFILE_PREFIX: &str = "profile ";
+
+/// Errors of a stage process.
+#[derive(Debug, Error)]
+pub enum ProcessError {
+    /// The command line is wrong.
+    #[error("{0}")]
+    Args(String),
+    /// The graph is invalid.
+    #[error(transparent)]
+    Graph(#[from] GraphError),
+    /// The transport failed.
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    /// The stage logic failed.
+    #[error(transparent)]
+    Stage(#[from] StageError),
+    /// An init or model file could not be read.
+    #[error(transparent)]
+    Setup(#[from] PipelineError),
+    /// Profiling failed.
+    #[error(transparent)]
+    Profile(#[from] ProfileError),
+    /// The run was interrupted (SIGINT / SIGTERM, or another stage failed) while this
+    /// stage was waiting for `what`.
+    #[error("interrupted ({reason:?}) while waiting for {what}")]
+    Interrupted {
+        /// Why.
+        reason: ShutdownReason,
+        /// What the stage was waiting for.
+        what: String,
+    },
+}
+
+/// The command line of a stage process (see the module documentation).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StageArgs {
+    /// The graph file.
+    pub graph: PathBuf,
+    /// The run's overrides, `stage.param=value`.
+    pub sets: Vec<String>,
+    /// This stage's name in the graph.
+    pub stage: String,
+    /// The run.
+    pub run: RunId,
+    /// Keep per-message events for the Chrome trace.
+    pub trace: bool,
+}
+
+impl StageArgs {
+    /// Parses the arguments after the program name. `--param` and `--input` (meant for
+    /// `exec` stages) are accepted and ignored: a built-in stage reads the graph.
+    pub fn parse<I: IntoIterator<Item = String>>(args: I) -> Result<Self, ProcessError> {
+        let usage =
+            "usage: --graph FILE --stage NAME --run RUN_ID [--set stage.param=value]... [--trace]";
+        let mut graph = None;
+        let mut stage = None;
+        let mut run = None;
+        let mut sets = Vec::new();
+        let mut trace = false;
+        let mut it = args.into_iter();
+        while let Some(a) = it.next() {
+            let mut value = |name: &str| {
+                it.next()
+                    .ok_or_else(|| ProcessError::Args(format!("{name} needs a value; {usage}")))
+            };
+            match a.as_str() {
+                "--graph" => graph = Some(PathBuf::from(value("--graph")?)),
+                "--stage" => stage = Some(value("--stage")?),
+                "--run" => {
+                    let v = value("--run")?;
+                    run = Some(
+                        RunId::from_str(&v)
+                            .map_err(|e| ProcessError::Args(format!("--run {v}: {e}; {usage}")))?,
+                    )
+                }
+                "--set" => sets.push(value("--set")?),
+                "--param" | "--input" => {
+                    value(&a)?;
+                }
+                "--trace" => trace = true,
+                other => {
+                    return Err(ProcessError::Args(format!(
+                        "unknown argument `{other}`; {usage}"
+                    )))
+                }
+            }
+        }
+        let missing = |n: &str| ProcessError::Args(format!("missing {n}; {usage}"));
+        Ok(Self {
+            graph: graph.ok_or_else(|| missing("--graph"))?,
+            sets,
+            stage: stage.ok_or_else(|| missing("--stage"))?,
+            run: run.ok_or_else(|| missing("--run"))?,
+            trace,
+        })
+    }
+}
+
+/// The `main` of a stage executable whose built-in kinds are `kinds` (e.g. `pose-cca`
+/// and `pose-cca-fused`): parses the arguments, runs the stage, prints its profile, and
+/// exits 0 on a clean end, 130 when interrupted, 1 on an error (printed on stderr).
+pub fn stage_main(kinds: &[&str]) -> ExitCode {
+    quiet_iceoryx2();
+    let args = match StageArgs::parse(std::env::args().skip(1)) {
+        Ok(a) => a,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    match run_stage(&args, kinds) {
+        Ok(profile) => {
+            let line = serde_json::to_string(&profile).unwrap_or_default();
+            let mut out = std::io::stdout().lock();
+            let _ = writeln!(out, "{PROFILE_PREFIX}{line}");
+            let _ = out.flush();
+            ExitCode::SUCCESS
+        }
+        Err(ProcessError::Interrupted { reason, what }) => {
+            eprintln!("stopped: interrupted ({reason:?}) while waiting for {what}");
+            ExitCode::from(130)
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// iceoryx2 logs errors only (its warning that no config file was loaded is expected),
+/// unless `IOX2_LOG_LEVEL` says otherwise.
+pub fn quiet_iceoryx2() {
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
+}
+
+/// The iceoryx2 limits of output `stage.port`, as derived from the graph.
+pub fn service_config(graph: &ValidGraph, stage: &str, port: &str) -> ServiceConfig {
+    let max_nodes = graph.limits.max_nodes;
+    match graph.limits.service(stage, port) {
+        Some(l) => ServiceConfig {
+            max_publishers: l.publishers.max(1),
+            max_subscribers: l.subscribers.max(1),
+            max_loans: l.loans.max(1),
+            buffer_size: l.buffer.max(1),
+            history: l.history.min(l.buffer.max(1)),
+            max_nodes,
+        },
+        None => ServiceConfig {
+            max_nodes,
+            ..ServiceConfig::default()
+        },
+    }
+}
+
+/// Runs stage `args.stage` of the graph until the run ends; returns its profile.
+pub fn run_stage(args: &StageArgs, kinds: &[&str]) -> Result<StageProfile, ProcessError> {
+    let graph = crate::graph::load_with_overrides(&args.graph, &args.sets)?;
+    let stage = graph
+        .stage(&args.stage)
+        .ok_or_else(|| {
+            ProcessError::Args(format!(
+                "{}: no stage called `{}` (stages: {})",
+                graph.file,
+                args.stage,
+                graph
+                    .stages
+                    .iter()
+                    .map(|s| s.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ))
+        })?
+        .clone();
+    let kind = stage.kind_name().to_string();
+    if !kinds.contains(&kind.as_str()) {
+        return Err(ProcessError::Args(format!(
+            "stage `{}` is of kind `{kind}`; this program runs {}",
+            stage.name,
+            kinds.join(", ")
+        )));
+    }
+    let node = IpcNode::new(args.run, &stage.name, graph.limits.max_nodes)?;
+    let removed = node.startup_cleanup();
+    if removed.removed > 0 {
+        eprintln!("removed the resources of {} dead node(s)", removed.removed);
+    }
+    let precision = graph.graph.profiling.histogram_precision;
+    let rec = Recorder::new(&stage.name, &kind, precision, args.trace)?;
+    let ctx = Ctx {
+        graph: &graph,
+        stage: &stage,
+        node: &node,
+        run: args.run,
+    };
+    let t0 = monotonic_ns();
+    let rec = match kind.as_str() {
+        "capture" => capture(&ctx, rec)?,
+        "patch-warp" => patch_warp(&ctx, rec)?,
+        "reference-update" => reference_update(&ctx, rec)?,
+        "sink" => sink(&ctx, rec)?,
+        k if sfi_of_kind(k).is_some() => cca(&ctx, rec, k.ends_with("-fused"))?,
+        other => {
+            return Err(ProcessError::Args(format!(
+                "no built-in process for kind `{other}`"
+            )))
+        }
+    };
+    Ok(rec.finish(monotonic_ns().saturating_sub(t0)))
+}
+
+/// What every stage body needs.
+struct Ctx<'a> {
+    graph: &'a ValidGraph,
+    stage: &'a ValidStage,
+    node: &'a IpcNode,
+    run: RunId,
+}
+
+impl Ctx<'_> {
+    fn name(&self) -> &str {
+        &self.stage.name
+    }
+
+    fn publisher<T: Message>(&self, port: &str) -> Result<Publisher<T>, ProcessError> {
+        let cfg = service_config(self.graph, &self.stage.name, port);
+        Ok(self.node.publisher::<T>(port, &cfg)?)
+    }
+
+    /// Subscribers to every link into input `port`, with each link's source stage.
+    fn subscribers<T: Message>(
+        &self,
+        port: &str,
+    ) -> Result<Vec<(String, Subscriber<T>)>, ProcessError> {
+        let mut subs = Vec::new();
+        for l in self.graph.links_to(&self.stage.name, port) {
+            let cfg = service_config(self.graph, &l.from.stage, &l.from.port);
+            subs.push((
+                l.from.stage.clone(),
+                self.node
+                    .subscriber::<T>(&l.from.stage, &l.from.port, &cfg)?,
+            ));
+        }
+        Ok(subs)
+    }
+
+    /// The one subscriber of input `port` (the validator allows one link unless `many`).
+    fn subscriber<T: Message>(&self, port: &str) -> Result<Option<Subscriber<T>>, ProcessError> {
+        Ok(self
+            .subscribers::<T>(port)?
+            .into_iter()
+            .next()
+            .map(|(_, s)| s))
+    }
+
+    fn required<T: Message>(&self, port: &str) -> Result<Subscriber<T>, ProcessError> {
+        self.subscriber(port)?
+            .ok_or_else(|| StageError::Protocol(format!("input `{port}` is not linked")).into())
+    }
+
+    fn frame_subscriber_of(
+        &self,
+        stage: &str,
+        port: &str,
+    ) -> Result<FrameSubscriber, ProcessError> {
+        let cfg = service_config(self.graph, stage, port);
+        Ok(self.node.frame_subscriber(stage, port, &cfg)?)
+    }
+
+    fn frames(&self, port: &str) -> Result<FrameSubscriber, ProcessError> {
+        let l = self
+            .graph
+            .links_to(&self.stage.name, port)
+            .next()
+            .ok_or_else(|| StageError::Protocol(format!("input `{port}` is not linked")))?;
+        self.frame_subscriber_of(&l.from.stage, &l.from.port)
+    }
+
+    /// The name of link `from -> this.port`, for hop latencies.
+    fn link_name(&self, from: &str, port: &str) -> String {
+        self.graph
+            .links_to(&self.stage.name, port)
+            .find(|l| l.from.stage == from)
+            .map(|l| {
+                format!(
+                    "{}.{} -> {}.{}",
+                    l.from.stage, l.from.port, l.to.stage, l.to.port
+                )
+            })
+            .unwrap_or_else(|| format!("{from} -> {}.{port}", self.stage.name))
+    }
+
+    /// The person the graph tracks: the init file of its CCA stages (all the same) and
+    /// the model of this stage, with the camera for frames of `width`×`height`.
+    fn person(&self, width: usize, height: usize) -> Result<Person, ProcessError> {
+        let init = self.graph_init()?;
+        let mut models = std::collections::HashMap::new();
+        let model = stage_model(&self.stage.name, &self.stage.params, &mut models)?;
+        Ok(Person::new(model, init, width, height))
+    }
+
+    fn graph_init(&self) -> Result<Init, ProcessError> {
+        let mut first: Option<(&ValidStage, Init)> = None;
+        for s in &self.graph.stages {
+            if !matches!(&s.source, StageSource::Kind(k) if sfi_of_kind(k.name).is_some()) {
+                continue;
+            }
+            let init = read_init(&s.name, &s.params)?;
+            match &first {
+                None => first = Some((s, init)),
+                Some((f, i)) if *i != init => {
+                    return Err(StageError::Protocol(format!(
+                        "the init file of `{}` differs from that of `{}`: the stages must track one person",
+                        s.name, f.name
+                    ))
+                    .into())
+                }
+                Some(_) => {}
+            }
+        }
+        first.map(|(_, i)| i).ok_or_else(|| {
+            StageError::Protocol(
+                "the graph has no CCA stage (whose `init` names the person)".into(),
+            )
+            .into()
+        })
+    }
+
+    fn config(&self) -> TrackerConfig {
+        let mut c = TrackerConfig::default();
+        if let Some(n) = self.stage.params.get("iterations").and_then(Value::as_int) {
+            c.iterations = n.max(1) as usize;
+        }
+        if let Some(a) = self.stage.params.get("alpha").and_then(Value::as_f64) {
+            c.alpha = a;
+        }
+        c
+    }
+
+    fn ready(&self) {
+        let mut out = std::io::stdout().lock();
+        let _ = writeln!(out, "{READY_LINE}");
+        let _ = out.flush();
+    }
+}
+
+/// An input that can be read without blocking: typed messages and frames.
+trait Inbound {
+    /// What it delivers.
+    type Item;
+    /// The next queued item, or `None`.
+    fn take(&self) -> Result<Option<Self::Item>, IpcError>;
+}
+
+impl<T: Message> Inbound for Subscriber<T> {
+    type Item = T;
+    fn take(&self) -> Result<Option<T>, IpcError> {
+        self.receive()
+    }
+}
+
+impl Inbound for FrameSubscriber {
+    type Item = super::ipc::Frame;
+    fn take(&self) -> Result<Option<super::ipc::Frame>, IpcError> {
+        self.receive()
+    }
+}
+
+/// Blocks until `input` has an item; returns it with the time waited (ns). `Ok(None)`:
+/// the run's shutdown was requested (a clean end when the caller is between frames).
+/// Interrupts are errors.
+fn next<I: Inbound>(
+    input: &I,
+    waiter: &Waiter,
+    what: &str,
+) -> Result<Option<(I::Item, u64)>, ProcessError> {
+    let t = monotonic_ns();
+    loop {
+        if let Some(v) = input.take()? {
+            return Ok(Some((v, monotonic_ns().saturating_sub(t))));
+        }
+        match waiter.wait_until(None)? {
+            Wake::Ready(_) | Wake::Deadline => {}
+            Wake::Shutdown(ShutdownReason::Requested) => return Ok(None),
+            Wake::Shutdown(reason) => {
+                return Err(ProcessError::Interrupted {
+                    reason,
+                    what: what.to_string(),
+                })
+            }
+        }
+    }
+}
+
+/// A message that must arrive: shutdown while waiting for it is an error.
+fn must<T>(v: Option<T>, what: &str) -> Result<T, ProcessError> {
+    v.ok_or_else(|| ProcessError::Interrupted {
+        reason: ShutdownReason::Requested,
+        what: what.to_string(),
+    })
+}
+
+/// The transport latency of a state-like message: now minus its latest lineage stamp.
+fn hop_ns(lineage: &[u64; N_LINEAGE]) -> Option<u64> {
+    let last = lineage.iter().copied().max().unwrap_or(0);
+    (last > 0).then(|| monotonic_ns().saturating_sub(last))
+}
+
+fn str_of<'a>(params: &'a BTreeMap<String, Value>, name: &str) -> Option<&'a str> {
+    str_param(params, name)
+}
+
+// ---------------------------------------------------------------------------------------
+// capture
+// ---------------------------------------------------------------------------------------
+
+fn capture(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
+    let p = &ctx.stage.params;
+    let input = PathBuf::from(str_of(p, "input").unwrap_or_default());
+    let pacing = match str_of(p, "pacing") {
+        Some("realtime") => Pacing::Realtime,
+        _ => Pacing::AsFastAsPossible,
+    };
+    let max_frames = p
+        .get("max_frames")
+        .and_then(Value::as_int)
+        .map(|m| m.max(1) as u64);
+    let window = p
+        .get("max_in_flight")
+        .and_then(Value::as_int)
+        .unwrap_or(2)
+        .max(1) as u64;
+    let mut cap = Capture::open(&input, ctx.run.0, max_frames, pacing)?;
+    let cfg = service_config(ctx.graph, ctx.name(), "frames");
+    let publisher = ctx.node.frame_publisher("frames", &cfg, 640 * 480)?;
+    let done = ctx.subscriber::<FinalStateMsg>("done")?.ok_or_else(|| {
+        StageError::Protocol(
+            "input `done` is not linked: between processes the capture must see the final \
+             states come back to pace itself; add the link (\"sink.final\", \"capture.done\")"
+                .into(),
+        )
+    })?;
+    let waiter = Waiter::new()?;
+    let _w1 = waiter.watch(&done)?;
+    let _w2 = waiter.watch_shutdown(ctx.node)?;
+    ctx.ready();
+
+    let mut sent = 0u64;
+    let mut finished = 0u64; // frames whose final state came back
+    let mut dropped = 0u64;
+    let ended = |what: &str| ProcessError::Interrupted {
+        reason: ShutdownReason::Requested,
+        what: what.to_string(),
+    };
+    loop {
+        // Back-pressure: at most `window` frames in flight (realtime pacing drops instead).
+        let mut wait_ns = 0;
+        while pacing == Pacing::AsFastAsPossible && sent - finished >= window {
+            let (m, w) = next(&done, &waiter, "a final state on `done`")?
+                .ok_or_else(|| ended("a final state on `done`"))?;
+            wait_ns += w;
+            take_done(ctx, &m, &mut finished, &mut rec)?;
+        }
+        while let Some(m) = done.receive()? {
+            take_done(ctx, &m, &mut finished, &mut rec)?;
+        }
+        let start = monotonic_ns();
+        let Some(frame) = cap.next_frame()? else {
+            break;
+        };
+        if sent - finished >= window {
+            dropped += 1;
+            continue;
+        }
+        let f = &frame.frame;
+        let format = WirePixelFormat::from_code(format_code(f.format)).ok_or_else(|| {
+            StageError::Protocol(format!("unsupported pixel format {:?}", f.format))
+        })?;
+        let sample = publisher.loan(f.data.len())?.write_from_slice(&f.data)?;
+        sample.send(FrameMeta {
+            t_capture_ns: frame.header.t_capture_ns,
+            width: f.width as u32,
+            height: f.height as u32,
+            stride: f.stride as u32,
+            format,
+        })?;
+        rec.record("frame", sent, wait_ns, start, monotonic_ns());
+        sent += 1;
+    }
+    // The end of the input: wait for every frame to come back, then end the run.
+    while finished < sent {
+        let (m, _) = next(&done, &waiter, "the last final states")?
+            .ok_or_else(|| ended("the last final states"))?;
+        take_done(ctx, &m, &mut finished, &mut rec)?;
+    }
+    if dropped > 0 {
+        eprintln!("realtime pacing dropped {dropped} frame(s) the pipeline could not take");
+    }
+    rec.set_frames(sent);
+    ctx.node.request_shutdown()?;
+    Ok(rec)
+}
+
+/// One final state back on capture's `done`: they come in frame order.
+fn take_done(
+    ctx: &Ctx<'_>,
+    msg: &FinalStateMsg,
+    finished: &mut u64,
+    rec: &mut Recorder,
+) -> Result<(), ProcessError> {
+    msg.validate(ctx.run.0).map_err(StageError::from)?;
+    // No hop latency here: the capture reads `done` when it is about to decode, so the
+    // age of a message says nothing about the transport.
+    rec.count_received(1);
+    if msg.state.seq != *finished {
+        return Err(StageError::Protocol(format!(
+            "final state of frame {} came back when frame {finished} was expected",
+            msg.state.seq
+        ))
+        .into());
+    }
+    *finished += 1;
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------
+// patch-warp
+// ---------------------------------------------------------------------------------------
+
+fn patch_warp(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
+    let frames = ctx.frames("frames")?;
+    let requests = ctx.subscribers::<StateMsg>("requests")?;
+    let patches = ctx.publisher::<PatchMsg>("patches")?;
+    // The SFI of each requester.
+    let mut sfis = Vec::new();
+    for (from, _) in &requests {
+        let kind = ctx.graph.stage(from).map(|s| s.kind_name()).unwrap_or("");
+        sfis.push(sfi_of_kind(kind).ok_or_else(|| {
+            StageError::Protocol(format!(
+                "requests from `{from}` (kind `{kind}`): only CCA stages request patches"
+            ))
+        })?);
+    }
+    let links: Vec<String> = requests
+        .iter()
+        .map(|(from, _)| ctx.link_name(from, "requests"))
+        .collect();
+    let w_frames = Waiter::new()?;
+    let _f1 = w_frames.watch(&frames)?;
+    let _f2 = w_frames.watch_shutdown(ctx.node)?;
+    let w_req = Waiter::new()?;
+    let mut _watches = Vec::new();
+    for (_, s) in &requests {
+        _watches.push(w_req.watch(s)?);
+    }
+    _watches.push(w_req.watch_shutdown(ctx.node)?);
+    ctx.ready();
+
+    let Some((mut held, _)) = next(&frames, &w_frames, "frame 0")? else {
+        return Ok(rec);
+    };
+    rec.count_received(1);
+    let person = ctx.person(held.width() as usize, held.height() as usize)?;
+    let mut pw = PatchWarp::new(&person, TrackerConfig::default(), ctx.run.0)?;
+    let mut out = PatchMsg::zeroed();
+    'serve: loop {
+        let t_wait = monotonic_ns();
+        let mut any = false;
+        for (i, (_, sub)) in requests.iter().enumerate() {
+            while let Some(req) = sub.receive()? {
+                any = true;
+                let start = monotonic_ns();
+                rec.count_received(1);
+                let sent = req.lineage[LINEAGE_REQUEST];
+                if sent > 0 {
+                    rec.record_hop(&links[i], start.saturating_sub(sent));
+                }
+                // Frames come in order and requests never go back in time: keep the
+                // newest frame only.
+                while held.seq() < req.seq {
+                    drop(held);
+                    let Some((f, _)) = next(&frames, &w_frames, &format!("frame {}", req.seq))?
+                    else {
+                        break 'serve;
+                    };
+                    rec.count_received(1);
+                    held = f;
+                }
+                let header = pw.warp_into(sfis[i], &req, &held, &mut out.values)?;
+                out.header = header;
+                patches.send(*out)?;
+                rec.record(
+                    "request",
+                    req.seq,
+                    start.saturating_sub(t_wait),
+                    start,
+                    monotonic_ns(),
+                );
+            }
+        }
+        if any {
+            continue;
+        }
+        match w_req.wait_until(None)? {
+            Wake::Ready(_) | Wake::Deadline => {}
+            Wake::Shutdown(ShutdownReason::Requested) => break,
+            Wake::Shutdown(reason) => {
+                return Err(ProcessError::Interrupted {
+                    reason,
+                    what: "a patch request".into(),
+                })
+            }
+        }
+    }
+    Ok(rec)
+}
+
+// ---------------------------------------------------------------------------------------
+// CCA stages
+// ---------------------------------------------------------------------------------------
+
+/// The frame service an unfused CCA stage trains from: the one feeding the patch-warp
+/// its requests go to.
+fn training_frames(ctx: &Ctx<'_>) -> Result<FrameSubscriber, ProcessError> {
+    for l in ctx.graph.links_from(ctx.name(), "requests") {
+        if let Some(f) = ctx.graph.links_to(&l.to.stage, "frames").next() {
+            return ctx.frame_subscriber_of(&f.from.stage, &f.from.port);
+        }
+    }
+    Err(StageError::Protocol(
+        "cannot find frame 0 to train on: link `requests` to a patch-warp stage whose `frames` is linked"
+            .into(),
+    )
+    .into())
+}
+
+fn cca(ctx: &Ctx<'_>, mut rec: Recorder, fused: bool) -> Result<Recorder, ProcessError> {
+    let k = sfi_of_kind(ctx.stage.kind_name()).unwrap_or(0);
+    let (state_from, states) = ctx
+        .subscribers::<StateMsg>("state")?
+        .into_iter()
+        .next()
+        .ok_or_else(|| StageError::Protocol("input `state` is not linked".into()))?;
+    let state_link = ctx.link_name(&state_from, "state");
+    let references = ctx.subscriber::<RefUpdateMsg>("reference")?;
+    let frames = if fused {
+        Some(ctx.frames("frames")?)
+    } else {
+        None
+    };
+    let training = if fused {
+        None
+    } else {
+        Some(training_frames(ctx)?)
+    };
+    let patches = if fused {
+        None
+    } else {
+        Some(ctx.required::<PatchMsg>("patches")?)
+    };
+    let out = ctx.publisher::<StateMsg>("state")?;
+    let requests = if fused {
+        None
+    } else {
+        Some(ctx.publisher::<StateMsg>("requests")?)
+    };
+    let w_state = Waiter::new()?;
+    let _s1 = w_state.watch(&states)?;
+    let _s2 = w_state.watch_shutdown(ctx.node)?;
+    let w_ref = Waiter::new()?;
+    let _r1 = references.as_ref().map(|r| w_ref.watch(r)).transpose()?;
+    let _r2 = w_ref.watch_shutdown(ctx.node)?;
+    let w_frames = Waiter::new()?;
+    let _f1 = frames.as_ref().map(|f| w_frames.watch(f)).transpose()?;
+    let _f2 = w_frames.watch_shutdown(ctx.node)?;
+    let w_train = Waiter::new()?;
+    let t1 = training.as_ref().map(|f| w_train.watch(f)).transpose()?;
+    let t2 = w_train.watch_shutdown(ctx.node)?;
+    let w_patch = Waiter::new()?;
+    let _p1 = patches.as_ref().map(|p| w_patch.watch(p)).transpose()?;
+    let _p2 = w_patch.watch_shutdown(ctx.node)?;
+    ctx.ready();
+
+    let got = match (&frames, &training) {
+        (Some(f), _) => next(f, &w_frames, "frame 0")?,
+        (None, Some(t)) => next(t, &w_train, "frame 0")?,
+        (None, None) => None,
+    };
+    let Some((frame0, _)) = got else {
+        return Ok(rec);
+    };
+    rec.count_received(1);
+    let person = ctx.person(frame0.width() as usize, frame0.height() as usize)?;
+    let view0 = frame0.checked_view().map_err(StageError::from)?;
+    let mut stage = CcaStage::train(k, &person, &view0, ctx.config(), ctx.run.0)?;
+    // An unfused stage needed frame 0 only: stop reading frames.
+    let mut held = if fused { Some(frame0) } else { None };
+    drop((t1, t2));
+    drop(training);
+    while let Some((state, wait_ns)) = next(&states, &w_state, "a state")? {
+        rec.count_received(1);
+        if let Some(h) = hop_ns(&state.lineage) {
+            rec.record_hop(&state_link, h);
+        }
+        while let Some(seq) = stage.reference_needed(state.seq) {
+            match &references {
+                Some(r) => {
+                    let (m, _) = must(
+                        next(r, &w_ref, &format!("the reference update of frame {seq}"))?,
+                        "a reference update",
+                    )?;
+                    rec.count_received(1);
+                    // Every CCA stage sees every SFI's update: apply only its own.
+                    if m.header.sfi as usize == k {
+                        stage
+                            .on_reference_parts(&m.header, m.values().map_err(StageError::from)?)?;
+                    }
+                }
+                None => {
+                    // Without a reference link the frame-0 reference is kept.
+                    let header = super::messages::RefUpdateHeader {
+                        run_id: state.run_id,
+                        seq,
+                        sfi: k as u32,
+                        len: 0,
+                        alpha: 1.0,
+                        _pad: 0,
+                    };
+                    stage.on_reference_parts(&header, &[])?;
+                }
+            }
+        }
+        let start = monotonic_ns();
+        let result = if let Some(frames) = &frames {
+            while held.as_ref().is_none_or(|f| f.seq() < state.seq) {
+                // Return the old sample before taking the next.
+                drop(held.take());
+                let (f, _) = must(
+                    next(frames, &w_frames, &format!("frame {}", state.seq))?,
+                    "a frame",
+                )?;
+                rec.count_received(1);
+                held = Some(f);
+            }
+            let frame = held.as_ref().ok_or_else(|| {
+                StageError::Protocol(format!("frame {} did not arrive", state.seq))
+            })?;
+            stage.on_state_fused(state, frame)?
+        } else {
+            let (patches, requests) = match (&patches, &requests) {
+                (Some(p), Some(r)) => (p, r),
+                _ => unreachable!("unfused stages have both ports"),
+            };
+            let rec_ref = &mut rec;
+            stage.on_state_with(state, |mut req| {
+                req.lineage[LINEAGE_REQUEST] = monotonic_ns();
+                requests
+                    .send(req)
+                    .map_err(|e| StageError::Protocol(e.to_string()))?;
+                loop {
+                    let got = next(patches, &w_patch, "a patch")
+                        .map_err(|e| StageError::Protocol(e.to_string()))?;
+                    let (p, _) = got.ok_or_else(|| {
+                        StageError::Protocol("the run ended while a patch was expected".into())
+                    })?;
+                    rec_ref.count_received(1);
+                    // Every CCA stage sees every patch: skip the other SFIs'.
+                    if p.header.sfi as usize == k {
+                        return Ok(Box::new(p));
+                    }
+                }
+            })?
+        };
+        out.send(result)?;
+        rec.record("state", state.seq, wait_ns, start, monotonic_ns());
+    }
+    Ok(rec)
+}
+
+// ---------------------------------------------------------------------------------------
+// reference-update
+// ---------------------------------------------------------------------------------------
+
+fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
+    let frames = ctx.frames("frames")?;
+    let (state_from, states) = ctx
+        .subscribers::<StateMsg>("state")?
+        .into_iter()
+        .next()
+        .ok_or_else(|| StageError::Protocol("input `state` is not linked".into()))?;
+    let state_link = ctx.link_name(&state_from, "state");
+    let seeds = ctx.publisher::<StateMsg>("state")?;
+    let finals = ctx.publisher::<FinalStateMsg>("final")?;
+    let refs = ctx.publisher::<RefUpdateMsg>("reference")?;
+    let w_frames = Waiter::new()?;
+    let _f1 = w_frames.watch(&frames)?;
+    let _f2 = w_frames.watch_shutdown(ctx.node)?;
+    let w_state = Waiter::new()?;
+    let _s1 = w_state.watch(&states)?;
+    let _s2 = w_state.watch_shutdown(ctx.node)?;
+    ctx.ready();
+
+    let Some((frame0, _)) = next(&frames, &w_frames, "frame 0")? else {
+        return Ok(rec);
+    };
+    rec.count_received(1);
+    let person = ctx.person(frame0.width() as usize, frame0.height() as usize)?;
+    let view0 = frame0.checked_view().map_err(StageError::from)?;
+    let config = ctx.config();
+    let sfis = (0..config.sfis.len())
+        .map(|k| {
+            Tracker::reference_sfi(
+                &person.model,
+                &view0,
+                &person.b0(),
+                &person.init.shape_units,
+                person.camera,
+                config.clone(),
+                k,
+            )
+        })
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(StageError::from)?;
+    let mut ru = ReferenceUpdate::new(
+        person.tracker(config, sfis).map_err(StageError::from)?,
+        ctx.run.0,
+    );
+    finals.send(ru.init_final(frame0.header()))?;
+    drop(frame0);
+    let mut msg = RefUpdateMsg::zeroed();
+    loop {
+        let Some((frame, wait_ns)) = next(&frames, &w_frames, "the next frame")? else {
+            break;
+        };
+        rec.count_received(1);
+        let start = monotonic_ns();
+        seeds.send(ru.seed(frame.header())?)?;
+        let (state, _) = must(
+            next(
+                &states,
+                &w_state,
+                &format!("the state of frame {}", frame.seq()),
+            )?,
+            "a state",
+        )?;
+        rec.count_received(1);
+        if let Some(h) = hop_ns(&state.lineage) {
+            rec.record_hop(&state_link, h);
+        }
+        let out = ru.on_state(state, &frame)?;
+        for r in &out.references {
+            msg.header = r.header;
+            let n = r.data.len().min(msg.values.len());
+            msg.values[..n].copy_from_slice(&r.data[..n]);
+            refs.send(*msg)?;
+        }
+        finals.send(out.final_state)?;
+        rec.record("frame", frame.seq(), wait_ns, start, monotonic_ns());
+    }
+    Ok(rec)
+}
+
+// ---------------------------------------------------------------------------------------
+// sink
+// ---------------------------------------------------------------------------------------
+
+fn sink(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
+    let p = &ctx.stage.params;
+    let out = PathBuf::from(str_of(p, "out").unwrap_or_default());
+    let jsonl = p.get("jsonl").and_then(Value::as_bool).unwrap_or(false);
+    let (from, finals) = ctx
+        .subscribers::<FinalStateMsg>("final")?
+        .into_iter()
+        .next()
+        .ok_or_else(|| StageError::Protocol("input `final` is not linked".into()))?;
+    let link = ctx.link_name(&from, "final");
+    let republish = ctx.publisher::<FinalStateMsg>("final")?;
+    // Between processes the vertex columns come from the message (f32).
+    let mut sink = Sink::create(&out, jsonl, None)?;
+    let w = Waiter::new()?;
+    let _w1 = w.watch(&finals)?;
+    let _w2 = w.watch_shutdown(ctx.node)?;
+    ctx.ready();
+    while let Some((mut m, wait_ns)) = next(&finals, &w, "a final state")? {
+        rec.count_received(1);
+        let start = monotonic_ns();
+        m.validate(ctx.run.0).map_err(StageError::from)?;
+        if let Some(h) = hop_ns(&m.state.lineage) {
+            rec.record_hop(&link, h);
+        }
+        sink.on_final(&m)?;
+        m.state.lineage[LINEAGE_SINK] = monotonic_ns();
+        let cap = m.state.lineage[LINEAGE_CAPTURE];
+        if cap > 0 && m.state.seq > 0 {
+            rec.record_e2e(m.state.lineage[LINEAGE_SINK].saturating_sub(cap));
+        }
+        republish.send(m)?;
+        rec.record("final", m.state.seq, wait_ns, start, monotonic_ns());
+    }
+    rec.set_frames(sink.rows());
+    sink.finish()?;
+    Ok(rec)
+}

@@ -1,0 +1,5 @@
+//! The `reference-update` stage process: a thin main over
+//! [`facetrack::pipeline::process`], which documents the command line and the protocol.
+fn main() -> std::process::ExitCode {
+    facetrack::pipeline::process::stage_main(&["reference-update"])
+}
