@@ -2,7 +2,9 @@
 //! the per-frame states of `facetrack track` and of the in-process graphs (the
 //! seven-stage `pipelines/in-process.ron` with patch-warp, and the fused
 //! `pipelines/fused.ron`) agree to 1e-5 on every parameter of every frame, and
-//! states.csv has one line per input frame. A missing init file is one clear error.
+//! states.csv has one line per input frame; so do the seven-process and fused graphs run
+//! one process per stage, and the Rust (UDP) and Python custom sinks plugged into a live
+//! pipeline receive every final state. A missing init file is one clear error.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -227,4 +229,111 @@ fn seven_process_graph_matches_the_library() {
 #[test]
 fn fused_multi_process_graph_matches_the_library() {
     check_multi_process("pipelines/fused.ron", "mp-fused");
+}
+
+/// Checks that the JSON lines a custom sink produced carry the pose of every row of
+/// states.csv: `rot(v)` and `trans(v)` read a line's rotation (degrees) and translation.
+fn check_sink_lines(
+    lines: &[serde_json::Value],
+    states: &[StateRow],
+    rot: impl Fn(&serde_json::Value) -> [f64; 3],
+    trans: impl Fn(&serde_json::Value) -> [f64; 3],
+) {
+    assert_eq!(lines.len(), states.len(), "one line per frame");
+    for (v, s) in lines.iter().zip(states) {
+        assert_eq!(v["frame"].as_u64(), Some(s.frame), "{v}");
+        let (r, t) = (rot(v), trans(v));
+        for i in 0..3 {
+            assert!(
+                (r[i].to_radians() - s.state[i]).abs() < 1e-9,
+                "frame {}: {v}",
+                s.frame
+            );
+            assert!(
+                (t[i] - s.state[3 + i]).abs() < 1e-9,
+                "frame {}: {v}",
+                s.frame
+            );
+        }
+    }
+}
+
+fn triple(v: &serde_json::Value) -> [f64; 3] {
+    [0, 1, 2].map(|i| v[i].as_f64().unwrap())
+}
+
+#[test]
+fn rust_udp_sink_gets_every_final_state_of_a_live_pipeline() {
+    let r = reference();
+    let out = tmp("udp");
+    let socket = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    socket
+        .set_read_timeout(Some(std::time::Duration::from_secs(120)))
+        .unwrap();
+    let address = socket.local_addr().unwrap();
+    let receiver = std::thread::spawn(move || {
+        let mut lines = Vec::new();
+        let mut buf = vec![0u8; 65536];
+        while lines.len() < FRAMES {
+            let n = socket.recv(&mut buf).expect("a datagram");
+            lines.push(serde_json::from_slice::<serde_json::Value>(&buf[..n]).unwrap());
+        }
+        lines
+    });
+    let text = run_ok(
+        run_cmd("pipelines/custom-sink.ron", r, &out)
+            .arg("--set")
+            .arg(format!("udp-sink.address={address}")),
+    );
+    assert!(
+        text.contains(&format!(
+            "udp-sink: {FRAMES} datagrams to {address}, 0 frames missed"
+        )),
+        "{text}"
+    );
+    let lines = receiver.join().unwrap();
+    let states = read_states(&out.join("states.csv")).unwrap();
+    check_sink_lines(
+        &lines,
+        &states,
+        |v| triple(&v["rotation_deg"]),
+        |v| triple(&v["translation"]),
+    );
+}
+
+#[test]
+fn python_sink_gets_every_final_state_of_a_live_pipeline() {
+    let python = root().join("target/py/bin/python3");
+    assert!(
+        std::env::var_os("FACETRACK_PYTHON").is_some() || python.exists(),
+        "{} is missing: run tools/setup-python (tools/test does) to make the venv with \
+         the iceoryx2 PyPI package",
+        python.display()
+    );
+    let r = reference();
+    let out = tmp("py");
+    let jsonl = out.join("py-sink.jsonl");
+    let text = run_ok(
+        run_cmd("pipelines/python-sink.ron", r, &out)
+            .arg("--set")
+            .arg(format!("py-sink.out={}", jsonl.display())),
+    );
+    assert!(
+        text.contains(&format!("python-sink: {FRAMES} frames")),
+        "{text}"
+    );
+    assert!(text.contains("[py-sink] frame 25 tracked"), "{text}");
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&jsonl)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let states = read_states(&out.join("states.csv")).unwrap();
+    let p = |v: &serde_json::Value, k: &str| v["pose"][k].as_f64().unwrap();
+    check_sink_lines(
+        &lines,
+        &states,
+        |v| [p(v, "rx_deg"), p(v, "ry_deg"), p(v, "rz_deg")],
+        |v| [p(v, "tx"), p(v, "ty"), p(v, "tz")],
+    );
 }

@@ -120,7 +120,9 @@ pub use catalogue::{Direction, KindSpec, MessageType, ParamSpec, ParamType, Port
 pub use dot::to_dot;
 pub use error::{GraphError, Location, Problem};
 pub use limits::{Limits, ServiceLimits};
-pub use validate::{Endpoint, Port, ResolvedLink, StageSource, ValidGraph, ValidStage};
+pub use validate::{
+    resolve_exec, stage_dir, Endpoint, Port, ResolvedLink, StageSource, ValidGraph, ValidStage,
+};
 
 /// A whole graph file, as written.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

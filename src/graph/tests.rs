@@ -14,6 +14,13 @@ const FUSED: &str = include_str!("../../pipelines/fused.ron");
 const CUSTOM_SINK: &str = include_str!("../../pipelines/custom-sink.ron");
 const MODULE_SOURCE: &str = include_str!("mod.rs");
 
+/// custom-sink.ron with its udp-sink at a path relative to the graph's folder.
+fn relative_sink() -> String {
+    let bare = "exec: \"facetrack-udp-sink\"";
+    assert!(CUSTOM_SINK.contains(bare), "custom-sink.ron names {bare}");
+    CUSTOM_SINK.replacen(bare, "exec: \"../target/release/udp-sink\"", 1)
+}
+
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
@@ -96,7 +103,7 @@ fn default_graph_parses() {
             "sink"
         ]
     );
-    assert_eq!(g.links.len(), 16);
+    assert_eq!(g.links.len(), 17);
     assert!(g.links.iter().all(|l| !l.from.stage.is_empty()));
     // Defaults are filled in, given values kept.
     let capture = g.stage("capture").expect("capture");
@@ -151,7 +158,7 @@ fn custom_sink_validates_next_to_its_executable() {
     let repo = temp_dir("custom-sink");
     let file = repo.join("pipelines/custom-sink.ron");
     std::fs::create_dir_all(file.parent().expect("parent")).expect("mkdir");
-    std::fs::write(&file, CUSTOM_SINK).expect("write");
+    std::fs::write(&file, relative_sink()).expect("write");
     write_executable(&repo.join("target/release/udp-sink"));
     let g = load(&file).expect("custom-sink.ron");
     let udp = g.stage("udp-sink").expect("udp-sink");
@@ -163,10 +170,10 @@ fn custom_sink_validates_next_to_its_executable() {
         udp.params.get("address"),
         Some(&Value::String("127.0.0.1:9000".into()))
     );
-    // sink.final: the udp-sink link plus one external subscriber.
+    // sink.final: the udp-sink and capture.done links plus two external subscribers.
     assert_eq!(
         g.limits.service("sink", "final").expect("svc").subscribers,
-        2
+        4
     );
     let _ = std::fs::remove_dir_all(&repo);
 }
@@ -397,13 +404,42 @@ fn missing_required_parameter() {
 }
 
 #[test]
+fn bare_exec_names_are_looked_up_next_to_the_program_then_in_path() {
+    let dir = crate::graph::stage_dir();
+    let name = format!("facetrack-test-exec-{}", std::process::id());
+    let here = dir.join(&name);
+    write_executable(&here);
+    let base = Path::new("/nonexistent");
+    assert_eq!(crate::graph::resolve_exec(Path::new(&name), base), here);
+    let _ = std::fs::remove_file(&here);
+    // In PATH: `sh` exists on every machine this runs on.
+    let sh = crate::graph::resolve_exec(Path::new("sh"), base);
+    assert!(
+        sh.is_absolute() && sh.ends_with("sh") && sh.is_file(),
+        "{}",
+        sh.display()
+    );
+    // Missing: reported where a built stage would be.
+    assert_eq!(
+        crate::graph::resolve_exec(Path::new("no-such-stage-xyz"), base),
+        dir.join("no-such-stage-xyz")
+    );
+    // Paths with a folder stay relative to the graph.
+    assert_eq!(
+        crate::graph::resolve_exec(Path::new("bin/x"), base),
+        base.join("bin/x")
+    );
+}
+
+#[test]
 fn exec_that_does_not_exist() {
     let dir = temp_dir("exec-missing");
-    let e = parse_err_at(CUSTOM_SINK, &dir.join("pipelines/custom-sink.ron"));
+    let text = relative_sink();
+    let e = parse_err_at(&text, &dir.join("pipelines/custom-sink.ron"));
     let shown = e.to_string();
     assert_eq!(
         e.line(),
-        Some(line_of(CUSTOM_SINK, "exec: \"../target")),
+        Some(line_of(&text, "exec: \"../target")),
         "{shown}"
     );
     assert!(
@@ -429,12 +465,9 @@ fn exec_that_is_not_executable() {
     {
         use std::os::unix::fs::PermissionsExt;
         std::fs::set_permissions(&bin, std::fs::Permissions::from_mode(0o644)).expect("chmod");
-        let e = parse_err_at(CUSTOM_SINK, &file);
-        assert_eq!(
-            e.line(),
-            Some(line_of(CUSTOM_SINK, "exec: \"../target")),
-            "{e}"
-        );
+        let text = relative_sink();
+        let e = parse_err_at(&text, &file);
+        assert_eq!(e.line(), Some(line_of(&text, "exec: \"../target")), "{e}");
         assert!(e.to_string().contains("is not an executable file"), "{e}");
         assert!(e.hint().expect("hint").contains("chmod +x"));
     }
@@ -626,8 +659,8 @@ fn limit_override_below_what_the_graph_needs() {
     check(
         &e,
         line_of(&text, "max_subscribers: 2"),
-        "limit `max_subscribers` = 2 is too small: the graph needs at least 3",
-        "raise it to at least 3",
+        "limit `max_subscribers` = 2 is too small: the graph needs at least 5",
+        "raise it to at least 5",
     );
 }
 
@@ -760,7 +793,8 @@ fn limits_of_the_default_graph() {
     let frames = svc("capture", "frames");
     assert_eq!(frames.service, "facetrack/capture/frames");
     assert_eq!(frames.message, MessageType::Frame);
-    assert_eq!(frames.subscribers, 2);
+    // patch-warp and reference-update, plus the three unfused CCA stages reading frame 0.
+    assert_eq!(frames.subscribers, 5);
     assert_eq!(frames.publishers, 1);
     assert_eq!(frames.loans, 2);
     assert_eq!(
@@ -776,16 +810,17 @@ fn limits_of_the_default_graph() {
     assert_eq!(svc("pose-cca", "requests").subscribers, 1);
     assert_eq!(svc("reference-update", "reference").subscribers, 3);
     assert_eq!(svc("reference-update", "state").history, 1);
-    // FinalState outputs: links + 1 external subscriber.
-    assert_eq!(svc("reference-update", "final").subscribers, 2);
-    assert_eq!(svc("sink", "final").subscribers, 1);
+    // FinalState outputs: links + 2 external subscribers.
+    assert_eq!(svc("reference-update", "final").subscribers, 3);
+    assert_eq!(svc("sink", "final").subscribers, 3);
+    assert_eq!(svc("reference-update", "reference").buffer, 3);
     assert_eq!(svc("sink", "final").buffer, 8);
     // Unconnected outputs still get a service.
     assert_eq!(svc("mouth-cca", "requests").subscribers, 1);
     assert_eq!(l.services.len(), 12);
-    assert_eq!(l.max_subscribers(), 3);
+    assert_eq!(l.max_subscribers(), 5);
     assert_eq!(l.max_publishers(), 2);
-    assert_eq!(l.max_nodes, 7 + 1 + 1);
+    assert_eq!(l.max_nodes, 7 + 2 + 1);
 }
 
 #[test]

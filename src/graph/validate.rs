@@ -411,11 +411,7 @@ fn validate_stage(
                     many: d.direction == Direction::In && d.many,
                 });
             }
-            let path = if exec.is_absolute() {
-                exec.clone()
-            } else {
-                base_dir.join(exec)
-            };
+            let path = resolve_exec(exec, base_dir);
             check_exec(&path).map_err(|missing| {
                 let shown = path.display().to_string();
                 let (problem, hint) = if missing {
@@ -426,8 +422,10 @@ fn validate_stage(
                         },
                         format!(
                             "a relative exec path is relative to the graph file's folder ({}); \
-                             build the program first or fix the path",
-                            base_dir.display()
+                             a bare program name is looked up in {} and then in PATH; build \
+                             the program first or fix the path",
+                            base_dir.display(),
+                            stage_dir().display()
                         ),
                     )
                 } else {
@@ -461,6 +459,43 @@ fn validate_stage(
             ),
         )),
     }
+}
+
+/// The folder of the built-in stage executables (`facetrack-<kind>`): `FACETRACK_STAGE_DIR`,
+/// else the folder of the running program.
+pub fn stage_dir() -> PathBuf {
+    if let Some(d) = std::env::var_os("FACETRACK_STAGE_DIR") {
+        return PathBuf::from(d);
+    }
+    std::env::current_exe()
+        .ok()
+        .and_then(|p| p.parent().map(Path::to_path_buf))
+        .unwrap_or_else(|| PathBuf::from("."))
+}
+
+/// Where an `exec` path points: an absolute path as is; a bare program name (no `/`) in
+/// [`stage_dir`] (next to `facetrack`, where `cargo build` puts the shipped custom stages),
+/// then in `PATH`; any other relative path against the graph file's folder.
+pub fn resolve_exec(exec: &Path, base_dir: &Path) -> PathBuf {
+    if exec.is_absolute() {
+        return exec.to_path_buf();
+    }
+    let bare = exec.components().count() == 1 && !exec.as_os_str().to_string_lossy().contains('/');
+    if bare {
+        let mut dirs = vec![stage_dir()];
+        if let Some(path) = std::env::var_os("PATH") {
+            dirs.extend(std::env::split_paths(&path));
+        }
+        if let Some(found) = dirs
+            .iter()
+            .map(|d| d.join(exec))
+            .find(|p| check_exec(p).is_ok())
+        {
+            return found;
+        }
+        return stage_dir().join(exec);
+    }
+    base_dir.join(exec)
 }
 
 /// `Err(true)`: does not exist; `Err(false)`: not an executable file.

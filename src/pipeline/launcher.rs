@@ -151,15 +151,9 @@ pub fn stage_executable(dir: &Path, kind: &str) -> PathBuf {
     ))
 }
 
-/// The folder of the built-in stage executables.
+/// The folder of the built-in stage executables (see [`crate::graph::stage_dir`]).
 pub fn default_stage_dir() -> PathBuf {
-    if let Some(d) = std::env::var_os("FACETRACK_STAGE_DIR") {
-        return PathBuf::from(d);
-    }
-    std::env::current_exe()
-        .ok()
-        .and_then(|p| p.parent().map(Path::to_path_buf))
-        .unwrap_or_else(|| PathBuf::from("."))
+    crate::graph::stage_dir()
 }
 
 enum Event {
@@ -527,13 +521,13 @@ fn handle(ev: Event, running: &mut [Option<Running>], st: &mut LoopState) {
         }
         Event::Stderr(i, line) => {
             let n = name(i, running);
-            if line.starts_with("error:") || line.starts_with("stopped:") {
-                if let Some(r) = running[i].as_mut() {
-                    r.last_error = line.clone();
-                }
-            }
-            if line.contains("No config file was loaded") {
+            if line.contains("No config file was loaded") || line.contains("Config::global_config")
+            {
                 return;
+            }
+            // The last line a stage wrote on stderr is the error shown if it fails.
+            if let Some(r) = running[i].as_mut() {
+                r.last_error = line.clone();
             }
             eprintln!("[{n}] {line}");
         }

@@ -276,6 +276,60 @@ pub fn run_stage(args: &StageArgs, kinds: &[&str]) -> Result<StageProfile, Proce
     Ok(rec.finish(monotonic_ns().saturating_sub(t0)))
 }
 
+/// What a custom stage written in Rust needs (see `stages/udp_sink.rs`): its command
+/// line, the graph, its node, and its linked inputs.
+pub struct CustomStage {
+    /// The command line.
+    pub args: StageArgs,
+    /// The run's graph (with the run's overrides).
+    pub graph: ValidGraph,
+    /// This stage's node.
+    pub node: IpcNode,
+}
+
+impl CustomStage {
+    /// Parses the process's arguments, loads the graph, checks that it names this stage,
+    /// and creates the stage's node.
+    pub fn start() -> Result<Self, ProcessError> {
+        quiet_iceoryx2();
+        let args = StageArgs::parse(std::env::args().skip(1))?;
+        let graph = crate::graph::load_with_overrides(&args.graph, &args.sets)?;
+        if graph.stage(&args.stage).is_none() {
+            return Err(ProcessError::Args(format!(
+                "{}: no stage called `{}`",
+                graph.file, args.stage
+            )));
+        }
+        let node = IpcNode::new(args.run, &args.stage, graph.limits.max_nodes)?;
+        Ok(Self { args, graph, node })
+    }
+
+    /// This stage's parameter `name` (as written in the graph, after overrides).
+    pub fn param(&self, name: &str) -> Option<&Value> {
+        self.graph.stage(&self.args.stage)?.params.get(name)
+    }
+
+    /// A subscriber to the output linked into this stage's input `port`.
+    pub fn subscriber<T: Message>(&self, port: &str) -> Result<Subscriber<T>, ProcessError> {
+        let l = self
+            .graph
+            .links_to(&self.args.stage, port)
+            .next()
+            .ok_or_else(|| StageError::Protocol(format!("input `{port}` is not linked")))?;
+        let cfg = service_config(&self.graph, &l.from.stage, &l.from.port);
+        Ok(self
+            .node
+            .subscriber::<T>(&l.from.stage, &l.from.port, &cfg)?)
+    }
+
+    /// Tells the launcher that every port exists.
+    pub fn ready(&self) {
+        let mut out = std::io::stdout().lock();
+        let _ = writeln!(out, "{READY_LINE}");
+        let _ = out.flush();
+    }
+}
+
 /// What every stage body needs.
 struct Ctx<'a> {
     graph: &'a ValidGraph,
@@ -412,7 +466,7 @@ impl Ctx<'_> {
 }
 
 /// An input that can be read without blocking: typed messages and frames.
-trait Inbound {
+pub trait Inbound {
     /// What it delivers.
     type Item;
     /// The next queued item, or `None`.
@@ -433,10 +487,11 @@ impl Inbound for FrameSubscriber {
     }
 }
 
-/// Blocks until `input` has an item; returns it with the time waited (ns). `Ok(None)`:
+/// Blocks until `input` has an item (`waiter` must watch it and the run's shutdown);
+/// returns it with the time waited (ns). `Ok(None)`:
 /// the run's shutdown was requested (a clean end when the caller is between frames).
 /// Interrupts are errors.
-fn next<I: Inbound>(
+pub fn next<I: Inbound>(
     input: &I,
     waiter: &Waiter,
     what: &str,
