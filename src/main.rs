@@ -69,6 +69,9 @@ enum Cmd {
         /// Candide-3 model file.
         #[arg(long)]
         model: Option<PathBuf>,
+        /// Output size WIDTHxHEIGHT (default 640x480; both even).
+        #[arg(long, value_parser = parse_size)]
+        size: Option<(usize, usize)>,
     },
     /// Compare states.csv with a ground truth gt.csv; prints a table, writes JSON.
     Eval {
@@ -149,6 +152,20 @@ enum Cmd {
         #[arg(long, value_name = "DIR")]
         profile: Option<PathBuf>,
     },
+    /// Pipeline benchmark: raw iceoryx2 ping-pong baseline, our per-hop overhead, and
+    /// end-to-end latency / throughput of the seven-process, fused and in-process graphs
+    /// on a preloaded 720x576 synthetic stream.
+    BenchPipeline {
+        /// Frames of the synthetic stream.
+        #[arg(long, default_value_t = 300)]
+        frames: usize,
+        /// Round trips per baseline message size.
+        #[arg(long, default_value_t = 2000)]
+        iterations: usize,
+        /// Working folder; the JSON report is written here too.
+        #[arg(long, default_value = "out/bench-pipeline")]
+        work: PathBuf,
+    },
     /// Speed table: warp, CCA update, per-frame tracking, training (medians).
     Bench {
         /// Write the JSON report here.
@@ -207,6 +224,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             background,
             seed,
             model,
+            size,
         } => {
             let samples = app::samples_dir();
             let s = app::synth_scenario(&app::SynthArgs {
@@ -217,6 +235,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 background,
                 model,
                 seed,
+                size,
             })?;
             println!(
                 "rendered {} frames\nwrote {}\nwrote {}\nwrote {}",
@@ -324,6 +343,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     profile_dir: profile.clone(),
                     stage_dir: None,
                     verbose: true,
+                    idle_probe: None,
                 };
                 let r = match facetrack::pipeline::launcher::launch(&graph, &opts) {
                     Err(facetrack::pipeline::launcher::LaunchError::Interrupted(reason)) => {
@@ -346,6 +366,23 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 }
             }
         }
+        Cmd::BenchPipeline {
+            frames,
+            iterations,
+            work,
+        } => {
+            let r = app::bench_pipeline::run(&app::bench_pipeline::BenchPipelineArgs {
+                frames,
+                iterations,
+                work: work.clone(),
+                root: std::env::current_dir()?,
+            })?;
+            print!("{}", app::bench_pipeline::format_table(&r));
+            let json = work.join("bench-pipeline.json");
+            std::fs::write(&json, serde_json::to_string_pretty(&r)? + "\n")
+                .with_context(|| format!("writing {}", json.display()))?;
+            println!("wrote {}", json.display());
+        }
         Cmd::Bench { json, runs, model } => {
             let r = app::bench::run(model.as_deref(), runs)?;
             print!("{}", app::bench::format_table(&r));
@@ -358,6 +395,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// Parses `WIDTHxHEIGHT`.
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let bad = || format!("`{s}`: expected WIDTHxHEIGHT with even sides, e.g. 720x576");
+    let (w, h) = s.split_once('x').ok_or_else(bad)?;
+    let (w, h): (usize, usize) = (w.parse().map_err(|_| bad())?, h.parse().map_err(|_| bad())?);
+    if w < 64 || h < 64 || w % 2 == 1 || h % 2 == 1 {
+        return Err(bad());
+    }
+    Ok((w, h))
 }
 
 /// A run stopped by Ctrl-C (exit status 130).

@@ -7,6 +7,7 @@
 //! - [`bench`]: `facetrack bench` — the speed table.
 
 pub mod bench;
+pub mod bench_pipeline;
 
 use std::path::{Path, PathBuf};
 
@@ -243,6 +244,8 @@ pub struct SynthArgs {
     pub model: Option<PathBuf>,
     /// Random seed.
     pub seed: u64,
+    /// Output size in pixels (default: the generator's 640x480).
+    pub size: Option<(usize, usize)>,
 }
 
 pub use crate::io::samples_dir;
@@ -356,6 +359,14 @@ pub fn synth_scenario(args: &SynthArgs) -> Result<SynthSummary, AppError> {
         seed: args.seed,
         frames: args.frames,
         ..crate::synth::SynthOptions::default()
+    };
+    let opts = match args.size {
+        Some((width, height)) => crate::synth::SynthOptions {
+            width,
+            height,
+            ..opts
+        },
+        None => opts,
     };
     std::fs::create_dir_all(&args.out).map_err(io_err(&args.out))?;
     let video = args.out.join("video.avi");

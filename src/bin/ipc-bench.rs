@@ -13,6 +13,7 @@ use facetrack::pipeline::bench_ipc::{
 };
 
 fn main() -> ExitCode {
+    facetrack::pipeline::process::quiet_iceoryx2();
     let args: Vec<String> = std::env::args().collect();
     if args.get(1).map(String::as_str) == Some(PEER_ARG) {
         return match run_peer(&args[2..]) {

@@ -3,7 +3,7 @@
 //!
 //! | kind | inputs | outputs | params |
 //! | --- | --- | --- | --- |
-//! | `capture` | `done: FinalState` (optional feedback) | `frames: Frame` | `input` Path (required), `pacing` Enum (`as-fast-as-possible`), `width`/`height` Int, `fps` Float, `max_frames` Int, `max_in_flight` Int (2) |
+//! | `capture` | `done: FinalState` (optional feedback) | `frames: Frame` | `input` Path (required), `pacing` Enum (`as-fast-as-possible`), `width`/`height` Int, `fps` Float, `max_frames` Int, `preload` Bool (false), `max_in_flight` Int (1) |
 //! | `patch-warp` | `frames: Frame`, `requests: State` (many) | `patches: Patch` | `model` Path |
 //! | `pose-cca`, `upper-face-cca`, `mouth-cca` | `state: State`, `patches: Patch`, `reference: RefUpdate` (optional) | `state: State`, `requests: State` | `model` Path, `init` Path (required), `trained` Path, `iterations` Int (5) |
 //! | `pose-cca-fused`, `upper-face-cca-fused`, `mouth-cca-fused` | `state: State`, `frames: Frame`, `reference: RefUpdate` (optional) | `state: State` | as the unfused kinds |
@@ -411,14 +411,21 @@ pub static KINDS: &[KindSpec] = &[
                 "stop after this many frames",
             ),
             param(
+                "preload",
+                ParamType::Bool,
+                ParamDefault::Bool(false),
+                "decode every frame before the run starts (benchmarks: decode excluded)",
+            ),
+            param(
                 "max_in_flight",
                 ParamType::Int {
                     min: Some(1),
                     max: Some(64),
                 },
-                ParamDefault::Int(2),
-                "frames published but not yet back on `done` (between processes); \
-                 realtime pacing drops a frame rather than exceed it",
+                ParamDefault::Int(1),
+                "frames published but not yet back on `done` (between processes; the next \
+                 frame is decoded meanwhile); realtime pacing drops a frame rather than \
+                 exceed it",
             ),
         ],
     },

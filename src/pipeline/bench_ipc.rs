@@ -207,10 +207,22 @@ fn bench_config() -> ServiceConfig {
 /// Runs every case of [`BenchCase::baseline`] in both modes with `iterations` round trips
 /// each (after a warm-up), spawning `exe` (this binary) as the peer.
 pub fn run_bench(exe: &Path, iterations: usize) -> Result<Vec<BenchRow>, IpcError> {
+    run_bench_cases(exe, iterations, &BenchCase::baseline(), GAP)
+}
+
+/// [`run_bench`] for `cases`, the ping side sleeping `gap` before each round trip (the
+/// wake-up cost grows with the time a process has slept: compare at the idle time of a
+/// pipeline stage).
+pub fn run_bench_cases(
+    exe: &Path,
+    iterations: usize,
+    cases: &[BenchCase],
+    gap: Duration,
+) -> Result<Vec<BenchRow>, IpcError> {
     let mut rows = Vec::new();
-    for case in BenchCase::baseline() {
-        let raw = run_side(exe, case, Mode::Raw, iterations)?;
-        let wrapped = run_side(exe, case, Mode::Wrapped, iterations)?;
+    for &case in cases {
+        let raw = run_side(exe, case, Mode::Raw, iterations, gap)?;
+        let wrapped = run_side(exe, case, Mode::Wrapped, iterations, gap)?;
         rows.push(BenchRow {
             case,
             raw,
@@ -234,6 +246,7 @@ fn run_side(
     case: BenchCase,
     mode: Mode,
     iterations: usize,
+    gap: Duration,
 ) -> Result<RttStats, IpcError> {
     let run = RunId::generate();
     let node = IpcNode::new(run, "bench-ping", 4)?;
@@ -270,7 +283,7 @@ fn run_side(
     }
     let mut hist = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3)
         .map_err(|e| bench_err(format!("histogram: {e}")))?;
-    let result = ports.exchange(case, total, Some(&mut hist));
+    let result = ports.exchange(case, total, Some(&mut hist), gap);
     if result.is_err() {
         let _ = child.kill();
     }
@@ -568,6 +581,7 @@ impl Ports {
         case: BenchCase,
         count: usize,
         mut hist: Option<&mut Histogram<u64>>,
+        gap: Duration,
     ) -> Result<(), IpcError> {
         let payload = vec![0x5au8; case.bytes()];
         let ping = hist.is_some();
@@ -576,7 +590,7 @@ impl Ports {
                 let mut next = p.prefill(&payload)?;
                 for seq in 0..count as u64 {
                     if ping {
-                        std::thread::sleep(GAP);
+                        std::thread::sleep(gap);
                     } else {
                         p.receive()?;
                     }
@@ -599,7 +613,7 @@ impl Ports {
                 let mut next = wrapped_prefill(p, &payload)?;
                 for seq in 0..count as u64 {
                     if ping {
-                        std::thread::sleep(GAP);
+                        std::thread::sleep(gap);
                     } else {
                         wrapped_receive(p)?;
                     }
@@ -644,7 +658,7 @@ pub fn run_peer(args: &[String]) -> Result<(), IpcError> {
     let ports = Ports::new(&node, run, case, mode, false)?;
     println!("READY");
     let _ = std::io::stdout().flush();
-    ports.exchange(case, count, None)
+    ports.exchange(case, count, None, GAP)
 }
 
 /// CPU time (user + system) of this process so far, from `/proc/self/stat`.

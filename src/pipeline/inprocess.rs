@@ -3,8 +3,10 @@
 //! receives only.
 //!
 //! Start-up: the runner opens the capture, reads frame 0, and each CCA stage trains its
-//! own SFI on it ([`CcaStage::train`], the three in parallel). Then every stage runs
-//! until its primary input closes: the capture closes at the end of the input, the
+//! own SFI on it ([`CcaStage::train`], the three in parallel). The capture keeps at most
+//! `max_in_flight` frames ahead of the final states coming back on its `done` input, as
+//! between processes. Then every stage runs until its primary input closes: the capture
+//! closes once the input has ended and every frame came back, the
 //! reference-update stage finds no next frame and stops seeding, and the closing
 //! cascades around the loop to the sink. Every frame is accounted for: the run fails
 //! unless the sink wrote exactly as many rows as the capture produced frames.
@@ -144,6 +146,8 @@ pub struct RunReport {
     pub track_s: f64,
     /// Median capture-to-final latency of the tracked frames, microseconds.
     pub latency_p50_us: f64,
+    /// 99th percentile capture-to-final latency of the tracked frames, microseconds.
+    pub latency_p99_us: f64,
     /// Per stage, in graph order.
     pub stages: Vec<StageReport>,
 }
@@ -348,20 +352,62 @@ pub(crate) fn str_param<'a>(params: &'a BTreeMap<String, Value>, name: &str) -> 
 /// The body of one stage thread.
 type Body = Box<dyn FnOnce(Ports) -> Result<Stats, PipelineError> + Send>;
 
-fn capture_body(mut cap: Capture) -> Body {
-    Box::new(move |ports: Ports| {
+/// With `done` linked, the capture keeps at most `window` frames ahead of the final
+/// states coming back, as between processes (a decoded frame waits for room; a
+/// preloaded one is taken only then); without it the bounded channels pace it.
+fn capture_body(mut cap: Capture, window: u64) -> Body {
+    Box::new(move |mut ports: Ports| {
         let mut st = Stats {
             messages: 1, // frame 0, read by the runner for training
             ..Stats::default()
         };
+        let done = ports.input("done");
+        let (mut sent, mut finished) = (1u64, 0u64);
+        // Takes the next final state off `done` (they come in frame order).
+        let take = |done: &Inbox, finished: &mut u64| -> Result<(), PipelineError> {
+            match done.recv() {
+                Some(Msg::Final(f)) if f.state.seq == *finished => {
+                    *finished += 1;
+                    Ok(())
+                }
+                Some(other) => Err(done.protocol(format!("unexpected {other:?}"))),
+                None => Err(done.closed()),
+            }
+        };
+        let preloaded = cap.is_preloaded();
         loop {
             let t = Instant::now();
-            let Some(f) = cap.next_frame().map_err(stage_err(&ports.stage))? else {
+            let mut f = if preloaded {
+                None
+            } else {
+                cap.next_frame().map_err(stage_err(&ports.stage))?
+            };
+            if !preloaded && f.is_none() {
+                break;
+            }
+            // Service time is the decode; the wait for room is not.
+            let service = t.elapsed();
+            if let Some(d) = done.as_ref() {
+                while sent - finished >= window {
+                    take(d, &mut finished)?;
+                }
+            }
+            if preloaded {
+                f = cap.next_frame().map_err(stage_err(&ports.stage))?;
+            }
+            let Some(f) = f else {
                 break;
             };
-            // Service time is the decode; the send may block on a full channel.
-            st.record(t);
+            st.messages += 1;
+            st.service.push(service);
             ports.send("frames", Msg::Frame(f))?;
+            sent += 1;
+        }
+        // Every frame's final state comes back before the capture stops listening.
+        if let Some(d) = done.as_ref() {
+            while finished < sent {
+                take(d, &mut finished)?;
+            }
         }
         Ok(st)
     })
@@ -666,6 +712,14 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
         .map(|m| m.max(1) as u64);
     let mut capture =
         Capture::open(&input, run_id, max_frames, pacing).map_err(stage_err(&cap_stage.name))?;
+    if cap_stage
+        .params
+        .get("preload")
+        .and_then(Value::as_bool)
+        .unwrap_or(false)
+    {
+        capture.preload().map_err(stage_err(&cap_stage.name))?;
+    }
     let frame0 = capture
         .next_frame()
         .map_err(stage_err(&cap_stage.name))?
@@ -754,7 +808,13 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
     let ru = ReferenceUpdate::new(ru_tracker, run_id);
 
     let mut bodies: Vec<Option<Body>> = (0..graph.stages.len()).map(|_| None).collect();
-    bodies[capture_i] = Some(capture_body(capture));
+    let window = cap_stage
+        .params
+        .get("max_in_flight")
+        .and_then(Value::as_int)
+        .unwrap_or(1)
+        .max(1) as u64;
+    bodies[capture_i] = Some(capture_body(capture, window));
     bodies[ref_i] = Some(reference_update_body(ru, frame0));
     bodies[sink_i] = Some(sink_body(sink, opts.final_subscriber.clone()));
     for ((i, _), stage) in cca.iter().zip(cca_stages) {
@@ -791,11 +851,6 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
         .collect();
     let mut senders: HashMap<(usize, String), Sender<Msg>> = HashMap::new();
     for l in &graph.links {
-        // The capture's `done` feedback paces it between processes; in process the
-        // bounded channels do.
-        if graph.stages[index[l.to.stage.as_str()]].kind_name() == "capture" {
-            continue;
-        }
         let (Some(&from), Some(&to)) = (
             index.get(l.from.stage.as_str()),
             index.get(l.to.stage.as_str()),
@@ -874,6 +929,7 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
         train_s,
         track_s,
         latency_p50_us: 0.0,
+        latency_p99_us: 0.0,
         stages: Vec::new(),
     };
     results.sort_by_key(|(i, _)| *i);
@@ -896,6 +952,7 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
             let mut lat: Vec<f64> = st.latencies.iter().map(|v| *v as f64 / 1e3).collect();
             lat.sort_by(f64::total_cmp);
             report.latency_p50_us = percentile(&lat, 0.5);
+            report.latency_p99_us = percentile(&lat, 0.99);
         }
         report.stages.push(StageReport {
             name: s.name.clone(),

@@ -124,6 +124,9 @@ pub struct LaunchOptions {
     pub stage_dir: Option<PathBuf>,
     /// Print progress and the stages' output on stderr.
     pub verbose: bool,
+    /// Before starting the capture, let the ready stages idle this long and measure the
+    /// CPU time each uses meanwhile ([`LaunchReport::idle_cpu`]).
+    pub idle_probe: Option<Duration>,
 }
 
 /// What a multi-process run did.
@@ -141,6 +144,16 @@ pub struct LaunchReport {
     pub wall_s: f64,
     /// The stages' stdout lines other than the protocol's (stage, line), in order.
     pub stdout_lines: Vec<(String, String)>,
+    /// With [`LaunchOptions::idle_probe`]: per stage (but the capture), the CPU time it
+    /// used while idle and waiting for frame 0, as a percentage of one core.
+    pub idle_cpu: Vec<(String, f64)>,
+}
+
+/// CPU time (user + system) of process `pid` so far, from /proc (USER_HZ = 100).
+fn cpu_of(pid: u32) -> Option<Duration> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let ns = super::profile::parse_proc_stat_cpu_ns(&stat)?;
+    Some(Duration::from_nanos(ns))
 }
 
 /// The executable of built-in `kind`: `facetrack-<kind without -fused>`.
@@ -355,11 +368,27 @@ pub fn launch(graph_path: &Path, opts: &LaunchOptions) -> Result<LaunchReport, L
         failure: None,
         verbose: opts.verbose,
     };
+    let mut idle_cpu = Vec::new();
     let result = (|| -> Result<(), LaunchError> {
         for i in (0..graph.stages.len()).filter(|&i| i != capture) {
             spawn(i, &mut running, &mut readers)?;
         }
         wait_ready(&rx, &mut running, &mut state, |i| i != capture)?;
+        if let Some(d) = opts.idle_probe {
+            let before: Vec<Option<Duration>> = running
+                .iter()
+                .map(|r| r.as_ref().and_then(|r| cpu_of(r.child.id())))
+                .collect();
+            std::thread::sleep(d);
+            for (r, b) in running.iter().zip(before) {
+                if let (Some(r), Some(b)) = (r, b) {
+                    if let Some(a) = cpu_of(r.child.id()) {
+                        let pct = 100.0 * (a.saturating_sub(b)).as_secs_f64() / d.as_secs_f64();
+                        idle_cpu.push((r.name.clone(), pct));
+                    }
+                }
+            }
+        }
         spawn(capture, &mut running, &mut readers)?;
         Ok(())
     })();
@@ -489,6 +518,7 @@ pub fn launch(graph_path: &Path, opts: &LaunchOptions) -> Result<LaunchReport, L
         profile,
         wall_s,
         stdout_lines: state.stdout_lines,
+        idle_cpu,
     })
 }
 

@@ -553,6 +553,9 @@ fn capture(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
         .unwrap_or(2)
         .max(1) as u64;
     let mut cap = Capture::open(&input, ctx.run.0, max_frames, pacing)?;
+    if p.get("preload").and_then(Value::as_bool).unwrap_or(false) {
+        cap.preload()?;
+    }
     let cfg = service_config(ctx.graph, ctx.name(), "frames");
     let publisher = ctx.node.frame_publisher("frames", &cfg, 640 * 480)?;
     let done = ctx.subscriber::<FinalStateMsg>("done")?.ok_or_else(|| {
@@ -574,26 +577,37 @@ fn capture(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
         reason: ShutdownReason::Requested,
         what: what.to_string(),
     };
+    // A decoded frame waits for room in the pipeline, so that decoding the next frame
+    // overlaps the tracking of the last; a preloaded frame is taken (and stamped) only
+    // once there is room.
+    let preloaded = p.get("preload").and_then(Value::as_bool).unwrap_or(false);
     loop {
+        let mut frame = if preloaded { None } else { cap.next_frame()? };
+        if !preloaded && frame.is_none() {
+            break;
+        }
         // Back-pressure: at most `window` frames in flight (realtime pacing drops instead).
-        let mut wait_ns = 0;
+        let t_wait = monotonic_ns();
         while pacing == Pacing::AsFastAsPossible && sent - finished >= window {
-            let (m, w) = next(&done, &waiter, "a final state on `done`")?
+            let (m, _) = next(&done, &waiter, "a final state on `done`")?
                 .ok_or_else(|| ended("a final state on `done`"))?;
-            wait_ns += w;
             take_done(ctx, &m, &mut finished, &mut rec)?;
         }
         while let Some(m) = done.receive()? {
             take_done(ctx, &m, &mut finished, &mut rec)?;
         }
-        let start = monotonic_ns();
-        let Some(frame) = cap.next_frame()? else {
+        let wait_ns = monotonic_ns().saturating_sub(t_wait);
+        if preloaded {
+            frame = cap.next_frame()?;
+        }
+        let Some(frame) = frame else {
             break;
         };
         if sent - finished >= window {
             dropped += 1;
             continue;
         }
+        let start = monotonic_ns();
         let f = &frame.frame;
         let format = WirePixelFormat::from_code(format_code(f.format)).ok_or_else(|| {
             StageError::Protocol(format!("unsupported pixel format {:?}", f.format))

@@ -207,6 +207,12 @@ pub struct StageProfile {
     pub wall_ns: u64,
     /// CPU time (user + system) of the process, ns, if `/proc/self/stat` was readable.
     pub cpu_ns: Option<u64>,
+    /// Start of the first recorded message, ns (0: none).
+    #[serde(default)]
+    pub first_ns: u64,
+    /// End of the last recorded message, ns (0: none).
+    #[serde(default)]
+    pub last_ns: u64,
 }
 
 impl StageProfile {
@@ -256,6 +262,8 @@ pub struct Recorder {
     max_events: usize,
     events: Vec<RawEvent>,
     events_dropped: u64,
+    first_ns: u64,
+    last_ns: u64,
 }
 
 fn histogram(precision: u8) -> Result<Histogram<u64>, ProfileError> {
@@ -297,6 +305,8 @@ impl Recorder {
             max_events: DEFAULT_MAX_EVENTS,
             events: Vec::new(),
             events_dropped: 0,
+            first_ns: 0,
+            last_ns: 0,
         };
         r.preallocate();
         Ok(r)
@@ -341,6 +351,10 @@ impl Recorder {
         put(&mut self.service, dur_ns);
         put(&mut self.wait, wait_ns);
         self.count += 1;
+        if self.first_ns == 0 {
+            self.first_ns = start_ns;
+        }
+        self.last_ns = self.last_ns.max(end_ns);
         if self.trace {
             self.keep(RawEvent {
                 label,
@@ -434,6 +448,8 @@ impl Recorder {
                 })
                 .collect(),
             events_dropped: self.events_dropped,
+            first_ns: self.first_ns,
+            last_ns: self.last_ns,
             wall_ns,
             cpu_ns: process_cpu_ns(),
         }
@@ -814,9 +830,21 @@ mod tests {
             e2e_us: None,
             events,
             events_dropped: 0,
+            first_ns: 0,
+            last_ns: 0,
             wall_ns: 0,
             cpu_ns: None,
         }
+    }
+
+    #[test]
+    fn first_and_last_times_span_the_recorded_messages() {
+        let mut r = Recorder::new("s", "k", 3, false).expect("recorder");
+        r.record("m", 0, 0, 1_000, 1_500);
+        r.record("m", 1, 0, 2_000, 2_700);
+        r.record("m", 2, 0, 1_800, 1_900);
+        let p = r.finish(10_000);
+        assert_eq!((p.first_ns, p.last_ns), (1_000, 2_700));
     }
 
     fn ev(label: &str, seq: u64, start_ns: u64, dur_ns: u64) -> Event {

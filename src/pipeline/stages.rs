@@ -267,6 +267,7 @@ pub struct Capture {
     max_frames: Option<u64>,
     pacing: Pacing,
     start: Option<Instant>,
+    preloaded: Option<std::collections::VecDeque<Frame>>,
 }
 
 impl Capture {
@@ -284,7 +285,24 @@ impl Capture {
             max_frames,
             pacing,
             start: None,
+            preloaded: None,
         })
+    }
+
+    /// Decodes every frame (up to `max_frames`) now, so that [`Capture::next_frame`]
+    /// then hands them out without decoding: benchmarks time the pipeline, not the
+    /// decoder. Capture times are taken when a frame is handed out. Returns the count.
+    pub fn preload(&mut self) -> Result<usize, StageError> {
+        let mut frames = std::collections::VecDeque::new();
+        while self.max_frames.is_none_or(|m| (frames.len() as u64) < m) {
+            match self.reader.read_gray()? {
+                Some(f) => frames.push_back(f),
+                None => break,
+            }
+        }
+        let n = frames.len();
+        self.preloaded = Some(frames);
+        Ok(n)
     }
 
     /// The next frame, `None` at the end of the input (or after `max_frames`).
@@ -302,7 +320,11 @@ impl Capture {
                 }
             }
         }
-        let Some(frame) = self.reader.read_gray()? else {
+        let next = match self.preloaded.as_mut() {
+            Some(frames) => frames.pop_front(),
+            None => self.reader.read_gray()?,
+        };
+        let Some(frame) = next else {
             return Ok(None);
         };
         let f = FrameRef::new(
@@ -313,6 +335,11 @@ impl Capture {
         );
         self.seq += 1;
         Ok(Some(f))
+    }
+
+    /// Whether [`Capture::preload`] was called.
+    pub fn is_preloaded(&self) -> bool {
+        self.preloaded.is_some()
     }
 
     /// Frames produced so far.

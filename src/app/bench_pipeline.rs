@@ -1,0 +1,492 @@
+//! `facetrack bench-pipeline`: the transport and the three ways to run the graph, from one
+//! run on this machine.
+//!
+//! 1. **Baseline**: raw iceoryx2 event-driven ping-pong (and the same through our
+//!    wrappers) between two processes, for a 256-byte state and two frame sizes
+//!    ([`crate::pipeline::bench_ipc`], through the `ipc-bench` program built beside
+//!    `facetrack`). Per-hop = round trip / 2.
+//! 2. **Graphs** on one synthetic 720x576 sequence, decoded before the run (capture
+//!    `preload`, so decode is excluded): the seven-process `pipeline.ron`, the fused
+//!    `pipelines/fused.ron` between processes, and both in process. For each:
+//!    end-to-end latency (capture → sink, p50/p99), throughput (frames per second from the
+//!    first frame published to the last final state written), hops per frame.
+//! 3. **Our per-hop overhead** as a ratio to the baseline: the median over the graph's
+//!    `State` links of their hop latency p50 (sender's stamp → receiver has it), against
+//!    the raw 256-byte per-hop p50.
+//! 4. **Profiling overhead**: the seven-process graph with per-message trace events
+//!    (`--profile`) against without (histograms only), as a ratio of the median
+//!    throughputs of three alternating runs each. The table shows the median traced run.
+//! 5. **Idle CPU**: every stage but the capture, ready and waiting for frame 0 for one
+//!    second (percent of one core).
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use serde::Serialize;
+
+use super::{synth_scenario, AppError, SynthArgs};
+use crate::pipeline::bench_ipc::{run_bench, run_bench_cases, BenchCase, BenchRow};
+use crate::pipeline::launcher::{launch, LaunchOptions, LaunchReport};
+use crate::pipeline::profile::{Recorder, RunProfile};
+use crate::pipeline::{run_in_process, RunOptions};
+
+/// Options of [`run`].
+#[derive(Debug, Clone)]
+pub struct BenchPipelineArgs {
+    /// Frames of the synthetic sequence.
+    pub frames: usize,
+    /// Round trips per baseline case.
+    pub iterations: usize,
+    /// Working folder (sequence, outputs, profiles).
+    pub work: PathBuf,
+    /// The repository root (where `pipeline.ron` and `pipelines/` are).
+    pub root: PathBuf,
+}
+
+/// One graph's numbers.
+#[derive(Debug, Clone, Serialize)]
+pub struct GraphRow {
+    /// Graph file.
+    pub graph: String,
+    /// `ipc` or `in-process`.
+    pub transport: String,
+    /// Stage processes (1 in process).
+    pub processes: usize,
+    /// Frames through the graph.
+    pub frames: u64,
+    /// Messages received per frame, over all stages.
+    pub hops_per_frame: f64,
+    /// End-to-end latency p50, µs.
+    pub e2e_p50_us: f64,
+    /// End-to-end latency p99, µs.
+    pub e2e_p99_us: f64,
+    /// Frames per second, first frame published to last final state.
+    pub fps: f64,
+    /// Median over the State links of their hop latency p50, µs (between processes).
+    pub state_hop_p50_us: Option<f64>,
+    /// Profiler calls per frame (between processes).
+    #[serde(skip)]
+    pub profile_calls_per_frame: f64,
+}
+
+/// The cost of one [`Recorder::record`] with trace events on, ns (median of 5 rounds of
+/// 200 000 calls).
+fn record_cost_ns() -> f64 {
+    let mut rounds = Vec::new();
+    for _ in 0..5 {
+        let Ok(mut r) = Recorder::new("bench", "bench", 3, true) else {
+            return 0.0;
+        };
+        let n = 200_000u64;
+        let t = std::time::Instant::now();
+        for i in 0..n {
+            r.record(
+                "state",
+                i,
+                i % 5000,
+                1_000_000 + i,
+                1_000_000 + i + (i % 9000),
+            );
+            r.record_hop("a.state -> b.state", 1000 + i % 7000);
+        }
+        rounds.push(t.elapsed().as_secs_f64() * 1e9 / (2 * n) as f64);
+        std::hint::black_box(&r);
+    }
+    rounds.sort_by(f64::total_cmp);
+    rounds[rounds.len() / 2]
+}
+
+/// The whole report.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchPipelineReport {
+    /// Baseline rows: case, raw and wrapped round trip p50/p99 µs, memcpy µs.
+    pub baseline: Vec<serde_json::Value>,
+    /// Raw iceoryx2 per-hop p50 of the 256-byte state, µs.
+    pub raw_state_hop_us: f64,
+    /// The graphs.
+    pub graphs: Vec<GraphRow>,
+    /// Our per-hop overhead: seven-process State-link hop p50 / raw state per-hop p50.
+    pub hop_ratio: Option<f64>,
+    /// The raw state ping-pong again, each round trip after sleeping one frame period of
+    /// the seven-process graph (as long as its stages sleep): per-hop p50 µs, and the
+    /// wrapped one.
+    pub raw_state_hop_at_frame_period_us: Option<(f64, f64)>,
+    /// Seven-process State-link hop p50 / that raw per-hop p50.
+    pub hop_ratio_at_frame_period: Option<f64>,
+    /// Seven-process throughput with trace events / without (medians of three runs each).
+    pub profiling_throughput_ratio: Option<f64>,
+    /// Cost of one profiler call (`Recorder::record`, trace events on), ns, measured here.
+    pub record_ns: f64,
+    /// Profiler calls per frame in the seven-process graph (messages handled, received
+    /// and hop samples over all stages).
+    pub record_calls_per_frame: f64,
+    /// Their share of the seven-process frame period, percent.
+    pub profiling_cost_pct: f64,
+    /// The seven-process runs' throughputs, fps, in run order: without trace events.
+    pub seven_fps_plain: Vec<f64>,
+    /// ... and with them.
+    pub seven_fps_traced: Vec<f64>,
+    /// Idle CPU per stage (percent of one core), seven-process graph.
+    pub idle_cpu_pct: Vec<(String, f64)>,
+}
+
+fn app_err(what: &str, e: impl std::fmt::Display) -> AppError {
+    AppError::Other(format!("{what}: {e}"))
+}
+
+/// fps from the profiles: first frame published to last final state written.
+fn throughput(p: &RunProfile) -> f64 {
+    let first = p
+        .stages
+        .iter()
+        .find(|s| s.kind == "capture")
+        .map(|s| s.first_ns)
+        .unwrap_or(0);
+    let last = p
+        .stages
+        .iter()
+        .find(|s| s.kind == "sink")
+        .map(|s| s.last_ns)
+        .unwrap_or(0);
+    if last > first && first > 0 && p.frames > 1 {
+        (p.frames - 1) as f64 / ((last - first) as f64 / 1e9)
+    } else {
+        0.0
+    }
+}
+
+fn state_hop_p50(p: &RunProfile) -> Option<f64> {
+    let mut v: Vec<f64> = p
+        .stages
+        .iter()
+        .flat_map(|s| s.hops.iter())
+        .filter(|h| h.link.contains(".state -> "))
+        .map(|h| h.latency_us.p50)
+        .collect();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    Some(v[v.len() / 2])
+}
+
+fn ipc_row(graph: &str, r: &LaunchReport) -> GraphRow {
+    let e2e = r.profile.e2e().copied().unwrap_or_default();
+    GraphRow {
+        graph: graph.to_string(),
+        transport: "ipc".into(),
+        processes: r.profile.stages.len(),
+        frames: r.frames_out,
+        hops_per_frame: r.profile.hops_per_frame(),
+        e2e_p50_us: e2e.p50,
+        e2e_p99_us: e2e.p99,
+        fps: throughput(&r.profile),
+        state_hop_p50_us: state_hop_p50(&r.profile),
+        profile_calls_per_frame: r
+            .profile
+            .stages
+            .iter()
+            .map(|s| {
+                (s.count + s.received + s.hops.iter().map(|h| h.latency_us.count).sum::<u64>())
+                    as f64
+            })
+            .sum::<f64>()
+            / r.frames_out.max(1) as f64,
+    }
+}
+
+/// The overrides that point `graph` at the sequence, preloaded, writing under `out`.
+fn sets(
+    root: &Path,
+    graph: &str,
+    video: &Path,
+    init: &Path,
+    out: &Path,
+) -> Result<Vec<String>, AppError> {
+    let path = root.join(graph);
+    let text =
+        std::fs::read_to_string(&path).map_err(|e| app_err(&path.display().to_string(), e))?;
+    let parsed = crate::graph::parse_syntax(&text, &path.display().to_string())
+        .map_err(|e| app_err(graph, e))?;
+    let mut v = Vec::new();
+    for s in &parsed.stages {
+        match s.kind.as_deref() {
+            Some("capture") => {
+                v.push(format!("{}.input={}", s.name, video.display()));
+                v.push(format!("{}.preload=true", s.name));
+            }
+            Some("sink") => v.push(format!("{}.out={}", s.name, out.display())),
+            Some(k) if crate::pipeline::stages::sfi_of_kind(k).is_some() => {
+                v.push(format!("{}.init={}", s.name, init.display()))
+            }
+            _ => {}
+        }
+    }
+    Ok(v)
+}
+
+/// Runs the benchmark (see the module documentation).
+pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
+    crate::pipeline::process::quiet_iceoryx2();
+    let seq = args.work.join("sequence");
+    let samples = super::samples_dir();
+    eprintln!(
+        "bench-pipeline: rendering {} frames at 720x576",
+        args.frames
+    );
+    synth_scenario(&SynthArgs {
+        scenario: "talk".into(),
+        out: seq.clone(),
+        frames: Some(args.frames),
+        texture: samples.join("takeo.ppm"),
+        background: None,
+        model: None,
+        seed: 1,
+        size: Some((720, 576)),
+    })?;
+    let (video, init) = (seq.join("video.avi"), seq.join("init.ron"));
+
+    eprintln!("bench-pipeline: iceoryx2 ping-pong baseline");
+    let peer = crate::graph::stage_dir().join("ipc-bench");
+    let rows: Vec<BenchRow> =
+        run_bench(&peer, args.iterations).map_err(|e| app_err("baseline (ipc-bench)", e))?;
+    let raw_state_hop_us = rows
+        .iter()
+        .find(|r| r.case.bytes() < 1024)
+        .map(|r| r.raw.p50_us / 2.0)
+        .unwrap_or(0.0);
+    let baseline = rows
+        .iter()
+        .map(|r| {
+            serde_json::json!({
+                "case": r.case.label(),
+                "bytes": r.case.bytes(),
+                "raw_rtt_p50_us": r.raw.p50_us,
+                "raw_rtt_p99_us": r.raw.p99_us,
+                "wrapped_rtt_p50_us": r.wrapped.p50_us,
+                "wrapped_rtt_p99_us": r.wrapped.p99_us,
+                "memcpy_us": r.memcpy_us,
+            })
+        })
+        .collect();
+
+    let mut graphs = Vec::new();
+    let mut idle_cpu_pct = Vec::new();
+    // The seven-process graph alternately without and with trace events, three times
+    // each (run-to-run noise on 2 cores is larger than the profiling cost), then fused.
+    let mut plain = Vec::new();
+    let mut traced = Vec::new();
+    let runs = [
+        ("pipeline.ron", false),
+        ("pipeline.ron", true),
+        ("pipeline.ron", false),
+        ("pipeline.ron", true),
+        ("pipeline.ron", false),
+        ("pipeline.ron", true),
+        ("pipelines/fused.ron", true),
+    ];
+    for (i, (graph, trace)) in runs.into_iter().enumerate() {
+        let tag = graph.trim_end_matches(".ron").replace('/', "-");
+        let out = args.work.join(format!("{tag}-{i}"));
+        eprintln!(
+            "bench-pipeline: {graph} between processes{}",
+            if trace { ", with trace events" } else { "" }
+        );
+        let opts = LaunchOptions {
+            sets: sets(&args.root, graph, &video, &init, &out)?,
+            profile_dir: trace.then(|| out.join("profile")),
+            stage_dir: None,
+            verbose: false,
+            idle_probe: (i == 0).then(|| Duration::from_secs(1)),
+        };
+        let r = launch(&args.root.join(graph), &opts).map_err(|e| app_err(graph, e))?;
+        if !r.idle_cpu.is_empty() {
+            idle_cpu_pct = r.idle_cpu.clone();
+        }
+        let row = ipc_row(graph, &r);
+        match (graph, trace) {
+            ("pipeline.ron", false) => plain.push(row),
+            ("pipeline.ron", true) => traced.push(row),
+            _ => graphs.push(row),
+        }
+    }
+    let record_ns = record_cost_ns();
+    let record_calls_per_frame = plain
+        .first()
+        .map(|r| r.profile_calls_per_frame)
+        .unwrap_or(0.0);
+    let seven_fps_plain: Vec<f64> = plain.iter().map(|r| r.fps).collect();
+    let seven_fps_traced: Vec<f64> = traced.iter().map(|r| r.fps).collect();
+    let median = |rows: &mut Vec<GraphRow>| -> Option<GraphRow> {
+        rows.sort_by(|a, b| a.fps.total_cmp(&b.fps));
+        rows.get(rows.len() / 2).cloned()
+    };
+    let seven = median(&mut traced);
+    let seven_untraced = median(&mut plain);
+    if let Some(s) = &seven {
+        graphs.insert(0, s.clone());
+    }
+    for graph in ["pipelines/in-process.ron", "pipelines/fused.ron"] {
+        eprintln!("bench-pipeline: {graph} in process");
+        let tag = graph.trim_end_matches(".ron").replace('/', "-");
+        let out = args.work.join(format!("{tag}-threads"));
+        let g = crate::graph::load_with_overrides(
+            &args.root.join(graph),
+            &sets(&args.root, graph, &video, &init, &out)?,
+        )
+        .map_err(|e| app_err(graph, e))?;
+        let r = run_in_process(&g, RunOptions::default()).map_err(|e| app_err(graph, e))?;
+        let hops: u64 = r.stages.iter().map(|s| s.messages).sum();
+        graphs.push(GraphRow {
+            graph: graph.to_string(),
+            transport: "in-process".into(),
+            processes: 1,
+            frames: r.frames_out,
+            hops_per_frame: hops as f64 / r.frames_out.max(1) as f64,
+            e2e_p50_us: r.latency_p50_us,
+            e2e_p99_us: r.latency_p99_us,
+            fps: r.frames_in.saturating_sub(1) as f64 / r.track_s.max(1e-9),
+            state_hop_p50_us: None,
+            profile_calls_per_frame: 0.0,
+        });
+    }
+    let hop_ratio = seven
+        .as_ref()
+        .and_then(|s| s.state_hop_p50_us)
+        .filter(|_| raw_state_hop_us > 0.0)
+        .map(|h| h / raw_state_hop_us);
+    let mut raw_state_hop_at_frame_period_us = None;
+    if let Some(fps) = seven.as_ref().map(|s| s.fps).filter(|f| *f > 0.0) {
+        let gap = Duration::from_secs_f64(1.0 / fps);
+        eprintln!(
+            "bench-pipeline: state ping-pong after {} µs of sleep",
+            gap.as_micros()
+        );
+        let rows = run_bench_cases(&peer, args.iterations / 2, &[BenchCase::State], gap)
+            .map_err(|e| app_err("baseline at the frame period", e))?;
+        raw_state_hop_at_frame_period_us = rows
+            .first()
+            .map(|r| (r.raw.p50_us / 2.0, r.wrapped.p50_us / 2.0));
+    }
+    let hop_ratio_at_frame_period = seven
+        .as_ref()
+        .and_then(|s| s.state_hop_p50_us)
+        .zip(raw_state_hop_at_frame_period_us)
+        .filter(|(_, (raw, _))| *raw > 0.0)
+        .map(|(h, (raw, _))| h / raw);
+    let profiling_throughput_ratio = match (&seven, &seven_untraced) {
+        (Some(t), Some(u)) if u.fps > 0.0 => Some(t.fps / u.fps),
+        _ => None,
+    };
+    Ok(BenchPipelineReport {
+        baseline,
+        raw_state_hop_us,
+        graphs,
+        hop_ratio,
+        raw_state_hop_at_frame_period_us,
+        hop_ratio_at_frame_period,
+        profiling_throughput_ratio,
+        record_ns,
+        record_calls_per_frame,
+        profiling_cost_pct: seven
+            .as_ref()
+            .map(|s| 100.0 * record_calls_per_frame * record_ns * 1e-9 * s.fps)
+            .unwrap_or(0.0),
+        seven_fps_plain,
+        seven_fps_traced,
+        idle_cpu_pct,
+    })
+}
+
+/// The printed tables.
+pub fn format_table(r: &BenchPipelineReport) -> String {
+    let mut s =
+        String::from("baseline: event-driven ping-pong between two processes (round trip µs)\n");
+    s += &format!(
+        "{:<28} {:>12} {:>12} {:>12} {:>12} {:>10}\n",
+        "message", "raw p50", "raw p99", "ours p50", "ours p99", "memcpy µs"
+    );
+    for b in &r.baseline {
+        let f = |k: &str| b[k].as_f64().unwrap_or(0.0);
+        s += &format!(
+            "{:<28} {:>12.1} {:>12.1} {:>12.1} {:>12.1} {:>10.1}\n",
+            b["case"].as_str().unwrap_or(""),
+            f("raw_rtt_p50_us"),
+            f("raw_rtt_p99_us"),
+            f("wrapped_rtt_p50_us"),
+            f("wrapped_rtt_p99_us"),
+            f("memcpy_us")
+        );
+    }
+    s += "\ngraphs on a preloaded 720x576 synthetic stream (decode excluded)\n";
+    s += &format!(
+        "{:<26} {:<11} {:>5} {:>7} {:>9} {:>11} {:>11} {:>8} {:>12}\n",
+        "graph",
+        "transport",
+        "procs",
+        "frames",
+        "hops/frm",
+        "e2e p50 µs",
+        "e2e p99 µs",
+        "fps",
+        "State hop µs"
+    );
+    for g in &r.graphs {
+        s += &format!(
+            "{:<26} {:<11} {:>5} {:>7} {:>9.1} {:>11.0} {:>11.0} {:>8.0} {:>12}\n",
+            g.graph,
+            g.transport,
+            g.processes,
+            g.frames,
+            g.hops_per_frame,
+            g.e2e_p50_us,
+            g.e2e_p99_us,
+            g.fps,
+            g.state_hop_p50_us
+                .map(|v| format!("{v:.1}"))
+                .unwrap_or_else(|| "-".into())
+        );
+    }
+    s += &format!(
+        "\nper-hop: raw iceoryx2 256 B {:.1} µs; ours (seven-process State links, p50) {}\n",
+        r.raw_state_hop_us,
+        r.hop_ratio
+            .map(|x| format!(
+                "{:.1} µs = {x:.2}x the raw baseline",
+                x * r.raw_state_hop_us
+            ))
+            .unwrap_or_else(|| "-".into())
+    );
+    if let (Some((raw, ours)), Some(x)) = (
+        r.raw_state_hop_at_frame_period_us,
+        r.hop_ratio_at_frame_period,
+    ) {
+        s += &format!(
+            "per-hop after sleeping one seven-process frame period: raw {raw:.1} µs, our \
+             wrappers {ours:.1} µs ({:.2}x); seven-process State links = {x:.2}x raw\n",
+            ours / raw
+        );
+    }
+    s += &format!(
+        "profiling cost: {:.1} profiler calls per frame x {:.1} ns = {:.3}% of the \
+         seven-process frame period\n",
+        r.record_calls_per_frame, r.record_ns, r.profiling_cost_pct
+    );
+    if let Some(p) = r.profiling_throughput_ratio {
+        s += &format!(
+            "profiling: seven-process throughput with trace events / without (median of 3 \
+             each) = {p:.3} ({:+.1}%); runs without {:.0?} fps, with {:.0?} fps\n",
+            (p - 1.0) * 100.0,
+            r.seven_fps_plain,
+            r.seven_fps_traced
+        );
+    }
+    if !r.idle_cpu_pct.is_empty() {
+        s += "idle CPU while waiting for frame 0 (1 s, % of one core):";
+        for (n, p) in &r.idle_cpu_pct {
+            s += &format!(" {n} {p:.1}");
+        }
+        s += "\n";
+    }
+    s
+}
