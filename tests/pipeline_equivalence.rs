@@ -14,7 +14,7 @@ use facetrack::io::states_csv::{read_states, StateRow};
 use facetrack::pipeline::{run_in_process, PipelineError, RunOptions};
 
 mod common;
-use common::{bin, run_ok, tmp, track_cmd};
+use common::{bin, run_err, run_ok, tmp, track_cmd};
 
 const FRAMES: usize = 60;
 
@@ -335,5 +335,115 @@ fn python_sink_gets_every_final_state_of_a_live_pipeline() {
         &states,
         |v| [p(v, "rx_deg"), p(v, "ry_deg"), p(v, "rz_deg")],
         |v| [p(v, "tx"), p(v, "ty"), p(v, "tz")],
+    );
+}
+
+/// The run id the launcher announces on stderr.
+fn run_id_of(stderr_line: &str) -> Option<facetrack::pipeline::ipc::RunId> {
+    let rest = stderr_line.strip_prefix("facetrack run: run ")?;
+    rest.split(',').next()?.parse().ok()
+}
+
+#[test]
+fn ctrl_c_stops_every_stage_and_leaves_no_shared_memory() {
+    use std::io::{BufRead, BufReader};
+    let r = reference();
+    let out = tmp("sigint");
+    let mut child = run_cmd("pipeline.ron", r, &out)
+        .args(["--set", "capture.pacing=realtime"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let reader = std::thread::spawn(move || {
+        let mut all = String::new();
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            if let Some(id) = run_id_of(&line) {
+                let _ = tx.send(id);
+            }
+            all += &line;
+            all += "\n";
+        }
+        all
+    });
+    let run = rx
+        .recv_timeout(std::time::Duration::from_secs(60))
+        .expect("the launcher announces its run id");
+    // Realtime pacing: 60 frames take 2.4 s; interrupt in the middle.
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    let alive = facetrack::pipeline::ipc::nodes_of_run(run).unwrap();
+    assert_eq!(alive.len(), 8, "seven stages and the launcher: {alive:?}");
+    // SAFETY: kill(2) with a valid pid and signal has no memory effects.
+    assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGINT) }, 0);
+    let status = child.wait().unwrap();
+    let text = reader.join().unwrap();
+    assert_eq!(status.code(), Some(130), "{text}");
+    assert!(text.contains("interrupted"), "{text}");
+    assert!(!text.contains("panicked"), "{text}");
+    let left = facetrack::pipeline::ipc::nodes_of_run(run).unwrap();
+    assert!(left.is_empty(), "nodes of run {run} left behind: {left:?}");
+    // The sink stopped between frames: states.csv holds whole rows only.
+    let states = read_states(&out.join("states.csv")).unwrap();
+    assert!(
+        !states.is_empty() && states.len() < FRAMES,
+        "{} rows",
+        states.len()
+    );
+}
+
+#[test]
+fn a_failing_stage_fails_the_run_naming_it_and_stops_the_others() {
+    let r = reference();
+    let out = tmp("fail");
+    let output = run_cmd("pipeline.ron", r, &out)
+        .args(["--set", "reference-update.model=/nonexistent/candide3.wfm"])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&output.stderr).to_string();
+    assert!(!output.status.success(), "{text}");
+    assert!(
+        text.contains("stage `reference-update` failed") && text.contains("candide3.wfm"),
+        "{text}"
+    );
+    assert!(!text.contains("panicked"), "{text}");
+    let run = text
+        .lines()
+        .find_map(run_id_of)
+        .expect("the launcher announces its run id");
+    let left = facetrack::pipeline::ipc::nodes_of_run(run).unwrap();
+    assert!(left.is_empty(), "nodes of run {run} left behind: {left:?}");
+}
+
+#[test]
+fn stages_that_load_a_saved_model_track_as_the_library() {
+    let r = reference();
+    let d = tmp("trained");
+    let model = d.join("talk.ftmodel");
+    run_ok(
+        track_cmd(&r.video, &r.init, &d.join("trk"))
+            .arg("--save-model")
+            .arg(&model),
+    );
+    let out = d.join("run");
+    let mut cmd = run_cmd("pipeline.ron", r, &out);
+    for stage in ["pose-cca", "upper-face-cca", "mouth-cca"] {
+        cmd.arg("--set")
+            .arg(format!("{stage}.trained={}", model.display()));
+    }
+    run_ok(&mut cmd);
+    let states = read_states(&out.join("states.csv")).unwrap();
+    max_delta(&r.states, &states);
+    // The file is really read: a missing one is the stage's error.
+    let missing = d.join("missing.ftmodel");
+    let err = run_err(
+        run_cmd("pipeline.ron", r, &d.join("run2"))
+            .arg("--set")
+            .arg(format!("mouth-cca.trained={}", missing.display())),
+    );
+    assert!(
+        err.contains("stage `mouth-cca` failed") && err.contains("missing.ftmodel"),
+        "{err}"
     );
 }

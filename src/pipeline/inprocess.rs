@@ -755,9 +755,16 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
         let handles: Vec<_> = (0..3)
             .map(|k| {
                 let (person, config, view0) = (&people[k], configs[k].clone(), &view0);
-                let name = graph.stages[cca[k].0].name.clone();
+                let stage = &graph.stages[cca[k].0];
+                let name = stage.name.clone();
+                let trained = str_param(&stage.params, "trained").map(PathBuf::from);
                 scope.spawn(move || {
-                    CcaStage::train(k, person, view0, config, run_id).map_err(stage_err(&name))
+                    match trained {
+                        // A saved model instead of training (its frame-0 references too).
+                        Some(path) => CcaStage::load(k, person, config, &path, run_id),
+                        None => CcaStage::train(k, person, view0, config, run_id),
+                    }
+                    .map_err(stage_err(&name))
                 })
             })
             .collect();

@@ -364,6 +364,32 @@ pub fn cleanup_dead_nodes(config: &Config) -> Result<CleanupReport, IpcError> {
     Ok(report)
 }
 
+/// The names of the iceoryx2 nodes (alive or dead) of run `run`: empty once every process
+/// of the run has ended cleanly.
+pub fn nodes_of_run(run: RunId) -> Result<Vec<String>, IpcError> {
+    use iceoryx2::node::NodeView;
+    let prefix = format!("{NAME_PREFIX}/{run}/");
+    let mut names = Vec::new();
+    Node::<ipc::Service>::list(&default_config(), |state| {
+        let details = match &state {
+            NodeState::Alive(v) => v.details().clone(),
+            NodeState::Dead(v) => v.details().clone(),
+            NodeState::Inaccessible(_) | NodeState::Undefined(_) => None,
+        };
+        if let Some(d) = details {
+            let name = d.name().as_str().to_string();
+            if name.starts_with(&prefix) {
+                names.push(name);
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| IpcError::Cleanup {
+        reason: format!("{e:?}"),
+    })?;
+    Ok(names)
+}
+
 /// The iceoryx2 configuration used by [`IpcNode::new`]: the global one, with the
 /// implicit dead-node cleanup at node creation turned off (it is done explicitly, so that
 /// its result can be reported).

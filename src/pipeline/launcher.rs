@@ -311,6 +311,13 @@ pub fn launch(graph_path: &Path, opts: &LaunchOptions) -> Result<LaunchReport, L
 
     let run = RunId::generate();
     let node = IpcNode::new(run, "launcher", graph.limits.max_nodes)?;
+    if opts.verbose {
+        eprintln!(
+            "facetrack run: run {run}, {} stages of {} (standalone subscribers: --run {run})",
+            graph.stages.len(),
+            graph.file
+        );
+    }
     let cleaned = node.startup_cleanup();
     if cleaned.removed > 0 {
         eprintln!(

@@ -38,7 +38,7 @@
 
 use std::collections::BTreeMap;
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::str::FromStr;
 
@@ -447,6 +447,15 @@ impl Ctx<'_> {
         })
     }
 
+    /// The trained-model file of the graph's CCA stages, if they load one.
+    fn trained_file(&self) -> Option<PathBuf> {
+        self.graph
+            .stages
+            .iter()
+            .filter(|s| matches!(&s.source, StageSource::Kind(k) if sfi_of_kind(k.name).is_some()))
+            .find_map(|s| str_param(&s.params, "trained").map(PathBuf::from))
+    }
+
     fn config(&self) -> TrackerConfig {
         let mut c = TrackerConfig::default();
         if let Some(n) = self.stage.params.get("iterations").and_then(Value::as_int) {
@@ -828,7 +837,10 @@ fn cca(ctx: &Ctx<'_>, mut rec: Recorder, fused: bool) -> Result<Recorder, Proces
     rec.count_received(1);
     let person = ctx.person(frame0.width() as usize, frame0.height() as usize)?;
     let view0 = frame0.checked_view().map_err(StageError::from)?;
-    let mut stage = CcaStage::train(k, &person, &view0, ctx.config(), ctx.run.0)?;
+    let mut stage = match str_of(&ctx.stage.params, "trained") {
+        Some(path) => CcaStage::load(k, &person, ctx.config(), Path::new(path), ctx.run.0)?,
+        None => CcaStage::train(k, &person, &view0, ctx.config(), ctx.run.0)?,
+    };
     // An unfused stage needed frame 0 only: stop reading frames.
     let mut held = if fused { Some(frame0) } else { None };
     drop((t1, t2));
@@ -943,20 +955,28 @@ fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, Proces
     let person = ctx.person(frame0.width() as usize, frame0.height() as usize)?;
     let view0 = frame0.checked_view().map_err(StageError::from)?;
     let config = ctx.config();
-    let sfis = (0..config.sfis.len())
-        .map(|k| {
-            Tracker::reference_sfi(
-                &person.model,
-                &view0,
-                &person.b0(),
-                &person.init.shape_units,
-                person.camera,
-                config.clone(),
-                k,
-            )
-        })
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(StageError::from)?;
+    // The frame-0 references: those of the trained-model file the CCA stages load, or
+    // computed from frame 0 as their training does.
+    let sfis = match ctx.trained_file() {
+        Some(path) => crate::track::store::load(&person.model, &path)
+            .map_err(StageError::from)?
+            .sfis()
+            .to_vec(),
+        None => (0..config.sfis.len())
+            .map(|k| {
+                Tracker::reference_sfi(
+                    &person.model,
+                    &view0,
+                    &person.b0(),
+                    &person.init.shape_units,
+                    person.camera,
+                    config.clone(),
+                    k,
+                )
+            })
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(StageError::from)?,
+    };
     let mut ru = ReferenceUpdate::new(
         person.tracker(config, sfis).map_err(StageError::from)?,
         ctx.run.0,

@@ -56,6 +56,9 @@ pub enum StageError {
     /// A message was malformed.
     #[error(transparent)]
     Message(#[from] MessageError),
+    /// A trained-model file could not be loaded.
+    #[error(transparent)]
+    Store(#[from] crate::track::store::StoreError),
     /// A file could not be written.
     #[error("{}: {source}", path.display())]
     Io {
@@ -378,6 +381,26 @@ impl CcaStage {
             config.clone(),
             k,
         )?;
+        Self::from_trained(k, person, config, trained, run_id)
+    }
+
+    /// Takes SFI `k` from the trained-model file `path` ([`crate::track::store`]) instead
+    /// of training.
+    pub fn load(
+        k: usize,
+        person: &Person,
+        config: TrackerConfig,
+        path: &Path,
+        run_id: u64,
+    ) -> Result<Self, StageError> {
+        let stored = crate::track::store::load(&person.model, path)?;
+        let trained = stored.sfis().get(k).cloned().ok_or_else(|| {
+            StageError::Protocol(format!(
+                "{}: holds {} SFIs, SFI {k} wanted",
+                path.display(),
+                stored.sfis().len()
+            ))
+        })?;
         Self::from_trained(k, person, config, trained, run_id)
     }
 
