@@ -56,9 +56,9 @@ pub enum StageError {
     /// A message was malformed.
     #[error(transparent)]
     Message(#[from] MessageError),
-    /// A trained-model file could not be loaded.
+    /// A trained-model file could not be loaded (boxed: the error is large).
     #[error(transparent)]
-    Store(#[from] crate::track::store::StoreError),
+    Store(Box<crate::track::store::StoreError>),
     /// A file could not be written.
     #[error("{}: {source}", path.display())]
     Io {
@@ -71,6 +71,12 @@ pub enum StageError {
     /// Messages arrived out of the protocol's order.
     #[error("protocol: {0}")]
     Protocol(String),
+}
+
+impl From<crate::track::store::StoreError> for StageError {
+    fn from(e: crate::track::store::StoreError) -> Self {
+        StageError::Store(Box::new(e))
+    }
 }
 
 /// A frame in process: its header and the shared pixels.
