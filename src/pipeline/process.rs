@@ -591,10 +591,12 @@ fn capture(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
     // once there is room.
     let preloaded = p.get("preload").and_then(Value::as_bool).unwrap_or(false);
     loop {
+        let t_decode = monotonic_ns();
         let mut frame = if preloaded { None } else { cap.next_frame()? };
         if !preloaded && frame.is_none() {
             break;
         }
+        let decode_ns = monotonic_ns().saturating_sub(t_decode);
         // Back-pressure: at most `window` frames in flight (realtime pacing drops instead).
         let t_wait = monotonic_ns();
         while pacing == Pacing::AsFastAsPossible && sent - finished >= window {
@@ -629,7 +631,16 @@ fn capture(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
             stride: f.stride as u32,
             format,
         })?;
-        rec.record("frame", sent, wait_ns, start, monotonic_ns());
+        // Service time: decode + publish (the wait for room in between is not); the
+        // trace slice starts at the decode.
+        let publish_ns = monotonic_ns().saturating_sub(start);
+        rec.record(
+            "frame",
+            sent,
+            wait_ns,
+            t_decode,
+            t_decode + decode_ns + publish_ns,
+        );
         sent += 1;
     }
     // The end of the input: wait for every frame to come back, then end the run.
@@ -989,9 +1000,8 @@ fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, Proces
             break;
         };
         rec.count_received(1);
-        let start = monotonic_ns();
         seeds.send(ru.seed(frame.header())?)?;
-        let (state, _) = must(
+        let (state, state_wait_ns) = must(
             next(
                 &states,
                 &w_state,
@@ -999,6 +1009,9 @@ fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, Proces
             )?,
             "a state",
         )?;
+        // Service time: closing the frame (the CCA stages' work before is waited for).
+        let start = monotonic_ns();
+        let wait_ns = wait_ns + state_wait_ns;
         rec.count_received(1);
         if let Some(h) = hop_ns(&state.lineage) {
             rec.record_hop(&state_link, h);
