@@ -405,7 +405,7 @@ pub fn launch(graph_path: &Path, opts: &LaunchOptions) -> Result<LaunchReport, L
     }
 
     // The run: wait for every process to end.
-    let mut frames_seen = 0u64;
+    let mut live = Progress::default();
     let mut last_print = Instant::now();
     let mut shutdown_at: Option<Instant> = None;
     let is_tty = std::io::stderr().is_terminal();
@@ -423,8 +423,8 @@ pub fn launch(graph_path: &Path, opts: &LaunchOptions) -> Result<LaunchReport, L
             }
         }
         if let Some(p) = &progress {
-            while let Ok(Some(_)) = p.receive() {
-                frames_seen += 1;
+            while let Ok(Some(m)) = p.receive() {
+                live.add(&m, Instant::now());
             }
         }
         drain_events(&rx, &mut running, &mut state);
@@ -461,8 +461,7 @@ pub fn launch(graph_path: &Path, opts: &LaunchOptions) -> Result<LaunchReport, L
             }
         }
         if opts.verbose && is_tty && last_print.elapsed() > Duration::from_millis(500) {
-            let fps = frames_seen as f64 / t_start.elapsed().as_secs_f64().max(1e-9);
-            eprint!("\rframes {frames_seen:>6}  {fps:>7.1} fps");
+            eprint!("\r{}", live.line());
             let _ = std::io::stderr().flush();
             last_print = Instant::now();
         }
@@ -527,6 +526,67 @@ pub fn launch(graph_path: &Path, opts: &LaunchOptions) -> Result<LaunchReport, L
         stdout_lines: state.stdout_lines,
         idle_cpu,
     })
+}
+
+/// The live progress line, from the sink's final states: frames, frames per second, and
+/// per stage the p50 over the last [`Progress::WINDOW`] frames of the time from the
+/// previous stage's send stamp to its own (lineage), i.e. its service plus the hop in.
+#[derive(Debug, Default)]
+struct Progress {
+    frames: u64,
+    first: Option<Instant>,
+    last: Option<Instant>,
+    recent: std::collections::VecDeque<[u64; 5]>,
+}
+
+impl Progress {
+    const WINDOW: usize = 128;
+    const STAGES: [&'static str; 5] = ["pose", "upper", "mouth", "ref", "sink"];
+
+    fn add(&mut self, m: &FinalStateMsg, now: Instant) {
+        use super::messages::{LINEAGE_FINAL, LINEAGE_SEED, LINEAGE_SFI, LINEAGE_SINK};
+        self.frames += 1;
+        self.first.get_or_insert(now);
+        self.last = Some(now);
+        let l = &m.state.lineage;
+        let marks = [
+            l[LINEAGE_SEED],
+            l[LINEAGE_SFI],
+            l[LINEAGE_SFI + 1],
+            l[LINEAGE_SFI + 2],
+            l[LINEAGE_FINAL],
+            l[LINEAGE_SINK],
+        ];
+        if marks.iter().all(|&t| t > 0) {
+            let mut d = [0u64; 5];
+            for (i, v) in d.iter_mut().enumerate() {
+                *v = marks[i + 1].saturating_sub(marks[i]);
+            }
+            if self.recent.len() == Self::WINDOW {
+                self.recent.pop_front();
+            }
+            self.recent.push_back(d);
+        }
+    }
+
+    fn line(&self) -> String {
+        let fps = match (self.first, self.last) {
+            (Some(a), Some(b)) if b > a && self.frames > 1 => {
+                (self.frames - 1) as f64 / (b - a).as_secs_f64()
+            }
+            _ => 0.0,
+        };
+        let mut s = format!("frames {:>6}  {fps:>7.1} fps", self.frames);
+        if !self.recent.is_empty() {
+            s += "  p50 µs:";
+            for (i, name) in Self::STAGES.iter().enumerate() {
+                let mut v: Vec<u64> = self.recent.iter().map(|d| d[i]).collect();
+                v.sort_unstable();
+                s += &format!(" {name} {:.0}", v[v.len() / 2] as f64 / 1e3);
+            }
+        }
+        s
+    }
 }
 
 struct LoopState {
@@ -624,5 +684,54 @@ fn wait_ready(
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::messages::{StateMsg, N_LINEAGE};
+
+    fn final_with(lineage: [u64; N_LINEAGE]) -> FinalStateMsg {
+        let mut state = StateMsg::new(1, 1, [0.0; crate::model::N_STATE]);
+        state.lineage = lineage;
+        FinalStateMsg {
+            state,
+            vertices: [[0.0; 2]; crate::model::N_VERTICES],
+        }
+    }
+
+    #[test]
+    fn progress_line_has_frames_fps_and_per_stage_medians() {
+        let mut p = Progress::default();
+        let t0 = Instant::now();
+        // Frame 0 (no lineage) counts as a frame but not in the medians.
+        p.add(&final_with([0; N_LINEAGE]), t0);
+        for (k, extra) in [0u64, 1000, 2000].into_iter().enumerate() {
+            // seed 1 ms, then +400 µs (pose), +200 (upper), +300 (mouth), +100 (ref),
+            // +50 + extra (sink).
+            let base = 1_000_000 * (k as u64 + 1);
+            let l = [
+                base - 10_000,
+                base,
+                base + 400_000,
+                base + 600_000,
+                base + 900_000,
+                base + 1_000_000,
+                base + 1_050_000 + extra * 1000,
+                0,
+            ];
+            p.add(
+                &final_with(l),
+                t0 + Duration::from_millis(10 * (k as u64 + 1)),
+            );
+        }
+        let line = p.line();
+        // 3 frames after the first in 30 ms: 100 fps.
+        assert!(line.starts_with("frames      4    100.0 fps"), "{line}");
+        assert!(
+            line.ends_with("p50 µs: pose 400 upper 200 mouth 300 ref 100 sink 1050"),
+            "{line}"
+        );
     }
 }

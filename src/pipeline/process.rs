@@ -497,8 +497,8 @@ impl Inbound for FrameSubscriber {
 }
 
 /// Blocks until `input` has an item (`waiter` must watch it and the run's shutdown);
-/// returns it with the time waited (ns). `Ok(None)`:
-/// the run's shutdown was requested (a clean end when the caller is between frames).
+/// returns it with the time waited (ns). `Ok(None)`: the run's shutdown was requested
+/// and nothing is queued any more (a clean end when the caller is between frames).
 /// Interrupts are errors.
 pub fn next<I: Inbound>(
     input: &I,
@@ -512,7 +512,11 @@ pub fn next<I: Inbound>(
         }
         match waiter.wait_until(None)? {
             Wake::Ready(_) | Wake::Deadline => {}
-            Wake::Shutdown(ShutdownReason::Requested) => return Ok(None),
+            // The shutdown and the last messages can wake us together: whatever is
+            // queued is still delivered (the next call finds the shutdown again).
+            Wake::Shutdown(ShutdownReason::Requested) => {
+                return Ok(input.take()?.map(|v| (v, monotonic_ns().saturating_sub(t))))
+            }
             Wake::Shutdown(reason) => {
                 return Err(ProcessError::Interrupted {
                     reason,
