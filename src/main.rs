@@ -23,9 +23,11 @@ enum Cmd {
         /// Input video (any container FFmpeg reads).
         #[arg(long)]
         input: PathBuf,
-        /// Initialisation file (RON: pose, animation parameters, shape units).
-        #[arg(long)]
-        init: PathBuf,
+        /// The state of frame 0: `auto` (face and eye detection), an init file (RON:
+        /// pose, animation parameters, shape units) or 68 landmarks of frame 0 (.pts or
+        /// .csv, iBUG order).
+        #[arg(long, default_value = "auto")]
+        init: String,
         /// Output folder.
         #[arg(long)]
         out: PathBuf,
@@ -141,9 +143,9 @@ enum Cmd {
         /// Shorthand for the capture stage's `input`.
         #[arg(long)]
         input: Option<PathBuf>,
-        /// Shorthand for every CCA stage's `init`.
+        /// Shorthand for every CCA stage's `init`: auto, FILE.ron or FILE.pts.
         #[arg(long)]
-        init: Option<PathBuf>,
+        init: Option<String>,
         /// Shorthand for the sink's `out`.
         #[arg(long)]
         out: Option<PathBuf>,
@@ -198,7 +200,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             let s = app::track_video(&app::TrackOptions {
                 input,
-                init,
+                init: app::initialise::InitSource::parse(&init),
                 out,
                 model,
                 config,
@@ -320,15 +322,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             for s in &parsed.stages {
                 let kind = s.kind.as_deref().unwrap_or("");
                 let shorthand = match kind {
-                    "capture" => input.as_ref().map(|v| ("input", v)),
-                    "sink" => out.as_ref().map(|v| ("out", v)),
+                    "capture" => input.as_ref().map(|v| ("input", v.display().to_string())),
+                    "sink" => out.as_ref().map(|v| ("out", v.display().to_string())),
                     k if facetrack::pipeline::stages::sfi_of_kind(k).is_some() => {
-                        init.as_ref().map(|v| ("init", v))
+                        init.as_ref().map(|v| ("init", v.clone()))
                     }
                     _ => None,
                 };
                 if let Some((param, v)) = shorthand {
-                    overrides.push(format!("{}.{param}={}", s.name, v.display()));
+                    overrides.push(format!("{}.{param}={v}", s.name));
                 }
             }
             overrides.extend(set);

@@ -8,6 +8,7 @@
 
 pub mod bench;
 pub mod bench_pipeline;
+pub mod initialise;
 
 use std::path::{Path, PathBuf};
 
@@ -48,6 +49,9 @@ pub enum AppError {
     /// Synthetic generator problem.
     #[error(transparent)]
     Synth(#[from] crate::synth::SynthError),
+    /// Initialisation problem.
+    #[error(transparent)]
+    Initialise(#[from] initialise::InitialiseError),
     /// File system problem.
     #[error("{path}: {source}")]
     Io {
@@ -75,8 +79,8 @@ pub fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> AppError + '_ {
 pub struct TrackOptions {
     /// Input video.
     pub input: PathBuf,
-    /// Init file (b0, shape units, camera).
-    pub init: PathBuf,
+    /// Where the state of frame 0 comes from.
+    pub init: initialise::InitSource,
     /// Output folder.
     pub out: PathBuf,
     /// Model file (None: the default search).
@@ -132,13 +136,19 @@ pub fn row(
 /// `facetrack track`: trains on frame 0 at the init state and tracks every frame.
 pub fn track_video(opts: &TrackOptions) -> Result<TrackSummary, AppError> {
     let model = FaceModel::load_default(opts.model.as_deref())?;
-    let init = Init::read(&opts.init)?;
     let mut reader = VideoReader::open(&opts.input)?;
     std::fs::create_dir_all(&opts.out).map_err(io_err(&opts.out))?;
     let states_path = opts.out.join("states.csv");
     let first = reader.read_gray()?.ok_or_else(|| {
         AppError::Other(format!("{}: the video has no frames", opts.input.display()))
     })?;
+    let started = initialise::initialise(
+        &opts.init,
+        &model,
+        &first.view().map_err(|e| AppError::Other(e.to_string()))?,
+        &opts.input.display().to_string(),
+    )?;
+    let init = started.init;
     let camera = init
         .camera
         .unwrap_or_else(|| Camera::for_image(first.width, first.height));
@@ -486,7 +496,7 @@ pub fn sensitivity(
         let dir = out.join(name);
         let opts = TrackOptions {
             input: input.to_path_buf(),
-            init: init.to_path_buf(),
+            init: initialise::InitSource::File(init.to_path_buf()),
             out: dir.clone(),
             model: model.map(Path::to_path_buf),
             config: TrackerConfig::default(),

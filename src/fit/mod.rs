@@ -9,6 +9,8 @@
 //! the line between the eye centres, scale (→ tz) from the eye distance and the eye–mouth
 //! distance, tx, ty from the centroid; a pose-only solve precedes the full one.
 
+pub mod auto;
+
 use nalgebra::{DMatrix, DVector, Vector2};
 use thiserror::Error;
 

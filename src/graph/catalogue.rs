@@ -5,7 +5,7 @@
 //! | --- | --- | --- | --- |
 //! | `capture` | `done: FinalState` (optional feedback) | `frames: Frame` | `input` Path (required), `pacing` Enum (`as-fast-as-possible`), `width`/`height` Int, `fps` Float, `max_frames` Int, `preload` Bool (false), `max_in_flight` Int (1) |
 //! | `patch-warp` | `frames: Frame`, `requests: State` (many) | `patches: Patch` | `model` Path |
-//! | `pose-cca`, `upper-face-cca`, `mouth-cca` | `state: State`, `patches: Patch`, `reference: RefUpdate` (optional) | `state: State`, `requests: State` | `model` Path, `init` Path (required), `trained` Path, `iterations` Int (5) |
+//! | `pose-cca`, `upper-face-cca`, `mouth-cca` | `state: State`, `patches: Patch`, `reference: RefUpdate` (optional) | `state: State`, `requests: State` | `model` Path, `init` Path (`auto`), `trained` Path, `iterations` Int (5) |
 //! | `pose-cca-fused`, `upper-face-cca-fused`, `mouth-cca-fused` | `state: State`, `frames: Frame`, `reference: RefUpdate` (optional) | `state: State` | as the unfused kinds |
 //! | `reference-update` | `state: State`, `frames: Frame` | `state: State`, `final: FinalState`, `reference: RefUpdate` | `model` Path, `alpha` Float (0.99) |
 //! | `sink` | `final: FinalState` | `final: FinalState` | `out` Path (required), `jsonl` Bool (false) |
@@ -272,9 +272,9 @@ const CCA_PARAMS: &[ParamSpec] = &[
     param(
         "init",
         ParamType::Path,
-        ParamDefault::Required,
-        "init.ron with the state b0 of frame 0 and the person's shape (no automatic \
-         initialisation yet)",
+        ParamDefault::Str("auto"),
+        "the state of frame 0: `auto` (face and eye detection), an init file (RON) or 68 \
+         landmarks of frame 0 (.pts / .csv); the same for every CCA stage",
     ),
     param(
         "trained",

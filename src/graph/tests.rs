@@ -198,10 +198,10 @@ fn module_doc_example_validates() {
     let g = load(&file).unwrap_or_else(|e| panic!("{e}\n{example}"));
     assert_eq!(g.stages.len(), 8);
     assert!(g.graph.profiling.enabled);
-    // external_subscribers: 2 on FinalState outputs.
+    // udp.final and capture.done, plus external_subscribers: 2 on FinalState outputs.
     assert_eq!(
         g.limits.service("sink", "final").expect("svc").subscribers,
-        3
+        4
     );
     let _ = std::fs::remove_dir_all(&dir);
 }

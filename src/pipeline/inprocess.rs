@@ -27,6 +27,7 @@ use super::stages::{
     sfi_of_kind, Capture, CcaStage, FrameRef, Pacing, Patch, PatchWarp, Person, RefUpdate,
     ReferenceUpdate, Sink, StageError,
 };
+use crate::app::initialise::{initialise, InitSource, InitialiseError};
 use crate::graph::{StageSource, ValidGraph, Value};
 use crate::io::init::{Init, InitError};
 use crate::model::{FaceModel, ModelError};
@@ -42,6 +43,15 @@ pub enum PipelineError {
         stage: String,
         /// The path given.
         path: PathBuf,
+    },
+    /// The state of frame 0 could not be found.
+    #[error("stage `{stage}`: {source}")]
+    Initialise {
+        /// The stage.
+        stage: String,
+        /// Why (boxed: the error is large).
+        #[source]
+        source: Box<InitialiseError>,
     },
     /// A stage's init file could not be read.
     #[error("stage `{stage}`: {source}")]
@@ -604,21 +614,37 @@ pub(crate) fn stage_model(
     Ok(m)
 }
 
-pub(crate) fn read_init(
+/// The `init` of a CCA stage (`auto` when not given); a file it names must exist.
+pub(crate) fn init_source(
     stage: &str,
     params: &BTreeMap<String, Value>,
-) -> Result<Init, PipelineError> {
-    let path = PathBuf::from(str_param(params, "init").unwrap_or_default());
-    if !path.is_file() {
-        return Err(PipelineError::InitMissing {
-            stage: stage.to_string(),
-            path,
-        });
+) -> Result<InitSource, PipelineError> {
+    let source = InitSource::parse(str_param(params, "init").unwrap_or("auto"));
+    if let Some(path) = source.path() {
+        if !path.is_file() {
+            return Err(PipelineError::InitMissing {
+                stage: stage.to_string(),
+                path: path.to_path_buf(),
+            });
+        }
     }
-    Init::read(&path).map_err(|source| PipelineError::Init {
-        stage: stage.to_string(),
-        source,
-    })
+    Ok(source)
+}
+
+/// The state of frame 0 from `source` (see [`crate::app::initialise`]).
+pub(crate) fn resolve_init(
+    stage: &str,
+    source: &InitSource,
+    model: &FaceModel,
+    frame0: &crate::frame::FrameView<'_>,
+    input: &str,
+) -> Result<Init, PipelineError> {
+    initialise(source, model, frame0, input)
+        .map(|i| i.init)
+        .map_err(|source| PipelineError::Initialise {
+            stage: stage.to_string(),
+            source: Box::new(source),
+        })
 }
 
 fn run_id() -> u64 {
@@ -635,7 +661,7 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
     let mut models = HashMap::new();
     // Check what can run and read every init file before opening anything.
     let mut by_kind: HashMap<&str, Vec<usize>> = HashMap::new();
-    let mut cca: Vec<Option<(usize, Init)>> = vec![None, None, None];
+    let mut cca: Vec<Option<(usize, InitSource)>> = vec![None, None, None];
     for (i, s) in graph.stages.iter().enumerate() {
         let kind = match &s.source {
             StageSource::Kind(k) => k.name,
@@ -657,7 +683,7 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
                     reason: format!("a second stage for SFI {k}"),
                 });
             }
-            cca[k] = Some((i, read_init(&s.name, &s.params)?));
+            cca[k] = Some((i, init_source(&s.name, &s.params)?));
         }
     }
     let one = |kind: &str| -> Result<usize, PipelineError> {
@@ -676,7 +702,7 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
     let capture_i = one("capture")?;
     let ref_i = one("reference-update")?;
     let sink_i = one("sink")?;
-    let cca: Vec<(usize, Init)> = cca
+    let cca: Vec<(usize, InitSource)> = cca
         .into_iter()
         .enumerate()
         .map(|(k, c)| {
@@ -691,8 +717,9 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
             return Err(PipelineError::Unsupported {
                 stage: graph.stages[*i].name.clone(),
                 reason: format!(
-                    "its init file differs from that of `{}`: the stages must track one person",
-                    graph.stages[cca[0].0].name
+                    "its init (`{init}`) differs from that of `{}` (`{}`): the stages must \
+                     track one person",
+                    graph.stages[cca[0].0].name, cca[0].1
                 ),
             });
         }
@@ -728,11 +755,25 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
             source: StageError::Protocol(format!("{}: the video has no frames", input.display())),
         })?;
 
+    // The state of frame 0, once for every stage.
+    let view0 = frame0.view().map_err(|e| PipelineError::Stage {
+        stage: cap_stage.name.clone(),
+        source: e.into(),
+    })?;
+    let first = &graph.stages[cca[0].0];
+    let init = resolve_init(
+        &first.name,
+        &cca[0].1,
+        &stage_model(&first.name, &first.params, &mut models)?,
+        &view0,
+        &input.display().to_string(),
+    )?;
+
     // Train every SFI on frame 0, in parallel.
     let t_train = Instant::now();
     let mut people = Vec::new();
     let mut configs = Vec::new();
-    for (i, init) in &cca {
+    for (i, _) in &cca {
         let s = &graph.stages[*i];
         let model = stage_model(&s.name, &s.params, &mut models)?;
         people.push(Person::new(
@@ -747,10 +788,6 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
         }
         configs.push(c);
     }
-    let view0 = frame0.view().map_err(|e| PipelineError::Stage {
-        stage: cap_stage.name.clone(),
-        source: e.into(),
-    })?;
     let trained: Vec<Result<CcaStage, PipelineError>> = std::thread::scope(|scope| {
         let handles: Vec<_> = (0..3)
             .map(|k| {

@@ -44,7 +44,7 @@ use std::str::FromStr;
 
 use thiserror::Error;
 
-use super::inprocess::{read_init, stage_model, str_param, PipelineError};
+use super::inprocess::{init_source, resolve_init, stage_model, str_param, PipelineError};
 use super::ipc::{
     FrameMeta, FrameSubscriber, IpcError, IpcNode, Message, PixelFormat as WirePixelFormat,
     Publisher, RunId, ServiceConfig, ShutdownReason, Subscriber, Waiter, Wake,
@@ -58,8 +58,8 @@ use super::stages::{
     sfi_of_kind, Capture, CcaStage, FrameInput, Pacing, PatchWarp, Person, ReferenceUpdate, Sink,
     StageError,
 };
+use crate::app::initialise::InitSource;
 use crate::graph::{GraphError, StageSource, ValidGraph, ValidStage, Value};
-use crate::io::init::Init;
 use crate::track::{Tracker, TrackerConfig};
 
 /// The line a stage prints on stdout once all its ports exist.
@@ -413,25 +413,52 @@ impl Ctx<'_> {
 
     /// The person the graph tracks: the init file of its CCA stages (all the same) and
     /// the model of this stage, with the camera for frames of `width`×`height`.
-    fn person(&self, width: usize, height: usize) -> Result<Person, ProcessError> {
-        let init = self.graph_init()?;
+    fn person(&self, frame0: &super::ipc::Frame) -> Result<Person, ProcessError> {
         let mut models = std::collections::HashMap::new();
         let model = stage_model(&self.stage.name, &self.stage.params, &mut models)?;
-        Ok(Person::new(model, init, width, height))
+        let view0 = frame0.checked_view().map_err(StageError::from)?;
+        let source = self.graph_init()?;
+        // Every stage process finds the same state: the same frame, the same code.
+        let init = resolve_init(
+            &self.stage.name,
+            &source,
+            &model,
+            &view0,
+            &self.input_name(),
+        )?;
+        Ok(Person::new(
+            model,
+            init,
+            frame0.width() as usize,
+            frame0.height() as usize,
+        ))
     }
 
-    fn graph_init(&self) -> Result<Init, ProcessError> {
-        let mut first: Option<(&ValidStage, Init)> = None;
+    /// The capture's input, for messages.
+    fn input_name(&self) -> String {
+        self.graph
+            .stages
+            .iter()
+            .find(|s| s.kind_name() == "capture")
+            .and_then(|s| str_param(&s.params, "input"))
+            .unwrap_or("the video")
+            .to_string()
+    }
+
+    /// The `init` of the graph's CCA stages, which must all be the same.
+    fn graph_init(&self) -> Result<InitSource, ProcessError> {
+        let mut first: Option<(&ValidStage, InitSource)> = None;
         for s in &self.graph.stages {
             if !matches!(&s.source, StageSource::Kind(k) if sfi_of_kind(k.name).is_some()) {
                 continue;
             }
-            let init = read_init(&s.name, &s.params)?;
+            let init = init_source(&s.name, &s.params)?;
             match &first {
                 None => first = Some((s, init)),
                 Some((f, i)) if *i != init => {
                     return Err(StageError::Protocol(format!(
-                        "the init file of `{}` differs from that of `{}`: the stages must track one person",
+                        "the init of `{}` (`{init}`) differs from that of `{}` (`{i}`): the \
+                         stages must track one person",
                         s.name, f.name
                     ))
                     .into())
@@ -720,7 +747,7 @@ fn patch_warp(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError
         return Ok(rec);
     };
     rec.count_received(1);
-    let person = ctx.person(held.width() as usize, held.height() as usize)?;
+    let person = ctx.person(&held)?;
     let mut pw = PatchWarp::new(&person, TrackerConfig::default(), ctx.run.0)?;
     let mut out = PatchMsg::zeroed();
     'serve: loop {
@@ -850,7 +877,7 @@ fn cca(ctx: &Ctx<'_>, mut rec: Recorder, fused: bool) -> Result<Recorder, Proces
         return Ok(rec);
     };
     rec.count_received(1);
-    let person = ctx.person(frame0.width() as usize, frame0.height() as usize)?;
+    let person = ctx.person(&frame0)?;
     let view0 = frame0.checked_view().map_err(StageError::from)?;
     let mut stage = match str_of(&ctx.stage.params, "trained") {
         Some(path) => CcaStage::load(k, &person, ctx.config(), Path::new(path), ctx.run.0)?,
@@ -967,7 +994,7 @@ fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, Proces
         return Ok(rec);
     };
     rec.count_received(1);
-    let person = ctx.person(frame0.width() as usize, frame0.height() as usize)?;
+    let person = ctx.person(&frame0)?;
     let view0 = frame0.checked_view().map_err(StageError::from)?;
     let config = ctx.config();
     // The frame-0 references: those of the trained-model file the CCA stages load, or

@@ -11,6 +11,8 @@
 //! Nothing here panics on bad input: damaged, truncated or empty files give an error or
 //! a shorter clip.
 
+pub mod detect;
+
 use std::fmt;
 use std::path::{Path, PathBuf};
 
