@@ -43,6 +43,9 @@ enum Cmd {
         /// Load a trained tracker instead of training on frame 0.
         #[arg(long)]
         load_model: Option<PathBuf>,
+        /// Also write the overlay video (the mesh on every frame): .mp4 or .avi.
+        #[arg(long)]
+        overlay: Option<PathBuf>,
         /// Stop after this many frames.
         #[arg(long)]
         max_frames: Option<usize>,
@@ -193,6 +196,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             save_model,
             load_model,
             max_frames,
+            overlay,
         } => {
             let mut config = TrackerConfig::default();
             if raw {
@@ -208,6 +212,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 load_model,
                 pose_noise: None,
                 max_frames,
+                overlay: overlay.clone(),
             })?;
             println!(
                 "tracked {} frames ({} lost): training {:.3} s, tracking {:.3} ms/frame",
@@ -217,6 +222,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 s.track_s_per_frame * 1e3
             );
             println!("wrote {}", s.states.display());
+            if let Some(o) = &overlay {
+                println!("wrote {}", o.display());
+            }
         }
         Cmd::Synth {
             scenario,

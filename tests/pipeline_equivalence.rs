@@ -203,6 +203,14 @@ fn check_multi_process(file: &str, tag: &str) {
     let states = read_states(&out.join("states.csv")).unwrap();
     let d = max_delta(&r.states, &states);
     println!("{file} between processes: max |Δ| library vs pipeline = {d:e}");
+    // The sink's overlay video has every frame, at the input's size.
+    let mut overlay = facetrack::video::VideoReader::open(&out.join("overlay.mp4")).unwrap();
+    let mut n = 0;
+    while let Some(f) = overlay.read_bgr().unwrap() {
+        assert_eq!((f.width, f.height), (640, 480));
+        n += 1;
+    }
+    assert_eq!(n, FRAMES, "overlay frames");
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(prof.join("report.json")).unwrap()).unwrap();
     assert_eq!(report["frames"], FRAMES as u64);

@@ -6,7 +6,7 @@
 //!    ([`crate::pipeline::bench_ipc`], through the `ipc-bench` program built beside
 //!    `facetrack`). Per-hop = round trip / 2.
 //! 2. **Graphs** on one synthetic 720x576 sequence, decoded before the run (capture
-//!    `preload`, so decode is excluded): the seven-process `pipeline.ron`, the fused
+//!    `preload`, so decode is excluded; the sink's overlay off): the seven-process `pipeline.ron`, the fused
 //!    `pipelines/fused.ron` between processes, and both in process. For each:
 //!    end-to-end latency (capture → sink, p50/p99), throughput (frames per second from the
 //!    first frame published to the last final state written), hops per frame.
@@ -215,7 +215,11 @@ fn sets(
                 v.push(format!("{}.input={}", s.name, video.display()));
                 v.push(format!("{}.preload=true", s.name));
             }
-            Some("sink") => v.push(format!("{}.out={}", s.name, out.display())),
+            Some("sink") => {
+                v.push(format!("{}.out={}", s.name, out.display()));
+                // The overlay's drawing and encoding are not the pipeline's cost.
+                v.push(format!("{}.overlay=false", s.name));
+            }
             Some(k) if crate::pipeline::stages::sfi_of_kind(k).is_some() => {
                 v.push(format!("{}.init={}", s.name, init.display()))
             }

@@ -95,6 +95,8 @@ pub struct TrackOptions {
     pub pose_noise: Option<PoseNoise>,
     /// Stop after this many frames.
     pub max_frames: Option<usize>,
+    /// Also write the overlay video here (mesh, frame number, status on every frame).
+    pub overlay: Option<PathBuf>,
 }
 
 /// What a tracking run produced.
@@ -176,6 +178,26 @@ pub fn track_video(opts: &TrackOptions) -> Result<TrackSummary, AppError> {
     let mut writer = StatesWriter::create(&states_path)?;
     let pts = tracker.project_vertices(&b0);
     writer.write(&row(0, Status::Init, &b0, &[0.0; 3], &pts))?;
+    let mut overlay = match &opts.overlay {
+        Some(p) => {
+            let fps = reader.info().fps;
+            let mut o = crate::video::overlay::Overlay::create(
+                p,
+                if fps > 0.0 { fps } else { 25.0 },
+                first.width,
+                first.height,
+                model.faces(),
+            )?;
+            o.write(
+                &first.view().map_err(|e| AppError::Other(e.to_string()))?,
+                &pts,
+                Status::Init,
+                0,
+            )?;
+            Some(o)
+        }
+        None => None,
+    };
     let mut frames = 1usize;
     let mut lost = 0usize;
     let mut rng = SplitMix(0xa11ce);
@@ -199,9 +221,15 @@ pub fn track_video(opts: &TrackOptions) -> Result<TrackSummary, AppError> {
             &res.residuals,
             &pts,
         ))?;
+        if let Some(o) = overlay.as_mut() {
+            o.write(&view, &pts, res.status, frames as u64)?;
+        }
         frames += 1;
     }
     writer.flush()?;
+    if let Some(o) = overlay {
+        o.finish()?;
+    }
     Ok(TrackSummary {
         frames,
         lost,
@@ -504,6 +532,7 @@ pub fn sensitivity(
             load_model: None,
             pose_noise: noise,
             max_frames,
+            overlay: None,
         };
         let s = track_video(&opts)?;
         reports.push(eval_files(

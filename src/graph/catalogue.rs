@@ -8,7 +8,7 @@
 //! | `pose-cca`, `upper-face-cca`, `mouth-cca` | `state: State`, `patches: Patch`, `reference: RefUpdate` (optional) | `state: State`, `requests: State` | `model` Path, `init` Path (`auto`), `trained` Path, `iterations` Int (5) |
 //! | `pose-cca-fused`, `upper-face-cca-fused`, `mouth-cca-fused` | `state: State`, `frames: Frame`, `reference: RefUpdate` (optional) | `state: State` | as the unfused kinds |
 //! | `reference-update` | `state: State`, `frames: Frame` | `state: State`, `final: FinalState`, `reference: RefUpdate` | `model` Path, `alpha` Float (0.99) |
-//! | `sink` | `final: FinalState` | `final: FinalState` | `out` Path (required), `jsonl` Bool (false) |
+//! | `sink` | `final: FinalState`, `frames: Frame` (optional, for the overlay) | `final: FinalState` | `out` Path (required), `jsonl` Bool (false), `overlay` Bool (false) |
 
 use serde::{Deserialize, Serialize};
 
@@ -518,9 +518,18 @@ pub static KINDS: &[KindSpec] = &[
     },
     KindSpec {
         name: "sink",
-        doc: "writes the final states (states.csv, optionally states.jsonl) and republishes them",
+        doc: "writes the final states (states.csv, optionally states.jsonl and the overlay \
+              video) and republishes them",
         ports: &[
             input("final", MessageType::FinalState, "final states to write"),
+            PortSpec {
+                required: false,
+                ..input(
+                    "frames",
+                    MessageType::Frame,
+                    "the frames, for the overlay video (link capture.frames here)",
+                )
+            },
             output(
                 "final",
                 MessageType::FinalState,
@@ -539,6 +548,13 @@ pub static KINDS: &[KindSpec] = &[
                 ParamType::Bool,
                 ParamDefault::Bool(false),
                 "also write states.jsonl",
+            ),
+            param(
+                "overlay",
+                ParamType::Bool,
+                ParamDefault::Bool(false),
+                "also write overlay.mp4: the mesh, frame number and status on every frame \
+                 (needs `frames` linked)",
             ),
         ],
     },

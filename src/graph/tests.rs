@@ -103,7 +103,7 @@ fn default_graph_parses() {
             "sink"
         ]
     );
-    assert_eq!(g.links.len(), 17);
+    assert_eq!(g.links.len(), 18);
     assert!(g.links.iter().all(|l| !l.from.stage.is_empty()));
     // Defaults are filled in, given values kept.
     let capture = g.stage("capture").expect("capture");
@@ -142,7 +142,8 @@ fn shipped_graphs_validate() {
             .service("capture", "frames")
             .expect("svc")
             .subscribers,
-        4
+        5,
+        "three CCA stages, reference-update and the sink"
     );
     // The in-memory copies are the shipped files.
     assert_eq!(
@@ -621,7 +622,7 @@ fn ports_on_a_builtin_kind() {
         &e,
         line_of(&text, "ports: [(name"),
         "stage \"sink\" declares ports, but its kind fixes them",
-        "kind sink has the ports input final (FinalState), output final (FinalState)",
+        "kind sink has the ports input final (FinalState), input frames (Frame), output final (FinalState)",
     );
 }
 
@@ -659,8 +660,8 @@ fn limit_override_below_what_the_graph_needs() {
     check(
         &e,
         line_of(&text, "max_subscribers: 2"),
-        "limit `max_subscribers` = 2 is too small: the graph needs at least 5",
-        "raise it to at least 5",
+        "limit `max_subscribers` = 2 is too small: the graph needs at least 6",
+        "raise it to at least 6",
     );
 }
 
@@ -793,8 +794,9 @@ fn limits_of_the_default_graph() {
     let frames = svc("capture", "frames");
     assert_eq!(frames.service, "facetrack/capture/frames");
     assert_eq!(frames.message, MessageType::Frame);
-    // patch-warp and reference-update, plus the three unfused CCA stages reading frame 0.
-    assert_eq!(frames.subscribers, 5);
+    // patch-warp, reference-update and the sink (overlay), plus the three unfused CCA
+    // stages reading frame 0.
+    assert_eq!(frames.subscribers, 6);
     assert_eq!(frames.publishers, 1);
     assert_eq!(frames.loans, 2);
     assert_eq!(
@@ -818,7 +820,7 @@ fn limits_of_the_default_graph() {
     // Unconnected outputs still get a service.
     assert_eq!(svc("mouth-cca", "requests").subscribers, 1);
     assert_eq!(l.services.len(), 12);
-    assert_eq!(l.max_subscribers(), 5);
+    assert_eq!(l.max_subscribers(), 6);
     assert_eq!(l.max_publishers(), 2);
     assert_eq!(l.max_nodes, 7 + 2 + 1);
 }
@@ -836,12 +838,12 @@ fn frame_slice_length_from_capture_size_and_overrides() {
 
     let text = edit(
         "    profiling:",
-        "    limits: (max_frame_bytes: 1000, max_subscribers: 5, history_size: 2),\n    profiling:",
+        "    limits: (max_frame_bytes: 1000, max_subscribers: 6, history_size: 2),\n    profiling:",
     );
     let g = parse(&text, "test.ron").expect("valid");
     let frames = g.limits.service("capture", "frames").expect("svc");
     assert_eq!(frames.max_slice_len, Some(1000));
-    assert_eq!(frames.subscribers, 5);
+    assert_eq!(frames.subscribers, 6);
     assert_eq!(frames.history, 2);
 }
 

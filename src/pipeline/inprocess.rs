@@ -572,15 +572,27 @@ fn reference_update_body(mut ru: ReferenceUpdate, frame0: FrameRef) -> Body {
     })
 }
 
-fn sink_body(mut sink: Sink, subscriber: Option<Sender<FinalStateMsg>>) -> Body {
+/// `frame0` (read by the runner for training, never sent on a channel) is the frame of
+/// the first final state, for the overlay.
+fn sink_body(mut sink: Sink, subscriber: Option<Sender<FinalStateMsg>>, frame0: FrameRef) -> Body {
     Box::new(move |mut ports: Ports| {
         let mut st = Stats::default();
         let finals = required_input(&mut ports, "final")?;
+        // Linked frames are taken (and drawn on with an overlay) so that they never pile up.
+        let mut frames = ports.input("frames");
         while let Some(msg) = finals.recv() {
             let Msg::Final(mut f) = msg else {
                 return Err(finals.protocol(format!("unexpected {msg:?}")));
             };
             let t = Instant::now();
+            if let Some(frames) = frames.as_mut() {
+                let frame = if f.state.seq == 0 {
+                    frame0.clone()
+                } else {
+                    frames.frame(f.state.seq)?.ok_or_else(|| frames.closed())?
+                };
+                sink.draw(&f, &frame).map_err(stage_err(&ports.stage))?;
+            }
             sink.on_final(&f).map_err(stage_err(&ports.stage))?;
             f.state.lineage[LINEAGE_SINK] = super::messages::monotonic_ns();
             if let Some(s) = &subscriber {
@@ -592,6 +604,38 @@ fn sink_body(mut sink: Sink, subscriber: Option<Sender<FinalStateMsg>>) -> Body 
         st.states_csv = Some(sink.finish().map_err(stage_err(&ports.stage))?);
         Ok(st)
     })
+}
+
+/// Whether the sink writes an overlay (`overlay: true`, which needs `frames` linked).
+pub(crate) fn sink_overlay(
+    graph: &ValidGraph,
+    sink: &crate::graph::ValidStage,
+) -> Result<bool, StageError> {
+    let on = sink
+        .params
+        .get("overlay")
+        .and_then(Value::as_bool)
+        .unwrap_or(false);
+    if on && graph.links_to(&sink.name, "frames").next().is_none() {
+        return Err(StageError::Protocol(format!(
+            "`overlay: true` needs the frames: add the link (\"capture.frames\", \"{}.frames\")",
+            sink.name
+        )));
+    }
+    Ok(on)
+}
+
+/// The frame rate of the capture's input (25 when the file does not say).
+pub(crate) fn capture_fps(graph: &ValidGraph) -> f64 {
+    graph
+        .stages
+        .iter()
+        .find(|s| s.kind_name() == "capture")
+        .and_then(|s| str_param(&s.params, "input"))
+        .and_then(|p| crate::video::VideoReader::open(Path::new(p)).ok())
+        .map(|r| r.info().fps)
+        .filter(|f| f.is_finite() && *f > 0.0)
+        .unwrap_or(25.0)
 }
 
 /// Loads the model of a stage (`model` parameter, or the default search).
@@ -847,8 +891,11 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
         .get("jsonl")
         .and_then(Value::as_bool)
         .unwrap_or(false);
-    let sink =
+    let mut sink =
         Sink::create(&out, jsonl, Some(ru_tracker.clone())).map_err(stage_err(&sink_stage.name))?;
+    if sink_overlay(graph, sink_stage).map_err(stage_err(&sink_stage.name))? {
+        sink = sink.with_overlay(capture_fps(graph), ref_person.model.faces());
+    }
     let ru = ReferenceUpdate::new(ru_tracker, run_id);
 
     let mut bodies: Vec<Option<Body>> = (0..graph.stages.len()).map(|_| None).collect();
@@ -859,8 +906,12 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
         .unwrap_or(1)
         .max(1) as u64;
     bodies[capture_i] = Some(capture_body(capture, window));
-    bodies[ref_i] = Some(reference_update_body(ru, frame0));
-    bodies[sink_i] = Some(sink_body(sink, opts.final_subscriber.clone()));
+    bodies[ref_i] = Some(reference_update_body(ru, frame0.clone()));
+    bodies[sink_i] = Some(sink_body(
+        sink,
+        opts.final_subscriber.clone(),
+        frame0.clone(),
+    ));
     for ((i, _), stage) in cca.iter().zip(cca_stages) {
         let fused = graph.stages[*i].kind_name().ends_with("-fused");
         bodies[*i] = Some(cca_body(stage, fused));

@@ -44,7 +44,9 @@ use std::str::FromStr;
 
 use thiserror::Error;
 
-use super::inprocess::{init_source, resolve_init, stage_model, str_param, PipelineError};
+use super::inprocess::{
+    capture_fps, init_source, resolve_init, sink_overlay, stage_model, str_param, PipelineError,
+};
 use super::ipc::{
     FrameMeta, FrameSubscriber, IpcError, IpcNode, Message, PixelFormat as WirePixelFormat,
     Publisher, RunId, ServiceConfig, ShutdownReason, Subscriber, Waiter, Wake,
@@ -60,6 +62,7 @@ use super::stages::{
 };
 use crate::app::initialise::InitSource;
 use crate::graph::{GraphError, StageSource, ValidGraph, ValidStage, Value};
+use crate::model::FaceModel;
 use crate::track::{Tracker, TrackerConfig};
 
 /// The line a stage prints on stdout once all its ports exist.
@@ -1077,14 +1080,41 @@ fn sink(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
     let republish = ctx.publisher::<FinalStateMsg>("final")?;
     // Between processes the vertex columns come from the message (f32).
     let mut sink = Sink::create(&out, jsonl, None)?;
+    if sink_overlay(ctx.graph, ctx.stage)? {
+        let model = FaceModel::load_default(None).map_err(StageError::from)?;
+        sink = sink.with_overlay(capture_fps(ctx.graph), model.faces());
+    }
+    // Linked frames are read (and drawn on with an overlay), in place.
+    let frames = match ctx.graph.links_to(ctx.name(), "frames").next() {
+        Some(_) => Some(ctx.frames("frames")?),
+        None => None,
+    };
     let w = Waiter::new()?;
     let _w1 = w.watch(&finals)?;
     let _w2 = w.watch_shutdown(ctx.node)?;
+    let w_frames = Waiter::new()?;
+    let _f1 = frames.as_ref().map(|f| w_frames.watch(f)).transpose()?;
+    let _f2 = w_frames.watch_shutdown(ctx.node)?;
     ctx.ready();
+    let mut held: Option<super::ipc::Frame> = None;
     while let Some((mut m, wait_ns)) = next(&finals, &w, "a final state")? {
         rec.count_received(1);
         let start = monotonic_ns();
         m.validate(ctx.run.0).map_err(StageError::from)?;
+        if let Some(frames) = &frames {
+            while held.as_ref().is_none_or(|f| f.seq() < m.state.seq) {
+                drop(held.take());
+                let (f, _) = must(
+                    next(frames, &w_frames, &format!("frame {}", m.state.seq))?,
+                    "a frame",
+                )?;
+                rec.count_received(1);
+                held = Some(f);
+            }
+            if let Some(f) = &held {
+                sink.draw(&m, f)?;
+            }
+        }
         if let Some(h) = hop_ns(&m.state.lineage) {
             rec.record_hop(&link, h);
         }

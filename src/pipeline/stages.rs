@@ -755,10 +755,21 @@ impl ReferenceUpdate {
     }
 }
 
+/// Where and how the sink writes its overlay: path, fps, the mesh's triangles, and the
+/// writer once the first frame gave its size.
+#[derive(Debug)]
+struct OverlayPlan {
+    path: PathBuf,
+    fps: f64,
+    faces: Vec<[usize; 3]>,
+    writer: Option<crate::video::overlay::Overlay>,
+}
+
 /// The sink: writes states.csv (the rows of `facetrack track`), optionally
 /// states.jsonl, and hands each final state back for republishing.
 pub struct Sink {
     writer: StatesWriter<BufWriter<File>>,
+    overlay: Option<OverlayPlan>,
     jsonl: Option<(PathBuf, BufWriter<File>)>,
     projector: Option<Tracker>,
     path: PathBuf,
@@ -800,11 +811,75 @@ impl Sink {
         Ok(Self {
             writer,
             jsonl,
+            overlay: None,
             projector,
             path,
             rows: 0,
             next_seq: 0,
         })
+    }
+
+    /// Also writes `out/overlay.mp4` at `fps`, the mesh of `faces` drawn on the frames
+    /// given to [`Sink::draw`].
+    pub fn with_overlay(mut self, fps: f64, faces: &[[usize; 3]]) -> Self {
+        let dir = self
+            .path
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_default();
+        self.overlay = Some(OverlayPlan {
+            path: dir.join("overlay.mp4"),
+            fps,
+            faces: faces.to_vec(),
+            writer: None,
+        });
+        self
+    }
+
+    /// Whether an overlay is being written.
+    pub fn has_overlay(&self) -> bool {
+        self.overlay.is_some()
+    }
+
+    /// The overlay's path, if one is written.
+    pub fn overlay_path(&self) -> Option<&Path> {
+        self.overlay.as_ref().map(|p| p.path.as_path())
+    }
+
+    /// Draws final state `m` on its `frame` into the overlay (a no-op without one).
+    pub fn draw(&mut self, m: &FinalStateMsg, frame: &impl FrameInput) -> Result<(), StageError> {
+        let Some(plan) = self.overlay.as_mut() else {
+            return Ok(());
+        };
+        let s = &m.state;
+        if frame.frame_header().seq != s.seq {
+            return Err(StageError::Protocol(format!(
+                "overlay: final state {} given frame {}",
+                s.seq,
+                frame.frame_header().seq
+            )));
+        }
+        let view = frame.checked_view()?;
+        let o = match &mut plan.writer {
+            Some(o) => o,
+            None => plan.writer.insert(crate::video::overlay::Overlay::create(
+                &plan.path,
+                plan.fps,
+                view.width(),
+                view.height(),
+                &plan.faces,
+            )?),
+        };
+        let pts: Vec<[f64; 2]> = match self.projector.as_mut() {
+            Some(t) => t.project_vertices(&s.b),
+            None => m
+                .vertices
+                .iter()
+                .map(|v| [v[0] as f64, v[1] as f64])
+                .collect(),
+        };
+        o.write(&view, &pts, s.status()?, s.seq)?;
+        Ok(())
     }
 
     /// Writes one final state (they must come in frame order, from 0).
@@ -853,6 +928,9 @@ impl Sink {
     /// Flushes the files; returns the path of states.csv.
     pub fn finish(mut self) -> Result<PathBuf, StageError> {
         self.writer.flush()?;
+        if let Some(o) = self.overlay.take().and_then(|p| p.writer) {
+            o.finish()?;
+        }
         if let Some((p, w)) = self.jsonl.as_mut() {
             w.flush().map_err(|source| StageError::Io {
                 path: p.clone(),

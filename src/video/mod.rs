@@ -12,6 +12,7 @@
 //! a shorter clip.
 
 pub mod detect;
+pub mod overlay;
 
 use std::fmt;
 use std::path::{Path, PathBuf};
