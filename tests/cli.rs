@@ -1,7 +1,7 @@
 //! The contract commands end to end through files: `facetrack synth`, `track`, `eval`,
 //! and their errors on bad input (one clear message naming the file, non-zero exit).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 mod common;
 use common::{bin, run_err, run_ok, tmp, track_cmd};
@@ -102,6 +102,27 @@ fn bad_inputs_give_one_clear_error() {
     let video = samples("single_face.mp4");
     let e = run_err(&mut track_cmd(&video, &bad, &d));
     assert!(e.contains("bad.ron:2:"), "{e}");
+    // A camera that is not there (no camera on this machine: the argument handling and
+    // the error are what can be tested).
+    let e = run_err(&mut track_cmd(Path::new("/dev/video97"), &init, &d));
+    assert!(
+        e.contains("/dev/video97") && e.contains("no such camera device"),
+        "{e}"
+    );
+    // A bad landmark file for --init: named with its line.
+    let pts = d.join("frame0.csv");
+    std::fs::write(&pts, "x,y\n1,2\n3,oops\n").unwrap();
+    let e = run_err(
+        bin()
+            .arg("track")
+            .arg("--input")
+            .arg(&video)
+            .arg("--init")
+            .arg(&pts)
+            .arg("--out")
+            .arg(&d),
+    );
+    assert!(e.contains("frame0.csv: line 3"), "{e}");
     // Missing model file.
     let e = run_err(
         track_cmd(&video, &init, &d)

@@ -781,8 +781,14 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
         .get("max_frames")
         .and_then(Value::as_int)
         .map(|m| m.max(1) as u64);
-    let mut capture =
-        Capture::open(&input, run_id, max_frames, pacing).map_err(stage_err(&cap_stage.name))?;
+    let mut capture = Capture::open_sized(
+        &input,
+        run_id,
+        max_frames,
+        pacing,
+        super::stages::camera_size(&cap_stage.params),
+    )
+    .map_err(stage_err(&cap_stage.name))?;
     if cap_stage
         .params
         .get("preload")

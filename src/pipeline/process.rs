@@ -595,7 +595,8 @@ fn capture(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
         .and_then(Value::as_int)
         .unwrap_or(2)
         .max(1) as u64;
-    let mut cap = Capture::open(&input, ctx.run.0, max_frames, pacing)?;
+    let size = super::stages::camera_size(p);
+    let mut cap = Capture::open_sized(&input, ctx.run.0, max_frames, pacing, size)?;
     if p.get("preload").and_then(Value::as_bool).unwrap_or(false) {
         cap.preload()?;
     }

@@ -199,6 +199,27 @@ pub struct RefUpdate {
     pub data: Arc<[f32]>,
 }
 
+/// The camera settings of a capture stage's `width`, `height` and `fps` (when any is
+/// given; 0 leaves one as the camera has it).
+pub fn camera_size(
+    params: &std::collections::BTreeMap<String, crate::graph::Value>,
+) -> Option<(usize, usize, f64)> {
+    let int = |k: &str| {
+        params
+            .get(k)
+            .and_then(|v| v.as_int())
+            .map(|v| v.max(0) as usize)
+    };
+    let fps = params.get("fps").and_then(|v| v.as_f64());
+    (int("width").is_some() || int("height").is_some() || fps.is_some()).then(|| {
+        (
+            int("width").unwrap_or(0),
+            int("height").unwrap_or(0),
+            fps.unwrap_or(0.0),
+        )
+    })
+}
+
 /// The SFI index of a CCA kind (`pose-cca` 0, `upper-face-cca` 1, `mouth-cca` 2, with or
 /// without `-fused`).
 pub fn sfi_of_kind(kind: &str) -> Option<usize> {
@@ -287,8 +308,24 @@ impl Capture {
         max_frames: Option<u64>,
         pacing: Pacing,
     ) -> Result<Self, StageError> {
+        Self::open_sized(input, run_id, max_frames, pacing, None)
+    }
+
+    /// [`Capture::open`]; a camera (`/dev/videoN`) is asked for `size` (width, height,
+    /// fps) when given.
+    pub fn open_sized(
+        input: &Path,
+        run_id: u64,
+        max_frames: Option<u64>,
+        pacing: Pacing,
+        size: Option<(usize, usize, f64)>,
+    ) -> Result<Self, StageError> {
+        let reader = match crate::video::camera_index(&input.display().to_string()) {
+            Some(i) => VideoReader::open_camera(input, i, size)?,
+            None => VideoReader::open(input)?,
+        };
         Ok(Self {
-            reader: VideoReader::open(input)?,
+            reader,
             run_id,
             seq: 0,
             max_frames,

@@ -140,7 +140,31 @@ fn backend_note() -> &'static str {
     }
 }
 
-/// A video file being decoded frame by frame.
+/// The index N of a camera path `/dev/videoN`.
+pub fn camera_index(path: &str) -> Option<i32> {
+    path.strip_prefix("/dev/video")?.parse().ok()
+}
+
+/// File `i` of a `printf` image-sequence pattern (`%d` or `%0Nd`, once); `None` for any
+/// other pattern.
+pub fn pattern_file(pattern: &str, i: u64) -> Option<String> {
+    let at = pattern.find('%')?;
+    let rest = &pattern[at + 1..];
+    let d = rest.find('d')?;
+    let spec = &rest[..d];
+    let tail = &rest[d + 1..];
+    if tail.contains('%') {
+        return None;
+    }
+    let width: usize = match spec {
+        "" => 0,
+        s if s.starts_with('0') && s.len() > 1 => s[1..].parse().ok()?,
+        _ => return None,
+    };
+    Some(format!("{}{i:0width$}{tail}", &pattern[..at]))
+}
+
+/// A video file, image sequence or camera being decoded frame by frame.
 pub struct VideoReader {
     path: PathBuf,
     cap: videoio::VideoCapture,
@@ -173,6 +197,13 @@ impl VideoReader {
     /// A file that opens but holds no decodable frame is only found out at the first
     /// read, which then gives [`VideoError::NoFrames`].
     pub fn open(path: &Path) -> Result<Self, VideoError> {
+        let shown = path.display().to_string();
+        if let Some(index) = camera_index(&shown) {
+            return Self::open_camera(path, index, None);
+        }
+        if shown.contains('%') {
+            return Self::open_sequence(path);
+        }
         let meta = match std::fs::metadata(path) {
             Ok(m) => m,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
@@ -202,6 +233,72 @@ impl VideoReader {
         let ctx = || format!("opening video {}", path.display());
         let cap = videoio::VideoCapture::from_file(path.as_os_str(), file_backend())
             .map_err(|e| VideoError::opencv(ctx(), e))?;
+        Self::from_capture(path, cap)
+    }
+
+    /// Opens an image sequence: a `printf` pattern such as `frames/%05d.jpg`, numbered
+    /// from 0 or 1 (OpenCV's image-sequence reader).
+    fn open_sequence(path: &Path) -> Result<Self, VideoError> {
+        let shown = path.display().to_string();
+        let first = [0u64, 1]
+            .into_iter()
+            .filter_map(|i| pattern_file(&shown, i))
+            .find(|f| Path::new(f).is_file());
+        if first.is_none() {
+            return Err(VideoError::OpenFailed {
+                path: path.to_path_buf(),
+                hint: match pattern_file(&shown, 0) {
+                    Some(f0) => format!(
+                        "an image sequence, but neither {f0} nor {} exists; the numbering \
+                         must start at 0 or 1",
+                        pattern_file(&shown, 1).unwrap_or_default()
+                    ),
+                    None => "a `%` in the name is read as an image sequence pattern, and \
+                             this one is not `%d` or `%0Nd` (e.g. frames/%05d.jpg)"
+                        .into(),
+                },
+            });
+        }
+        let ctx = || format!("opening image sequence {shown}");
+        let cap = videoio::VideoCapture::from_file(path.as_os_str(), videoio::CAP_IMAGES)
+            .map_err(|e| VideoError::opencv(ctx(), e))?;
+        Self::from_capture(path, cap)
+    }
+
+    /// Opens V4L2 camera `/dev/video<index>`, asking for `size` (width, height, fps) when
+    /// given.
+    pub fn open_camera(
+        path: &Path,
+        index: i32,
+        size: Option<(usize, usize, f64)>,
+    ) -> Result<Self, VideoError> {
+        if !path.exists() {
+            return Err(VideoError::OpenFailed {
+                path: path.to_path_buf(),
+                hint: "no such camera device; connect a camera, or list them with `ls \
+                       /dev/video*` (or `v4l2-ctl --list-devices`)"
+                    .into(),
+            });
+        }
+        let ctx = || format!("opening camera {}", path.display());
+        let mut cap = videoio::VideoCapture::new(index, videoio::CAP_V4L2)
+            .map_err(|e| VideoError::opencv(ctx(), e))?;
+        if let Some((w, h, fps)) = size {
+            for (id, v) in [
+                (videoio::CAP_PROP_FRAME_WIDTH, w as f64),
+                (videoio::CAP_PROP_FRAME_HEIGHT, h as f64),
+                (videoio::CAP_PROP_FPS, fps),
+            ] {
+                if v > 0.0 {
+                    cap.set(id, v).map_err(|e| VideoError::opencv(ctx(), e))?;
+                }
+            }
+        }
+        Self::from_capture(path, cap)
+    }
+
+    fn from_capture(path: &Path, cap: videoio::VideoCapture) -> Result<Self, VideoError> {
+        let ctx = || format!("opening video {}", path.display());
         let opened = cap.is_opened().map_err(|e| VideoError::opencv(ctx(), e))?;
         if !opened {
             return Err(VideoError::OpenFailed {
@@ -846,6 +943,64 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).expect("create scratch dir");
         dir
+    }
+
+    #[test]
+    fn image_sequence_patterns_and_camera_paths() {
+        assert_eq!(
+            pattern_file("f/%05d.jpg", 7).as_deref(),
+            Some("f/00007.jpg")
+        );
+        assert_eq!(pattern_file("f/%d.png", 12).as_deref(), Some("f/12.png"));
+        assert_eq!(pattern_file("f/%s.png", 1), None);
+        assert_eq!(pattern_file("f/%d_%d.png", 1), None);
+        assert_eq!(camera_index("/dev/video0"), Some(0));
+        assert_eq!(camera_index("/dev/video12"), Some(12));
+        assert_eq!(camera_index("/dev/videox"), None);
+        assert_eq!(camera_index("clip.mp4"), None);
+    }
+
+    #[test]
+    fn an_image_sequence_reads_back_frame_by_frame() {
+        let dir = scratch_dir("sequence");
+        let frames: Vec<Frame> = (0..3)
+            .map(|i| Frame {
+                width: 64,
+                height: 48,
+                stride: 64,
+                format: PixelFormat::Gray8,
+                data: noise(i + 1, 64 * 48),
+            })
+            .collect();
+        for (i, f) in frames.iter().enumerate() {
+            write_image(&dir.join(format!("{:05}.png", i + 1)), f.view().unwrap()).unwrap();
+        }
+        let mut r = VideoReader::open(&dir.join("%05d.png")).unwrap();
+        for f in &frames {
+            let g = r.read_gray().unwrap().expect("a frame");
+            assert_eq!(g.data, f.data, "PNG is lossless");
+        }
+        assert!(r.read_gray().unwrap().is_none());
+        // A pattern matching nothing says what it looked for.
+        let e = VideoReader::open(&dir.join("none_%03d.jpg"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("none_000.jpg") && e.contains("none_001.jpg"),
+            "{e}"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_missing_camera_is_one_clear_error() {
+        let e = VideoReader::open(Path::new("/dev/video97"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("/dev/video97") && e.contains("no such camera device"),
+            "{e}"
+        );
     }
 
     /// Deterministic xorshift noise.
