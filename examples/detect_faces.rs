@@ -1,4 +1,5 @@
-//! Prints the Haar detection (face box, eyes) of images and of frame 0 of videos:
+//! Prints the Haar detection (face box, eyes) and its time for images and frame 0 of
+//! videos (`DETECT_PNG=F.png` also writes the last of them as a PNG, to look at):
 //! `cargo run --release --example detect_faces -- FILE...`.
 use facetrack::video::detect::FaceDetector;
 use facetrack::video::{read_image, VideoReader};

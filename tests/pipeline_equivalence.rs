@@ -379,10 +379,19 @@ fn ctrl_c_stops_every_stage_and_leaves_no_shared_memory() {
     let run = rx
         .recv_timeout(std::time::Duration::from_secs(60))
         .expect("the launcher announces its run id");
-    // Realtime pacing: 60 frames take 2.4 s; interrupt in the middle.
-    std::thread::sleep(std::time::Duration::from_millis(1500));
-    let alive = facetrack::pipeline::ipc::nodes_of_run(run).unwrap();
+    // Every stage is up once the capture (started last) has its node: seven stages and
+    // the launcher. Realtime pacing: 60 frames take 2.4 s; interrupt soon after.
+    let t = std::time::Instant::now();
+    let mut alive = Vec::new();
+    while t.elapsed() < std::time::Duration::from_secs(60) {
+        alive = facetrack::pipeline::ipc::nodes_of_run(run).unwrap();
+        if alive.iter().any(|n| n.ends_with("/capture")) {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
     assert_eq!(alive.len(), 8, "seven stages and the launcher: {alive:?}");
+    std::thread::sleep(std::time::Duration::from_millis(500));
     // SAFETY: kill(2) with a valid pid and signal has no memory effects.
     assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGINT) }, 0);
     let status = child.wait().unwrap();

@@ -413,8 +413,19 @@ pub fn launch(graph_path: &Path, opts: &LaunchOptions) -> Result<LaunchReport, L
         let _ = node.request_shutdown();
         shutdown_at = Some(Instant::now());
     }
+    let mut ending = false;
     loop {
-        let wake = waiter.wait(Some(Duration::from_millis(250)))?;
+        // Once the run's shutdown has been seen the waiter reports it at once on every
+        // call: then just give the stages a moment to exit (no spinning).
+        let wake = if ending {
+            std::thread::sleep(Duration::from_millis(20));
+            Wake::Deadline
+        } else {
+            waiter.wait(Some(Duration::from_millis(250)))?
+        };
+        if matches!(wake, Wake::Shutdown(_)) {
+            ending = true;
+        }
         if let Wake::Shutdown(reason) = wake {
             if reason != ShutdownReason::Requested && interrupted.is_none() {
                 interrupted = Some(reason);
