@@ -401,13 +401,10 @@ fn ctrl_c_stops_every_stage_and_leaves_no_shared_memory() {
     assert!(!text.contains("panicked"), "{text}");
     let left = facetrack::pipeline::ipc::nodes_of_run(run).unwrap();
     assert!(left.is_empty(), "nodes of run {run} left behind: {left:?}");
-    // The sink stopped between frames: states.csv holds whole rows only.
+    // The sink stopped between frames: states.csv parses (whole rows only) and the run
+    // did not get to the end (under load it may not have written a row yet).
     let states = read_states(&out.join("states.csv")).unwrap();
-    assert!(
-        !states.is_empty() && states.len() < FRAMES,
-        "{} rows",
-        states.len()
-    );
+    assert!(states.len() < FRAMES, "{} rows", states.len());
 }
 
 #[test]

@@ -377,9 +377,15 @@ impl Ctx<'_> {
             .map(|(_, s)| s))
     }
 
-    fn required<T: Message>(&self, port: &str) -> Result<Subscriber<T>, ProcessError> {
-        self.subscriber(port)?
-            .ok_or_else(|| StageError::Protocol(format!("input `{port}` is not linked")).into())
+    /// The one subscriber of the required input `port`, with the name of its link (for
+    /// hop latencies).
+    fn linked<T: Message>(&self, port: &str) -> Result<(Subscriber<T>, String), ProcessError> {
+        let (from, sub) = self
+            .subscribers::<T>(port)?
+            .into_iter()
+            .next()
+            .ok_or_else(|| StageError::Protocol(format!("input `{port}` is not linked")))?;
+        Ok((sub, self.link_name(&from, port)))
     }
 
     fn frame_subscriber_of(
@@ -827,12 +833,7 @@ fn training_frames(ctx: &Ctx<'_>) -> Result<FrameSubscriber, ProcessError> {
 
 fn cca(ctx: &Ctx<'_>, mut rec: Recorder, fused: bool) -> Result<Recorder, ProcessError> {
     let k = sfi_of_kind(ctx.stage.kind_name()).unwrap_or(0);
-    let (state_from, states) = ctx
-        .subscribers::<StateMsg>("state")?
-        .into_iter()
-        .next()
-        .ok_or_else(|| StageError::Protocol("input `state` is not linked".into()))?;
-    let state_link = ctx.link_name(&state_from, "state");
+    let (states, state_link) = ctx.linked::<StateMsg>("state")?;
     let references = ctx.subscriber::<RefUpdateMsg>("reference")?;
     let frames = if fused {
         Some(ctx.frames("frames")?)
@@ -847,7 +848,7 @@ fn cca(ctx: &Ctx<'_>, mut rec: Recorder, fused: bool) -> Result<Recorder, Proces
     let patches = if fused {
         None
     } else {
-        Some(ctx.required::<PatchMsg>("patches")?)
+        Some(ctx.linked::<PatchMsg>("patches")?.0)
     };
     let out = ctx.publisher::<StateMsg>("state")?;
     let requests = if fused {
@@ -977,12 +978,7 @@ fn cca(ctx: &Ctx<'_>, mut rec: Recorder, fused: bool) -> Result<Recorder, Proces
 
 fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
     let frames = ctx.frames("frames")?;
-    let (state_from, states) = ctx
-        .subscribers::<StateMsg>("state")?
-        .into_iter()
-        .next()
-        .ok_or_else(|| StageError::Protocol("input `state` is not linked".into()))?;
-    let state_link = ctx.link_name(&state_from, "state");
+    let (states, state_link) = ctx.linked::<StateMsg>("state")?;
     let seeds = ctx.publisher::<StateMsg>("state")?;
     let finals = ctx.publisher::<FinalStateMsg>("final")?;
     let refs = ctx.publisher::<RefUpdateMsg>("reference")?;
@@ -1072,12 +1068,7 @@ fn sink(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
     let p = &ctx.stage.params;
     let out = PathBuf::from(str_of(p, "out").unwrap_or_default());
     let jsonl = p.get("jsonl").and_then(Value::as_bool).unwrap_or(false);
-    let (from, finals) = ctx
-        .subscribers::<FinalStateMsg>("final")?
-        .into_iter()
-        .next()
-        .ok_or_else(|| StageError::Protocol("input `final` is not linked".into()))?;
-    let link = ctx.link_name(&from, "final");
+    let (finals, link) = ctx.linked::<FinalStateMsg>("final")?;
     let republish = ctx.publisher::<FinalStateMsg>("final")?;
     // Between processes the vertex columns come from the message (f32).
     let mut sink = Sink::create(&out, jsonl, None)?;
