@@ -125,6 +125,22 @@ pub trait FrameInput {
     fn checked_view(&self) -> Result<FrameView<'_>, MessageError> {
         frame_view(self.frame_header(), self.payload())
     }
+    /// [`FrameInput::checked_view`] of the frame that `what()` (e.g. "state 12", built
+    /// only on a mismatch) needs, which must be frame `seq`.
+    fn view_for(
+        &self,
+        seq: u64,
+        what: impl FnOnce() -> String,
+    ) -> Result<FrameView<'_>, StageError> {
+        let got = self.frame_header().seq;
+        if got != seq {
+            return Err(StageError::Protocol(format!(
+                "{} given frame {got}",
+                what()
+            )));
+        }
+        Ok(self.checked_view()?)
+    }
 }
 
 impl FrameInput for FrameRef {
@@ -537,14 +553,7 @@ impl CcaStage {
         frame: &impl FrameInput,
     ) -> Result<StateMsg, StageError> {
         self.check_state(&state)?;
-        if frame.frame_header().seq != state.seq {
-            return Err(StageError::Protocol(format!(
-                "state {} given frame {}",
-                state.seq,
-                frame.frame_header().seq
-            )));
-        }
-        let view = frame.checked_view()?;
+        let view = frame.view_for(state.seq, || format!("state {}", state.seq))?;
         let mut b = state.b;
         self.tracker.refine_sfi(0, &view, &mut b)?;
         Ok(self.finish(state, b))
@@ -652,19 +661,12 @@ impl PatchWarp {
         out: &mut [f32],
     ) -> Result<PatchHeader, StageError> {
         req.validate(self.run_id)?;
-        if frame.frame_header().seq != req.seq {
-            return Err(StageError::Protocol(format!(
-                "request for frame {} given frame {}",
-                req.seq,
-                frame.frame_header().seq
-            )));
-        }
+        let view = frame.view_for(req.seq, || format!("request for frame {}", req.seq))?;
         let len = self.patch_len(sfi)?;
         let out = out.get_mut(..len).ok_or_else(|| {
             StageError::Protocol(format!("SFI {sfi} has {len} values, the buffer is shorter"))
         })?;
         let template = &self.templates[sfi];
-        let view = frame.checked_view()?;
         let pts = self.projector.project_vertices(&req.b);
         let stats = template.warp(&view, &pts, self.projector.config().normalisation, out)?;
         Ok(PatchHeader {
@@ -889,14 +891,7 @@ impl Sink {
             return Ok(());
         };
         let s = &m.state;
-        if frame.frame_header().seq != s.seq {
-            return Err(StageError::Protocol(format!(
-                "overlay: final state {} given frame {}",
-                s.seq,
-                frame.frame_header().seq
-            )));
-        }
-        let view = frame.checked_view()?;
+        let view = frame.view_for(s.seq, || format!("overlay: final state {}", s.seq))?;
         let o = match &mut plan.writer {
             Some(o) => o,
             None => plan.writer.insert(crate::video::overlay::Overlay::create(
