@@ -12,6 +12,10 @@ use facetrack::warp::Normalisation;
 #[derive(Parser, Debug)]
 #[command(name = "facetrack", version, about)]
 struct Cli {
+    /// More log output on stderr: -v for what happens (acquisitions, losses, cuts,
+    /// training), -vv for details (detection times), -vvv for everything.
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    verbose: u8,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -46,6 +50,10 @@ enum Cmd {
         /// Also write the overlay video (the mesh on every frame): .mp4 or .avi.
         #[arg(long)]
         overlay: Option<PathBuf>,
+        /// Do not look for the face again after a loss or a shot cut (every later frame
+        /// is `lost`); by default detection runs on every frame without a tracked face.
+        #[arg(long)]
+        no_reacquire: bool,
         /// Stop after this many frames.
         #[arg(long)]
         max_frames: Option<usize>,
@@ -197,6 +205,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             load_model,
             max_frames,
             overlay,
+            no_reacquire,
         } => {
             let mut config = TrackerConfig::default();
             if raw {
@@ -213,15 +222,22 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 pose_noise: None,
                 max_frames,
                 overlay: overlay.clone(),
+                session: app::session::SessionOptions {
+                    reacquire: !no_reacquire,
+                    ..Default::default()
+                },
             })?;
             println!(
-                "tracked {} frames ({} lost): training {:.3} s, tracking {:.3} ms/frame",
+                "tracked {} frames ({} lost, {} reacquired, shot cuts at {:?}): training {:.3} s, tracking {:.3} ms/frame",
                 s.frames,
                 s.lost,
+                s.reacquired,
+                s.cuts,
                 s.train_s,
                 s.track_s_per_frame * 1e3
             );
             println!("wrote {}", s.states.display());
+            println!("wrote {}", s.events.display());
             if let Some(o) = &overlay {
                 println!("wrote {}", o.display());
             }
@@ -431,7 +447,20 @@ impl std::fmt::Display for Interrupted {
 impl std::error::Error for Interrupted {}
 
 fn main() -> ExitCode {
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    let level = match cli.verbose {
+        0 => tracing::Level::WARN,
+        1 => tracing::Level::INFO,
+        2 => tracing::Level::DEBUG,
+        _ => tracing::Level::TRACE,
+    };
+    tracing_subscriber::fmt()
+        .with_max_level(level)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+    match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) if e.is::<Interrupted>() => ExitCode::from(130),
         Err(e) => {

@@ -25,7 +25,10 @@ fn synth_track_eval_round_trip() {
         &syn.join("init.ron"),
         &trk,
     ));
-    assert!(text.contains("tracked 40 frames (0 lost)"), "{text}");
+    assert!(
+        text.contains("tracked 40 frames (0 lost, 0 reacquired, shot cuts at [])"),
+        "{text}"
+    );
     let states = std::fs::read_to_string(trk.join("states.csv")).unwrap();
     let lines: Vec<&str> = states.lines().collect();
     assert_eq!(lines.len(), 41, "header + one line per frame");

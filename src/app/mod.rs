@@ -9,6 +9,7 @@
 pub mod bench;
 pub mod bench_pipeline;
 pub mod initialise;
+pub mod session;
 
 use std::path::{Path, PathBuf};
 
@@ -52,6 +53,9 @@ pub enum AppError {
     /// Initialisation problem.
     #[error(transparent)]
     Initialise(#[from] initialise::InitialiseError),
+    /// Face detection problem (re-acquisition).
+    #[error(transparent)]
+    Detect(#[from] crate::video::detect::DetectError),
     /// File system problem.
     #[error("{path}: {source}")]
     Io {
@@ -97,6 +101,8 @@ pub struct TrackOptions {
     pub max_frames: Option<usize>,
     /// Also write the overlay video here (mesh, frame number, status on every frame).
     pub overlay: Option<PathBuf>,
+    /// Loss, shot cuts and re-acquisition.
+    pub session: session::SessionOptions,
 }
 
 /// What a tracking run produced.
@@ -106,9 +112,15 @@ pub struct TrackSummary {
     pub frames: usize,
     /// Frames marked lost.
     pub lost: usize,
+    /// Frames marked reacquired.
+    pub reacquired: usize,
+    /// Frames at which a shot cut was detected.
+    pub cuts: Vec<u64>,
     /// Path of states.csv.
     pub states: PathBuf,
-    /// Training time, seconds (0 when loaded).
+    /// Path of events.jsonl (acquisitions, losses and cuts, one JSON object per line).
+    pub events: PathBuf,
+    /// Training time, seconds: on frame 0 (0 when loaded) and at every acquisition.
     pub train_s: f64,
     /// Mean tracking time per frame, seconds (excluding decode).
     pub track_s_per_frame: f64,
@@ -135,108 +147,158 @@ pub fn row(
     }
 }
 
-/// `facetrack track`: trains on frame 0 at the init state and tracks every frame.
+/// `facetrack track`: initialises on frame 0, trains there and tracks every frame; on a
+/// loss or a shot cut, looks for the face again ([`session`]). Writes OUT/states.csv (one
+/// row per input frame), OUT/events.jsonl and, if asked, the overlay video.
 pub fn track_video(opts: &TrackOptions) -> Result<TrackSummary, AppError> {
     let model = FaceModel::load_default(opts.model.as_deref())?;
     let mut reader = VideoReader::open(&opts.input)?;
     std::fs::create_dir_all(&opts.out).map_err(io_err(&opts.out))?;
     let states_path = opts.out.join("states.csv");
+    let events_path = opts.out.join("events.jsonl");
     let first = reader.read_gray()?.ok_or_else(|| {
         AppError::Other(format!("{}: the video has no frames", opts.input.display()))
     })?;
-    let started = initialise::initialise(
-        &opts.init,
-        &model,
-        &first.view().map_err(|e| AppError::Other(e.to_string()))?,
-        &opts.input.display().to_string(),
-    )?;
-    let init = started.init;
-    let camera = init
-        .camera
+    let view0 = first.view().map_err(|e| AppError::Other(e.to_string()))?;
+    let what = opts.input.display().to_string();
+    let started = match initialise::initialise(&opts.init, &model, &view0, &what) {
+        Ok(s) => Some(s),
+        // No face on frame 0 with `auto`: the session looks on the next frames.
+        Err(initialise::InitialiseError::NoFace { .. })
+            if opts.session.reacquire && opts.load_model.is_none() =>
+        {
+            None
+        }
+        Err(e) => return Err(e.into()),
+    };
+    let camera = started
+        .as_ref()
+        .and_then(|s| s.init.camera)
         .unwrap_or_else(|| Camera::for_image(first.width, first.height));
-    let b0 = init.state();
     let t0 = std::time::Instant::now();
-    let mut tracker = match &opts.load_model {
-        Some(p) => store::load(&model, p)?,
-        None => Tracker::train(
+    let tracker = match (&opts.load_model, &started) {
+        (Some(p), _) => Some(store::load(&model, p)?),
+        (None, Some(s)) => Some(Tracker::train(
             &model,
-            &first.view().map_err(|e| AppError::Other(e.to_string()))?,
-            &b0,
-            &init.shape_units,
+            &view0,
+            &s.init.state(),
+            &s.init.shape_units,
             camera,
             opts.config.clone(),
-        )?,
+        )?),
+        (None, None) => None,
     };
     let train_s = if opts.load_model.is_some() {
         0.0
     } else {
         t0.elapsed().as_secs_f64()
     };
-    if let Some(p) = &opts.save_model {
-        store::save(&tracker, p)?;
+    if let (Some(p), Some(t)) = (&opts.save_model, &tracker) {
+        store::save(t, p)?;
     }
+    let mut session =
+        session::Session::new(&model, camera, opts.config.clone(), opts.session.clone());
     let mut writer = StatesWriter::create(&states_path)?;
-    let pts = tracker.project_vertices(&b0);
-    writer.write(&row(0, Status::Init, &b0, &[0.0; 3], &pts))?;
     let mut overlay = match &opts.overlay {
         Some(p) => {
             let fps = reader.info().fps;
-            let mut o = crate::video::overlay::Overlay::create(
+            Some(crate::video::overlay::Overlay::create(
                 p,
                 if fps > 0.0 { fps } else { 25.0 },
                 first.width,
                 first.height,
                 model.faces(),
-            )?;
-            o.write(
-                &first.view().map_err(|e| AppError::Other(e.to_string()))?,
-                &pts,
-                Status::Init,
-                0,
-            )?;
-            Some(o)
+            )?)
         }
         None => None,
     };
-    let mut frames = 1usize;
-    let mut lost = 0usize;
+    let mut frames = 0usize;
+    let (mut lost, mut reacquired) = (0usize, 0usize);
     let mut rng = SplitMix(0xa11ce);
     let mut track_time = 0.0;
-    while let Some(f) = reader.read_gray()? {
+    let mut tracked_frames = 0usize;
+    let progress = progress_bar(reader.info().frame_count, opts.max_frames);
+    let mut next: Option<Frame> = Some(first.clone());
+    while let Some(f) = next.take() {
+        progress.inc(1);
+        let view = f.view().map_err(|e| AppError::Other(e.to_string()))?;
+        let t = std::time::Instant::now();
+        let out = if frames == 0 {
+            session.start(&view, tracker.clone())?
+        } else {
+            session.step(&view, opts.pose_noise.map(|n| (&mut rng, n)))?
+        };
+        if out.status == Status::Tracked {
+            track_time += t.elapsed().as_secs_f64();
+            tracked_frames += 1;
+        }
+        match out.status {
+            Status::Lost => lost += 1,
+            Status::Reacquired => reacquired += 1,
+            _ => {}
+        }
+        writer.write(&row(
+            frames as u64,
+            out.status,
+            &out.state,
+            &out.residuals,
+            &out.pts,
+        ))?;
+        if let Some(o) = overlay.as_mut() {
+            o.write(&view, &out.pts, out.status, frames as u64)?;
+        }
+        frames += 1;
         if opts.max_frames.is_some_and(|m| frames >= m) {
             break;
         }
-        let view = f.view().map_err(|e| AppError::Other(e.to_string()))?;
-        let t = std::time::Instant::now();
-        let res = tracker.track_with(&view, opts.pose_noise.map(|n| (&mut rng, n)))?;
-        track_time += t.elapsed().as_secs_f64();
-        if res.status == Status::Lost {
-            lost += 1;
-        }
-        let pts = tracker.project_vertices(&res.state);
-        writer.write(&row(
-            frames as u64,
-            res.status,
-            &res.state,
-            &res.residuals,
-            &pts,
-        ))?;
-        if let Some(o) = overlay.as_mut() {
-            o.write(&view, &pts, res.status, frames as u64)?;
-        }
-        frames += 1;
+        next = reader.read_gray()?;
     }
+    progress.finish_and_clear();
     writer.flush()?;
     if let Some(o) = overlay {
         o.finish()?;
     }
+    write_events(&events_path, session.events())?;
+    tracing::info!(frames, lost, reacquired, "tracked {}", opts.input.display());
     Ok(TrackSummary {
         frames,
         lost,
+        reacquired,
+        cuts: session.cuts(),
         states: states_path,
-        train_s,
-        track_s_per_frame: track_time / (frames.saturating_sub(1).max(1)) as f64,
+        events: events_path,
+        train_s: train_s + session.train_s(),
+        track_s_per_frame: track_time / tracked_frames.max(1) as f64,
     })
+}
+
+/// A progress bar on stderr over `frames` frames (at most `max`), a spinner when the
+/// count is unknown (cameras); drawn only when stderr is a terminal.
+pub fn progress_bar(frames: Option<u64>, max: Option<usize>) -> indicatif::ProgressBar {
+    let total = match (frames, max) {
+        (Some(f), Some(m)) => Some(f.min(m as u64)),
+        (f, None) => f,
+        (None, Some(m)) => Some(m as u64),
+    };
+    match total {
+        Some(n) => indicatif::ProgressBar::new(n).with_style(
+            indicatif::ProgressStyle::with_template(
+                "{wide_bar} {pos}/{len} frames, {per_sec}, {eta} left",
+            )
+            .expect("a valid template"),
+        ),
+        None => indicatif::ProgressBar::new_spinner(),
+    }
+}
+
+/// Writes `events` to `path`, one JSON object per line.
+fn write_events(path: &Path, events: &[session::Event]) -> Result<(), AppError> {
+    let mut text = String::new();
+    for e in events {
+        text.push_str(&serde_json::to_string(e).map_err(|e| AppError::Other(e.to_string()))?);
+        text.push('\n');
+    }
+    std::fs::write(path, text).map_err(io_err(path))
 }
 
 /// `facetrack eval`: compares states.csv with gt.csv; writes the JSON report if asked.
@@ -533,6 +595,7 @@ pub fn sensitivity(
             pose_noise: noise,
             max_frames,
             overlay: None,
+            session: session::SessionOptions::default(),
         };
         let s = track_video(&opts)?;
         reports.push(eval_files(

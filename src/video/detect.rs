@@ -21,6 +21,9 @@ pub const FACE_CASCADE: &str = "haarcascade_frontalface_default.xml";
 /// The eye cascade file.
 pub const EYE_CASCADE: &str = "haarcascade_eye.xml";
 
+/// Faces wider than this (pixels) are scaled down to it for the eye search.
+const EYE_FACE_WIDTH: f64 = 160.0;
+
 /// Two eye centres, image-left first, pixels.
 type EyePair = [[f64; 2]; 2];
 
@@ -109,12 +112,25 @@ impl FaceDetector {
         })
     }
 
-    /// The face of a gray or BGR frame and its eyes; `None` when no face is seen.
-    ///
-    /// The image is searched upright, then turned by ±15° and ±30° (the frontal cascade
-    /// misses heads rolled more than about 10°); the first face with both eyes wins (the
-    /// largest at that angle), else the largest face seen upright, without eyes.
+    /// The face of a gray or BGR frame and its eyes; `None` when no face is seen
+    /// ([`DetectOptions::default`], the thorough search of the initialisation).
     pub fn detect(&mut self, frame: &FrameView<'_>) -> Result<Option<Detection>, DetectError> {
+        self.detect_with(frame, &DetectOptions::default())
+    }
+
+    /// [`FaceDetector::detect`] with explicit options.
+    ///
+    /// Faces are searched on the frame scaled down so that its longer side is at most
+    /// [`DetectOptions::search_side`] pixels, upright, then turned by each of
+    /// [`DetectOptions::angles`] (the frontal cascade misses heads rolled more than about
+    /// 10°); eyes are searched at full resolution in each face's box. The first face with
+    /// both eyes wins (the largest at that angle), else, unless
+    /// [`DetectOptions::require_eyes`], the largest face seen upright, without eyes.
+    pub fn detect_with(
+        &mut self,
+        frame: &FrameView<'_>,
+        opts: &DetectOptions,
+    ) -> Result<Option<Detection>, DetectError> {
         let mut scratch = Vec::new();
         let mat = super::view_to_mat(frame, &mut scratch).map_err(cv("wrapping the frame"))?;
         let mut eq = Mat::default();
@@ -126,21 +142,45 @@ impl FaceDetector {
                 .map_err(cv("converting to gray"))?;
             opencv::imgproc::equalize_hist(&gray, &mut eq).map_err(cv("equalising"))?;
         }
-        let min_side = (frame.width().min(frame.height()) / 20).max(24) as i32;
+        let long = frame.width().max(frame.height()) as f64;
+        let scale = (opts.search_side.max(64) as f64 / long).min(1.0);
+        let small = if scale < 1.0 {
+            let mut s = Mat::default();
+            opencv::imgproc::resize(
+                &eq,
+                &mut s,
+                Size::new(0, 0),
+                scale,
+                scale,
+                opencv::imgproc::INTER_AREA,
+            )
+            .map_err(cv("scaling the frame down"))?;
+            s
+        } else {
+            eq.clone()
+        };
+        let min_side = ((frame.width().min(frame.height()) as f64 / 20.0 * scale) as i32).max(24);
         let centre = [
             (frame.width() as f64 - 1.0) / 2.0,
             (frame.height() as f64 - 1.0) / 2.0,
         ];
         let mut upright: Option<Detection> = None;
-        for angle_deg in [0.0f64, -15.0, 15.0, -30.0, 30.0] {
-            let turned;
-            let img = if angle_deg == 0.0 {
-                &eq
+        let angles = std::iter::once(0.0).chain(opts.angles.iter().copied().filter(|a| *a != 0.0));
+        for angle_deg in angles {
+            let (img, img_small);
+            let (full, search) = if angle_deg == 0.0 {
+                (&eq, &small)
             } else {
-                turned = rotate(&eq, angle_deg, centre)?;
-                &turned
+                img = rotate(&eq, angle_deg, centre)?;
+                let c_small = [centre[0] * scale, centre[1] * scale];
+                img_small = if scale < 1.0 {
+                    rotate(&small, angle_deg, c_small)?
+                } else {
+                    img.clone()
+                };
+                (&img, &img_small)
             };
-            let found = self.faces_with_eyes(img, min_side)?;
+            let found = self.faces_with_eyes(search, full, scale, min_side, opts.fine_pass)?;
             // Back to the frame: undo the turn.
             let back = |p: [f64; 2]| turn(p, -angle_deg, centre);
             let with_eyes = found
@@ -158,7 +198,7 @@ impl FaceDetector {
                     eyes: Some([back(*l), back(*rr)]),
                 }));
             }
-            if angle_deg == 0.0 {
+            if angle_deg == 0.0 && !opts.require_eyes {
                 upright = found
                     .iter()
                     .max_by_key(|(r, _)| r.area())
@@ -171,55 +211,137 @@ impl FaceDetector {
         Ok(upright)
     }
 
-    /// Faces of `img` (a strict pass, then a finer, more permissive one) with their eye
-    /// centres when one eye is found in each half of the upper 60 % of the box.
+    /// Faces of `search` (`full` scaled by `scale`; a strict pass, then, with
+    /// `fine_pass`, a finer, more permissive one), in `full`'s pixels, with their eye
+    /// centres (searched in `full`) when one eye is found in each half of the upper 60 %
+    /// of the box.
     fn faces_with_eyes(
         &mut self,
-        img: &Mat,
+        search: &Mat,
+        full: &Mat,
+        scale: f64,
         min_side: i32,
+        fine_pass: bool,
     ) -> Result<Vec<(Rect, Option<EyePair>)>, DetectError> {
         let mut faces = Vector::<Rect>::new();
         let (min, max) = (Size::new(min_side, min_side), Size::new(0, 0));
-        for (scale, neighbours) in [(1.1, 4), (1.05, 3)] {
+        let passes: &[(f64, i32)] = if fine_pass {
+            &[(1.1, 4), (1.05, 3)]
+        } else {
+            &[(1.1, 4)]
+        };
+        for &(step, neighbours) in passes {
             self.face
-                .detect_multi_scale(img, &mut faces, scale, neighbours, 0, min, max)
+                .detect_multi_scale(search, &mut faces, step, neighbours, 0, min, max)
                 .map_err(cv("detecting faces"))?;
             if !faces.is_empty() {
                 break;
             }
         }
+        let (fw, fh) = (full.cols(), full.rows());
         let mut out = Vec::new();
-        for face in faces.iter() {
+        for small in faces.iter() {
+            // The box in full-resolution pixels, clipped to the image.
+            let x = ((small.x as f64 / scale).round() as i32).clamp(0, fw - 1);
+            let y = ((small.y as f64 / scale).round() as i32).clamp(0, fh - 1);
+            let w = ((small.width as f64 / scale).round() as i32).min(fw - x);
+            let h = ((small.height as f64 / scale).round() as i32).min(fh - y);
+            let face = Rect::new(x, y, w, h);
+            if w < 8 || h < 8 {
+                continue;
+            }
             let upper = Rect::new(face.x, face.y, face.width, face.height * 6 / 10);
-            let roi = Mat::roi(img, upper).map_err(cv("the eye region"))?;
+            let roi = Mat::roi(full, upper).map_err(cv("the eye region"))?;
+            // Eyes are searched with the face scaled down to at most EYE_FACE_WIDTH
+            // pixels: the cascade's cost grows with the square of the face size, its
+            // precision does not.
+            let k = (EYE_FACE_WIDTH / face.width as f64).min(1.0);
+            let region = if k < 1.0 {
+                let mut r = Mat::default();
+                opencv::imgproc::resize(
+                    &roi,
+                    &mut r,
+                    Size::new(0, 0),
+                    k,
+                    k,
+                    opencv::imgproc::INTER_AREA,
+                )
+                .map_err(cv("scaling the eye region"))?;
+                r
+            } else {
+                roi.try_clone().map_err(cv("the eye region"))?
+            };
+            let fw_k = (face.width as f64 * k).round() as i32;
             let mut eyes = Vector::<Rect>::new();
-            let min_eye = (face.width / 10).max(8);
+            let min_eye = (fw_k / 10).max(8);
             self.eye
                 .detect_multi_scale(
-                    &roi,
+                    &region,
                     &mut eyes,
                     1.05,
                     3,
                     0,
                     Size::new(min_eye, min_eye),
-                    Size::new(face.width / 2, face.width / 2),
+                    Size::new(fw_k / 2, fw_k / 2),
                 )
                 .map_err(cv("detecting eyes"))?;
-            let half = face.width as f64 / 2.0;
+            let half = fw_k as f64 / 2.0;
             let best = |left: bool| {
                 eyes.iter()
                     .filter(|r| ((r.x as f64 + r.width as f64 / 2.0) < half) == left)
                     .max_by_key(|r| r.area())
                     .map(|r| {
                         [
-                            (upper.x + r.x) as f64 + r.width as f64 / 2.0,
-                            (upper.y + r.y) as f64 + r.height as f64 / 2.0,
+                            upper.x as f64 + (r.x as f64 + r.width as f64 / 2.0) / k,
+                            upper.y as f64 + (r.y as f64 + r.height as f64 / 2.0) / k,
                         ]
                     })
             };
             out.push((face, best(true).zip(best(false)).map(|(l, r)| [l, r])));
         }
         Ok(out)
+    }
+}
+
+/// How [`FaceDetector::detect_with`] searches.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DetectOptions {
+    /// Faces are searched on the frame scaled down to this longer side, pixels (eyes at
+    /// full resolution). Default 640.
+    pub search_side: usize,
+    /// Roll angles, degrees, tried in this order after the upright search when no face
+    /// with both eyes was found. Default −15, 15, −30, 30.
+    pub angles: Vec<f64>,
+    /// A second, finer and more permissive face pass when the first finds nothing.
+    /// Default on.
+    pub fine_pass: bool,
+    /// Only a face with both eyes counts (the re-acquisition's rule: a face without eyes
+    /// is too often a pattern). Default off.
+    pub require_eyes: bool,
+}
+
+impl Default for DetectOptions {
+    fn default() -> Self {
+        Self {
+            search_side: 640,
+            angles: vec![-15.0, 15.0, -30.0, 30.0],
+            fine_pass: true,
+            require_eyes: false,
+        }
+    }
+}
+
+impl DetectOptions {
+    /// The search of the re-acquisition after a loss, run on every frame until a face is
+    /// found: a coarser image (longer side 480), upright and ±15°, one pass, both eyes
+    /// required.
+    pub fn reacquire() -> Self {
+        Self {
+            search_side: 480,
+            angles: vec![-15.0, 15.0],
+            fine_pass: false,
+            require_eyes: true,
+        }
     }
 }
 
