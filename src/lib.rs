@@ -22,6 +22,7 @@ pub mod io;
 pub mod model;
 #[cfg(feature = "video")]
 pub mod pipeline;
+pub mod plot;
 pub mod synth;
 pub mod track;
 #[cfg(feature = "video")]

@@ -77,15 +77,24 @@ enum Cmd {
         /// Output size WIDTHxHEIGHT (default 640x480; both even).
         #[arg(long, value_parser = parse_size)]
         size: Option<(usize, usize)>,
+        /// Layout: native (video.avi, gt.csv, init.ron), bu (NAME.avi + NAME.dat,
+        /// 320x240) or talking-face (franck_NNNNN.jpg + .pts, 360x288).
+        #[arg(long, default_value = "native", value_parser = facetrack::synth::formats::SynthFormat::parse)]
+        format: facetrack::synth::formats::SynthFormat,
     },
-    /// Compare states.csv with a ground truth gt.csv; prints a table, writes JSON.
+    /// Compare states.csv with a ground truth gt.csv (prints a table, writes JSON), or
+    /// run the paper's experiments: `eval bu DIR`, `eval talking-face DIR`.
+    #[command(args_conflicts_with_subcommands = true)]
     Eval {
+        /// The paper's experiments on a data set folder.
+        #[command(subcommand)]
+        dataset: Option<EvalDataset>,
         /// Ground truth (states.csv layout).
         #[arg(long)]
-        gt: PathBuf,
+        gt: Option<PathBuf>,
         /// Estimated states.
         #[arg(long)]
-        states: PathBuf,
+        states: Option<PathBuf>,
         /// Write the report here.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -185,6 +194,113 @@ enum Cmd {
     },
 }
 
+/// The data sets of `facetrack eval`.
+#[derive(Subcommand, Debug)]
+enum EvalDataset {
+    /// BU head pose: track every NAME.avi of DIR (auto init), score against NAME.dat
+    /// as OpenFace's scripts do; OUT/NAME-pose.png, OUT/bu-report.json.
+    Bu {
+        /// Folder of NAME.avi + NAME.dat.
+        dir: PathBuf,
+        /// Output folder.
+        #[arg(long, default_value = "out/eval-bu")]
+        out: PathBuf,
+        /// Tracking camera: openface (fx = fy = 500, cx = 160, cy = 120) or image
+        /// (focal = frame width).
+        #[arg(long, default_value = "openface")]
+        camera: String,
+        /// Also track with pose noise (±3°, ±10 % of the head width) and score both.
+        #[arg(long)]
+        pose_noise: bool,
+        /// Track at most this many frames per sequence.
+        #[arg(long)]
+        max_frames: Option<usize>,
+        /// Candide-3 model file.
+        #[arg(long)]
+        model: Option<PathBuf>,
+    },
+    /// FGNet talking face: init from the first frame's points, track, the paper's point
+    /// std metric; OUT/talking-face-*.png, OUT/talking-face-report.json.
+    TalkingFace {
+        /// Folder of franck_NNNNN.jpg + franck_NNNNN.pts.
+        dir: PathBuf,
+        /// Frames A..B (B excluded) or A..=B, by number (default: all).
+        #[arg(long, value_parser = app::eval_cmd::parse_frames)]
+        frames: Option<(u64, u64)>,
+        /// Output folder.
+        #[arg(long, default_value = "out/eval-talking-face")]
+        out: PathBuf,
+        /// Also track with pose noise (±3°, ±10 % of the head width) and score both.
+        #[arg(long)]
+        pose_noise: bool,
+        /// Candide-3 model file.
+        #[arg(long)]
+        model: Option<PathBuf>,
+    },
+}
+
+fn run_eval_dataset(d: EvalDataset) -> anyhow::Result<()> {
+    use app::eval_cmd as ec;
+    let no_font =
+        || eprintln!("note: no TrueType font found (see facetrack::plot); the plots have no text");
+    match d {
+        EvalDataset::Bu {
+            dir,
+            out,
+            camera,
+            pose_noise,
+            max_frames,
+            model,
+        } => {
+            let camera = match camera.as_str() {
+                "openface" => ec::BuCamera::OpenFace,
+                "image" => ec::BuCamera::Image,
+                c => anyhow::bail!("--camera {c}: expected openface or image"),
+            };
+            let r = ec::eval_bu(&ec::BuEvalOptions {
+                dir,
+                out,
+                model,
+                camera,
+                pose_noise,
+                max_frames,
+            })?;
+            print!("{}", ec::format_bu(&r));
+            for s in &r.sequences {
+                println!("wrote {}", s.plot.display());
+            }
+            println!("wrote {}", r.json.display());
+            if !r.plots_have_text {
+                no_font();
+            }
+        }
+        EvalDataset::TalkingFace {
+            dir,
+            frames,
+            out,
+            pose_noise,
+            model,
+        } => {
+            let r = ec::eval_talking_face(&ec::TalkingFaceOptions {
+                dir,
+                out,
+                frames,
+                model,
+                pose_noise,
+            })?;
+            print!("{}", ec::format_talking_face(&r));
+            for p in &r.plots {
+                println!("wrote {}", p.display());
+            }
+            println!("wrote {}", r.json.display());
+            if !r.plots_have_text {
+                no_font();
+            }
+        }
+    }
+    Ok(())
+}
+
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.cmd {
         Cmd::Track {
@@ -235,9 +351,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             seed,
             model,
             size,
+            format,
         } => {
             let samples = app::samples_dir();
-            let s = app::synth_scenario(&app::SynthArgs {
+            let args = app::SynthArgs {
                 scenario,
                 out,
                 frames,
@@ -246,7 +363,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 model,
                 seed,
                 size,
-            })?;
+            };
+            if format != facetrack::synth::formats::SynthFormat::Native {
+                let s = app::eval_cmd::synth_fixture(&args, format)?;
+                println!("rendered {} frames", s.frames);
+                for f in &s.files {
+                    println!("wrote {}", f.display());
+                }
+                return Ok(());
+            }
+            let s = app::synth_scenario(&args)?;
             println!(
                 "rendered {} frames\nwrote {}\nwrote {}\nwrote {}",
                 s.frames,
@@ -256,11 +382,21 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             );
         }
         Cmd::Eval {
+            dataset: Some(d), ..
+        } => run_eval_dataset(d)?,
+        Cmd::Eval {
+            dataset: None,
             gt,
             states,
             json,
             model,
         } => {
+            let (Some(gt), Some(states)) = (gt, states) else {
+                anyhow::bail!(
+                    "eval: give --gt GT.csv and --states STATES.csv, or a data set: \
+                     `eval bu DIR` or `eval talking-face DIR`"
+                );
+            };
             let r = app::eval_files(&gt, &states, json.as_deref(), model.as_deref())?;
             print!("{}", facetrack::eval::format_table(&r));
             if let Some(j) = json {

@@ -8,6 +8,7 @@
 
 pub mod bench;
 pub mod bench_pipeline;
+pub mod eval_cmd;
 pub mod initialise;
 
 use std::path::{Path, PathBuf};

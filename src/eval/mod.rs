@@ -36,6 +36,10 @@
 //! `lost`, stay in the means. With no finite compared frame the means are NaN (`null` in
 //! JSON).
 
+pub mod bu;
+pub mod euler;
+pub mod talking_face;
+
 use std::collections::{BTreeMap, BTreeSet};
 use std::f64::consts::{PI, TAU};
 use std::fmt::Write as _;

@@ -25,6 +25,7 @@
 //! height)`).
 
 pub mod effects;
+pub mod formats;
 pub mod render;
 pub mod scenario;
 
