@@ -275,7 +275,7 @@ fn draw_chart(area: &Area<'_>, chart: &Chart, text: bool) -> DrawResult {
     }
     for c in &chart.curves {
         let colour = palette(c.colour);
-        let style = colour.stroke_width(if c.dashed { 2 } else { 1 });
+        let style = colour.stroke_width(2);
         // Finite runs as separate polylines.
         let mut runs: Vec<Vec<(f64, f64)>> = vec![Vec::new()];
         for &p in &c.points {
