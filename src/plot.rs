@@ -280,7 +280,9 @@ fn draw_chart(area: &Area<'_>, chart: &Chart, text: bool) -> DrawResult {
         let mut runs: Vec<Vec<(f64, f64)>> = vec![Vec::new()];
         for &p in &c.points {
             if p.0.is_finite() && p.1.is_finite() {
-                runs.last_mut().map(|r| r.push(p));
+                if let Some(r) = runs.last_mut() {
+                    r.push(p);
+                }
             } else if runs.last().is_some_and(|r| !r.is_empty()) {
                 runs.push(Vec::new());
             }

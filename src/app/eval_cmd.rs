@@ -13,7 +13,9 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::eval::bu::{self, BuSequenceReport, OPENFACE_BU_CAMERA, OPENFACE_BU_MAE_DEG};
+use crate::eval::bu::{
+    self, BuSequenceReport, OPENFACE_BU_CAMERA, OPENFACE_BU_MAE_DEG, OPENFACE_BU_MEAN_DEG,
+};
 use crate::eval::talking_face::{self as tf, PointReport};
 use crate::eval::{self, EvalOptions, EvalReport};
 use crate::fit::CORRESPONDENCES;
@@ -572,7 +574,11 @@ pub fn format_bu(r: &BuEvalReport) -> String {
     if let Some(n) = &r.noisy_mae_deg {
         s += &mae_line("all frames, pose noise", n);
     }
-    s += &mae_line("OpenFace 1.x (published)", &r.openface_mae_deg);
+    let o = &r.openface_mae_deg;
+    s += &format!(
+        "{:<28}{:>8.2}{:>8.2}{:>8.2}{:>8.2}\n",
+        "OpenFace 1.x (published)", o[0], o[1], o[2], OPENFACE_BU_MEAN_DEG
+    );
     s
 }
 

@@ -36,6 +36,9 @@ use super::euler::{fold_90, ours_to_bu, rereference};
 /// OpenFace 1.x on BU uniform-light, mean absolute error in degrees (pitch, yaw, roll),
 /// as published; printed beside our numbers.
 pub const OPENFACE_BU_MAE_DEG: [f64; 3] = [2.76, 4.10, 2.57];
+/// OpenFace 1.x's published mean of the three angles on BU uniform-light, degrees (as
+/// published: the mean of the rounded angles above is 3.14).
+pub const OPENFACE_BU_MEAN_DEG: f64 = 3.15;
 
 /// The camera intrinsics of OpenFace's BU runs: fx = fy = 500, cx = 160, cy = 120.
 pub const OPENFACE_BU_CAMERA: crate::model::Camera = crate::model::Camera {
@@ -264,8 +267,8 @@ pub fn pooled_mae(seqs: &[BuSequenceReport]) -> Option<[f64; 3]> {
     }
     let mut sum = [0.0; 3];
     for s in seqs {
-        for k in 0..3 {
-            sum[k] += s.mae_deg[k] * s.frames as f64;
+        for (acc, m) in sum.iter_mut().zip(s.mae_deg) {
+            *acc += m * s.frames as f64;
         }
     }
     Some(sum.map(|v| v / n as f64))
@@ -298,8 +301,8 @@ mod tests {
         let line = format_dat_row(7.0, &b, 2.0);
         let rows = parse_dat(&format!("{line}\n{line}\n"), "x").unwrap();
         let want = ours_to_bu(b[0], b[1], b[2]).map(f64::to_degrees);
-        for k in 0..3 {
-            assert!((rows[0].pitch_yaw_roll_deg[k] - want[k]).abs() < 1e-6);
+        for (got, w) in rows[0].pitch_yaw_roll_deg.iter().zip(want) {
+            assert!((got - w).abs() < 1e-6);
         }
         assert_eq!(rows[0].translation, [0.6, 0.8, 10.0]);
         assert_eq!(rows[0].index, 7.0);

@@ -503,9 +503,6 @@ mod tests {
         let mut gt = vec![vec![[0.0; 2]; N_PTS]; 2];
         gt[0][1] = [10.0, 0.0];
         let est = vec![vec![[3.0, 0.0], [10.0, 5.0]], vec![[0.0, 0.0], [0.0, 0.0]]];
-        let mut gt1 = gt.clone();
-        gt1[1][1] = [0.0, 0.0];
-        let gt = vec![gt[0].clone(), gt1[1].clone()];
         let r = point_metric(&gt, &est, &[(0, 0), (1, 1)]).unwrap();
         assert_eq!(r.frames, 2);
         assert_eq!(r.frame_std_px, [1.0, 0.0]);
