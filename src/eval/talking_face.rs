@@ -27,6 +27,13 @@
 //!   exact equivalent), to initialise through the landmark fit.
 //! - [`FGNET_FROM_IBUG`]: the converse, to write fixtures in the FGNet order.
 //!
+//! Evidence for the layout: Stasm's XM2VTS table (names and order above, "left/right
+//! with respect to the viewer"), and an independent published MUCT (XM2VTS-numbered)
+//! mapping to a 3D face model that names 27 and 32 the right and left outer eye corners,
+//! 48 and 54 the right and left mouth corners and 67 the nose tip (the subject's right
+//! being the image left), as assumed here. The brows' order (image right first) rests on
+//! Stasm's table alone.
+//!
 //! Because the layout is read from documentation, not checked on the data, the reader
 //! checks the first frame's geometry ([`check_layout`]): the points assumed on the image
 //! left must be left of their partners (eye corners, mouth corners, temples, brows); a
