@@ -54,6 +54,10 @@ enum Cmd {
         /// is `lost`); by default detection runs on every frame without a tracked face.
         #[arg(long)]
         no_reacquire: bool,
+        /// Ground truth (a gt.csv, e.g. from `facetrack synth`) drawn beside the estimate
+        /// in OUT/pose.png and OUT/animation.png.
+        #[arg(long)]
+        gt: Option<PathBuf>,
         /// Stop after this many frames.
         #[arg(long)]
         max_frames: Option<usize>,
@@ -322,6 +326,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             max_frames,
             overlay,
             no_reacquire,
+            gt,
         } => {
             let mut config = TrackerConfig::default();
             if raw {
@@ -354,6 +359,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             );
             println!("wrote {}", s.states.display());
             println!("wrote {}", s.events.display());
+            print_plots(&s.states, gt.as_deref())?;
             if let Some(o) = &overlay {
                 println!("wrote {}", o.display());
             }
@@ -499,6 +505,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 let r = facetrack::pipeline::run_in_process(&g, Default::default())?;
                 print!("{}", r.format_table());
                 println!("wrote {}", r.states_csv.display());
+                print_plots(&r.states_csv, None)?;
             } else {
                 let opts = facetrack::pipeline::launcher::LaunchOptions {
                     sets: overrides,
@@ -525,6 +532,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         dir.join("report.json").display(),
                         dir.join("trace.json").display()
                     );
+                }
+                for s in g
+                    .graph
+                    .stages
+                    .iter()
+                    .filter(|s| s.kind.as_deref() == Some("sink"))
+                {
+                    if let Some(out) = s.params.get("out").and_then(|v| v.as_str()) {
+                        let states = std::path::Path::new(out).join("states.csv");
+                        if states.is_file() {
+                            println!("wrote {}", states.display());
+                            print_plots(&states, None)?;
+                        }
+                    }
                 }
             }
         }
@@ -581,6 +602,21 @@ impl std::fmt::Display for Interrupted {
 }
 
 impl std::error::Error for Interrupted {}
+
+/// Writes the pose and animation plots beside `states` and says where.
+fn print_plots(states: &std::path::Path, gt: Option<&std::path::Path>) -> anyhow::Result<()> {
+    let (files, text) = app::plots::plot_states(states, gt)?;
+    for f in &files {
+        println!("wrote {}", f.display());
+    }
+    if !text {
+        eprintln!(
+            "facetrack: no font found for the plots' text (install fonts-dejavu-core, or set \
+             FACETRACK_FONT=FILE.ttf): the plots have no labels"
+        );
+    }
+    Ok(())
+}
 
 fn main() -> ExitCode {
     let cli = Cli::parse();

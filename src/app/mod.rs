@@ -10,6 +10,7 @@ pub mod bench;
 pub mod bench_pipeline;
 pub mod eval_cmd;
 pub mod initialise;
+pub mod plots;
 pub mod session;
 
 use std::path::{Path, PathBuf};
