@@ -318,19 +318,34 @@ pub fn parse_wfm(text: &str, file: &str) -> Result<Wfm, WfmError> {
         texture: Vec::new(),
         global_motion: GlobalMotion::default(),
     };
+    if cur.lines.is_empty() {
+        return Err(cur.err(
+            1,
+            "the file is empty (no data and no comment lines): expected a Candide .wfm model such as candide3.wfm",
+        ));
+    }
     let mut seen = [false; 8];
+    // The last counted section: its name, entry count and the line of the count, to
+    // explain data found after it.
+    let mut last: Option<(&str, usize, usize)> = None;
     while let Some((n, l)) = cur.peek() {
         let n = *n;
         let sec = match l {
             Line::Comment(c) => is_section(c),
             Line::Data(t) => {
+                let after = match last {
+                    Some((name, count, line)) => format!(
+                        " ({name} announced {count} entries (line {line}): if this line is one of them, that count is too small)"
+                    ),
+                    None => String::new(),
+                };
                 return Err(cur.err(
                     n,
                     format!(
-                        "unexpected data `{}` outside any section: expected a section header such as `# VERTEX LIST:`",
+                        "unexpected data `{}` outside any section: expected a section header such as `# VERTEX LIST:`{after}",
                         t.join(" ")
                     ),
-                ))
+                ));
             }
         };
         cur.pos += 1;
@@ -341,7 +356,8 @@ pub fn parse_wfm(text: &str, file: &str) -> Result<Wfm, WfmError> {
         seen[sec] = true;
         match sec {
             0 => {
-                let (_, c) = cur.count("VERTEX LIST")?;
+                let (cl, c) = cur.count("VERTEX LIST")?;
+                last = Some(("VERTEX LIST", c, cl));
                 for k in 0..c {
                     let (ln, t) = cur.data(&format!("vertex {k} of {c} (`x y z`)"))?;
                     fields(&cur, ln, &t, 3, "a vertex `x y z`")?;
@@ -359,7 +375,8 @@ pub fn parse_wfm(text: &str, file: &str) -> Result<Wfm, WfmError> {
                         "FACE LIST before VERTEX LIST: the vertices must come first",
                     ));
                 }
-                let (_, c) = cur.count("FACE LIST")?;
+                let (cl, c) = cur.count("FACE LIST")?;
+                last = Some(("FACE LIST", c, cl));
                 let nv = wfm.vertices.len();
                 for k in 0..c {
                     let (ln, t) = cur.data(&format!("face {k} of {c} (`a b c`)"))?;
@@ -378,7 +395,8 @@ pub fn parse_wfm(text: &str, file: &str) -> Result<Wfm, WfmError> {
                     );
                 }
                 let name = SECTIONS[sec];
-                let (_, c) = cur.count(name)?;
+                let (cl, c) = cur.count(name)?;
+                last = Some((name, c, cl));
                 let units = parse_units(&mut cur, c, name, wfm.vertices.len(), sec == 2)?;
                 if sec == 2 {
                     wfm.animation_units = units.0;
@@ -389,7 +407,8 @@ pub fn parse_wfm(text: &str, file: &str) -> Result<Wfm, WfmError> {
             }
             4 | 5 => {
                 let name = SECTIONS[sec];
-                let (_, c) = cur.count(name)?;
+                let (cl, c) = cur.count(name)?;
+                last = Some((name, c, cl));
                 let limit = if sec == 4 {
                     wfm.animation_units.len()
                 } else {
@@ -409,7 +428,8 @@ pub fn parse_wfm(text: &str, file: &str) -> Result<Wfm, WfmError> {
                 }
             }
             6 => {
-                let (_, c) = cur.count("TEXTURE")?;
+                let (cl, c) = cur.count("TEXTURE")?;
+                last = Some(("TEXTURE", c, cl));
                 for k in 0..c {
                     let (ln, t) = cur.data(&format!("texture coordinate {k} of {c} (`u v`)"))?;
                     fields(&cur, ln, &t, 2, "a texture coordinate `u v`")?;
@@ -428,6 +448,7 @@ pub fn parse_wfm(text: &str, file: &str) -> Result<Wfm, WfmError> {
                         rows[k][j] = num(&cur, ln, t[j], &format!("a global {what} value"))?;
                     }
                 }
+                last = None;
                 wfm.global_motion = GlobalMotion {
                     rotation: rows[0],
                     scale: rows[1],
