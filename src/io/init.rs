@@ -114,32 +114,71 @@ impl Init {
             col: e.span.start.col,
             message: e.code.to_string(),
         })?;
-        let invalid = |message: String| InitError::Invalid {
+        // Range errors name the line of the field they are about (the first line that
+        // has `field:`), so that the message points into the file.
+        let invalid = |field: &str, message: String| InitError::Invalid {
             path: path.to_path_buf(),
-            message,
+            message: match field_line(text, field) {
+                Some(line) => format!("line {line}: {message}"),
+                None => message,
+            },
         };
         if init.animation.len() > N_ANIM {
-            return Err(invalid(format!(
-                "`animation` has {} values; the tracker has {N_ANIM} animation parameters",
-                init.animation.len()
-            )));
+            return Err(invalid(
+                "animation",
+                format!(
+                    "`animation` has {} values; the tracker has {N_ANIM} animation parameters: remove the extra values",
+                    init.animation.len()
+                ),
+            ));
+        }
+        let fields: [(&str, Vec<f64>); 4] = [
+            (
+                "rotation_deg",
+                vec![
+                    init.rotation_deg.0,
+                    init.rotation_deg.1,
+                    init.rotation_deg.2,
+                ],
+            ),
+            (
+                "translation",
+                vec![init.translation.0, init.translation.1, init.translation.2],
+            ),
+            ("animation", init.animation.clone()),
+            ("shape_units", init.shape_units.clone()),
+        ];
+        for (field, values) in &fields {
+            if let Some((i, v)) = values.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+                return Err(invalid(
+                    field,
+                    format!(
+                        "`{field}` value {} of {} is {v}: every value must be a finite number",
+                        i + 1,
+                        values.len()
+                    ),
+                ));
+            }
         }
         let b = init.state();
-        if b.iter().chain(&init.shape_units).any(|v| !v.is_finite()) {
-            return Err(invalid("a value is not a finite number".into()));
-        }
         if b[5] <= 0.0 {
-            return Err(invalid(format!(
-                "translation tz = {} puts the face behind the camera: tz is the distance to the camera and must be > 0",
-                b[5]
-            )));
+            return Err(invalid(
+                "translation",
+                format!(
+                    "translation tz = {} puts the face behind the camera: tz is the distance to the camera and must be > 0",
+                    b[5]
+                ),
+            ));
         }
         if let Some(c) = init.camera {
             if !(c.focal > 0.0 && c.focal.is_finite() && c.cx.is_finite() && c.cy.is_finite()) {
-                return Err(invalid(format!(
-                    "camera focal length must be > 0 and finite, found {}",
-                    c.focal
-                )));
+                return Err(invalid(
+                    "camera",
+                    format!(
+                        "camera focal length must be > 0 and finite and cx, cy finite, found focal {}, cx {}, cy {}",
+                        c.focal, c.cx, c.cy
+                    ),
+                ));
             }
         }
         Ok(init)
@@ -159,6 +198,20 @@ impl Init {
             source,
         })
     }
+}
+
+/// The 1-based line of the first `field:` in `text` (outside `//` comments), if any.
+fn field_line(text: &str, field: &str) -> Option<usize> {
+    text.lines()
+        .position(|l| {
+            let code = l.split("//").next().unwrap_or("");
+            code.match_indices(field).any(|(i, _)| {
+                let before = code[..i].chars().next_back();
+                let after = code[i + field.len()..].trim_start();
+                !before.is_some_and(|c| c.is_alphanumeric() || c == '_') && after.starts_with(':')
+            })
+        })
+        .map(|i| i + 1)
 }
 
 #[cfg(test)]
