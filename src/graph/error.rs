@@ -220,7 +220,7 @@ pub enum Problem {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum GraphError {
     /// The graph file cannot be read.
-    #[error("{path}: cannot read the graph file: {message}")]
+    #[error("{path}: cannot read the graph file: {message}; check the path (the default graph is pipeline.ron at the repository root)")]
     Read {
         /// The path.
         path: String,
