@@ -97,7 +97,6 @@ fn model_path() -> Option<PathBuf> {
         std::env::var_os("FACETRACK_MODEL").map(PathBuf::from),
         Some(Path::new(env!("CARGO_MANIFEST_DIR")).join("models/candide3.wfm")),
         Some(Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/models/candide3.wfm")),
-        Some(PathBuf::from("/work/shared/models/candide3.wfm")),
     ];
     candidates.into_iter().flatten().find(|p| p.is_file())
 }
@@ -252,6 +251,14 @@ fn run_case(c: &Case, root: &Path) -> Option<Result<(), String>> {
         "Init(rotation_deg: (0, 0, 0), translation: (0, 0, 4.5))\n",
     )
     .unwrap();
+    let command = c.args.split(' ').next().unwrap_or("");
+    if model_path().is_none() && matches!(command, "track" | "eval") {
+        eprintln!(
+            "SKIPPED {}: `facetrack {command}` needs the Candide-3 model (set FACETRACK_MODEL to candide3.wfm)",
+            c.name
+        );
+        return None;
+    }
     let file = materialise(c, &dir)?;
     let args: Vec<String> = c
         .args
