@@ -10,7 +10,10 @@ fuzz_target!(|data: &[u8]| {
     match parse_wfm(&text, "fuzz.wfm") {
         Ok(_) => {}
         Err(WfmError::Syntax { line, .. }) => {
-            assert!(line >= 1 && line <= text.lines().count().max(1), "line {line}")
+            assert!(
+                line >= 1 && line <= text.lines().count().max(1),
+                "line {line}"
+            )
         }
         Err(e) => panic!("unexpected error kind: {e}"),
     }
