@@ -33,7 +33,10 @@ pub enum StoreError {
         source: std::io::Error,
     },
     /// Not a trained model file, or a damaged one.
-    #[error("{path}: {message}")]
+    #[error(
+        "{path}: {message}; give a file written by `facetrack track --save-model` (or save \
+         it again)"
+    )]
     Format {
         /// The file.
         path: PathBuf,
