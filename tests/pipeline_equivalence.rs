@@ -6,54 +6,17 @@
 //! one process per stage, and the Rust (UDP) and Python custom sinks plugged into a live
 //! pipeline receive every final state. A missing init file is one clear error.
 
-use std::path::{Path, PathBuf};
-use std::sync::OnceLock;
+use std::path::Path;
 
 use facetrack::graph;
 use facetrack::io::states_csv::{read_states, StateRow};
 use facetrack::pipeline::{run_in_process, PipelineError, RunOptions};
 
 mod common;
-use common::{bin, run_err, run_ok, tmp, track_cmd};
-
-const FRAMES: usize = 60;
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-/// The synthetic sequence and the library tracker's states on it, made once.
-struct Reference {
-    video: PathBuf,
-    init: PathBuf,
-    states: Vec<StateRow>,
-}
-
-fn reference() -> &'static Reference {
-    static R: OnceLock<Reference> = OnceLock::new();
-    R.get_or_init(|| {
-        let d = tmp("ref");
-        let syn = d.join("syn");
-        run_ok(
-            bin()
-                .args(["synth", "--scenario", "talk", "--frames"])
-                .arg(FRAMES.to_string())
-                .arg("--out")
-                .arg(&syn),
-        );
-        let trk = d.join("trk");
-        run_ok(&mut track_cmd(
-            &syn.join("video.avi"),
-            &syn.join("init.ron"),
-            &trk,
-        ));
-        Reference {
-            video: syn.join("video.avi"),
-            init: syn.join("init.ron"),
-            states: read_states(&trk.join("states.csv")).unwrap(),
-        }
-    })
-}
+use common::{
+    bin, max_delta, reference, root, run_cmd, run_err, run_id_of, run_ok, start_run, tmp,
+    track_cmd, LiveRun, FRAMES,
+};
 
 fn overrides(g: &Path, video: &Path, init: &Path, out: &Path) -> Vec<String> {
     let text = std::fs::read_to_string(g).unwrap();
@@ -68,26 +31,6 @@ fn overrides(g: &Path, video: &Path, init: &Path, out: &Path) -> Vec<String> {
         }
     }
     v
-}
-
-/// Largest |Δ| over every parameter and residual of every frame; asserts the rows
-/// line up (frame numbers, statuses).
-fn max_delta(a: &[StateRow], b: &[StateRow]) -> f64 {
-    assert_eq!(a.len(), b.len(), "row counts");
-    let mut worst = 0.0f64;
-    for (x, y) in a.iter().zip(b) {
-        assert_eq!(x.frame, y.frame);
-        assert_eq!(x.status, y.status, "frame {}", x.frame);
-        for (i, (p, q)) in x.state.iter().zip(&y.state).enumerate() {
-            let d = (p - q).abs();
-            assert!(d <= 1e-5, "frame {} parameter {i}: {p} vs {q}", x.frame);
-            worst = worst.max(d);
-        }
-        for (p, q) in x.vertices.iter().zip(&y.vertices) {
-            assert!((p[0] - q[0]).abs() <= 1e-3 && (p[1] - q[1]).abs() <= 1e-3);
-        }
-    }
-    worst
 }
 
 fn check_graph(file: &str, tag: &str) {
@@ -108,20 +51,6 @@ fn check_graph(file: &str, tag: &str) {
     let states = read_states(&report.states_csv).unwrap();
     let d = max_delta(&r.states, &states);
     println!("{file}: max |Δ| library vs pipeline = {d:e}");
-}
-
-/// `facetrack run FILE` on the reference sequence, writing to `out`.
-fn run_cmd(file: &str, r: &Reference, out: &Path) -> std::process::Command {
-    let mut c = bin();
-    c.arg("run")
-        .arg(root().join(file))
-        .arg("--input")
-        .arg(&r.video)
-        .arg("--init")
-        .arg(&r.init)
-        .arg("--out")
-        .arg(out);
-    c
 }
 
 #[test]
@@ -346,51 +275,20 @@ fn python_sink_gets_every_final_state_of_a_live_pipeline() {
     );
 }
 
-/// The run id the launcher announces on stderr.
-fn run_id_of(stderr_line: &str) -> Option<facetrack::pipeline::ipc::RunId> {
-    let rest = stderr_line.strip_prefix("facetrack run: run ")?;
-    rest.split(',').next()?.parse().ok()
-}
-
 #[test]
 fn ctrl_c_stops_every_stage_and_leaves_no_shared_memory() {
-    use std::io::{BufRead, BufReader};
     let r = reference();
     let out = tmp("sigint");
-    let mut child = run_cmd("pipeline.ron", r, &out)
-        .args(["--set", "capture.pacing=realtime"])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let stderr = child.stderr.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    let reader = std::thread::spawn(move || {
-        let mut all = String::new();
-        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-            if let Some(id) = run_id_of(&line) {
-                let _ = tx.send(id);
-            }
-            all += &line;
-            all += "\n";
-        }
-        all
-    });
-    let run = rx
-        .recv_timeout(std::time::Duration::from_secs(60))
-        .expect("the launcher announces its run id");
-    // Every stage is up once the capture (started last) has its node: seven stages and
-    // the launcher. Realtime pacing: 60 frames take 2.4 s; interrupt soon after.
-    let t = std::time::Instant::now();
-    let mut alive = Vec::new();
-    while t.elapsed() < std::time::Duration::from_secs(60) {
-        alive = facetrack::pipeline::ipc::nodes_of_run(run).unwrap();
-        if alive.iter().any(|n| n.ends_with("/capture")) {
-            break;
-        }
-        std::thread::sleep(std::time::Duration::from_millis(50));
-    }
-    assert_eq!(alive.len(), 8, "seven stages and the launcher: {alive:?}");
+    // Realtime pacing: 60 frames take 2.4 s; interrupt soon after every stage is up.
+    let LiveRun {
+        mut child,
+        run,
+        stderr: reader,
+    } = start_run(
+        run_cmd("pipeline.ron", r, &out)
+            .args(["--set", "capture.pacing=realtime"])
+            .stdout(std::process::Stdio::piped()),
+    );
     std::thread::sleep(std::time::Duration::from_millis(500));
     // SAFETY: kill(2) with a valid pid and signal has no memory effects.
     assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGINT) }, 0);

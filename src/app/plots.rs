@@ -160,7 +160,7 @@ mod tests {
         assert!(!fig.charts[0].curves[0].dashed && fig.charts[0].curves[1].dashed);
         // Rotations in degrees; the lost frames are NaN points (a break in the line).
         let rx = &fig.charts[0].curves[1].points;
-        assert!((rx[5].1 - (0.05f64.sin() * 10.0 * 0.1f64.to_degrees())).abs() < 1e-3);
+        assert!((rx[5].1 - (0.5f64.sin() * 0.1).to_degrees()).abs() < 1e-3);
         assert!(rx[12].1.is_nan());
         let fig = figure(&rows, None, &ANIMATION);
         let n: usize = fig.charts.iter().map(|c| c.curves.len()).sum();

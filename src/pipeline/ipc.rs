@@ -329,10 +329,12 @@ impl Default for ServiceConfig {
 }
 
 /// What [`cleanup_dead_nodes`] found and did.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct CleanupReport {
     /// Dead nodes whose resources were removed.
     pub removed: usize,
+    /// Their names (`facetrack/RUN/STAGE`; empty for a node without readable details).
+    pub removed_names: Vec<String>,
     /// Dead nodes that could not be removed (permissions, or another process cleaning).
     pub failed: usize,
     /// Live nodes seen.
@@ -356,11 +358,21 @@ pub fn cleanup_dead_nodes(config: &Config) -> Result<CleanupReport, IpcError> {
         reason: format!("{e:?}"),
     })?;
     for view in dead {
+        use iceoryx2::node::NodeView;
+        let name = view
+            .details()
+            .as_ref()
+            .map(|d| d.name().as_str().to_string())
+            .unwrap_or_default();
         match view.blocking_remove_stale_resources(Duration::from_millis(500)) {
-            Ok(()) => report.removed += 1,
+            Ok(()) => {
+                report.removed += 1;
+                report.removed_names.push(name);
+            }
             Err(_) => report.failed += 1,
         }
     }
+    report.removed_names.sort();
     Ok(report)
 }
 
@@ -492,8 +504,8 @@ impl IpcNode {
     }
 
     /// What the dead-node cleanup at start-up removed.
-    pub fn startup_cleanup(&self) -> CleanupReport {
-        self.startup_cleanup
+    pub fn startup_cleanup(&self) -> &CleanupReport {
+        &self.startup_cleanup
     }
 
     /// Runs the dead-node cleanup again (e.g. after a peer crashed).

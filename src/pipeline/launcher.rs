@@ -321,8 +321,9 @@ pub fn launch(graph_path: &Path, opts: &LaunchOptions) -> Result<LaunchReport, L
     let cleaned = node.startup_cleanup();
     if cleaned.removed > 0 {
         eprintln!(
-            "facetrack run: removed the stale resources of {} dead node(s) of earlier runs",
-            cleaned.removed
+            "facetrack run: removed the stale resources of {} dead node(s) of earlier runs: {}",
+            cleaned.removed,
+            cleaned.removed_names.join(", ")
         );
     }
     // Progress: the sink's republished final states (one of the external subscribers).

@@ -253,7 +253,11 @@ pub fn run_stage(args: &StageArgs, kinds: &[&str]) -> Result<StageProfile, Proce
     let node = IpcNode::new(args.run, &stage.name, graph.limits.max_nodes)?;
     let removed = node.startup_cleanup();
     if removed.removed > 0 {
-        eprintln!("removed the resources of {} dead node(s)", removed.removed);
+        eprintln!(
+            "removed the resources of {} dead node(s): {}",
+            removed.removed,
+            removed.removed_names.join(", ")
+        );
     }
     let precision = graph.graph.profiling.histogram_precision;
     let rec = Recorder::new(&stage.name, &kind, precision, args.trace)?;

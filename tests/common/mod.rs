@@ -3,6 +3,9 @@
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::OnceLock;
+
+use facetrack::io::states_csv::{read_states, StateRow};
 
 /// The `facetrack` binary under test.
 pub fn bin() -> Command {
@@ -46,4 +49,134 @@ pub fn run_err(cmd: &mut Command) -> String {
     assert!(!out.status.success(), "{cmd:?} should fail");
     assert!(!text.contains("panicked"), "{cmd:?} panicked:\n{text}");
     text
+}
+
+/// Frames of the reference sequence.
+pub const FRAMES: usize = 60;
+
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The synthetic sequence and the library tracker's states on it, made once.
+pub struct Reference {
+    /// The rendered video.
+    pub video: PathBuf,
+    /// Its init file.
+    pub init: PathBuf,
+    /// The library tracker's states on it.
+    pub states: Vec<StateRow>,
+}
+
+pub fn reference() -> &'static Reference {
+    static R: OnceLock<Reference> = OnceLock::new();
+    R.get_or_init(|| {
+        let d = tmp("ref");
+        let syn = d.join("syn");
+        run_ok(
+            bin()
+                .args(["synth", "--scenario", "talk", "--frames"])
+                .arg(FRAMES.to_string())
+                .arg("--out")
+                .arg(&syn),
+        );
+        let trk = d.join("trk");
+        run_ok(&mut track_cmd(
+            &syn.join("video.avi"),
+            &syn.join("init.ron"),
+            &trk,
+        ));
+        Reference {
+            video: syn.join("video.avi"),
+            init: syn.join("init.ron"),
+            states: read_states(&trk.join("states.csv")).unwrap(),
+        }
+    })
+}
+
+/// Largest |Δ| over every parameter and residual of every frame; asserts the rows
+/// line up (frame numbers, statuses).
+pub fn max_delta(a: &[StateRow], b: &[StateRow]) -> f64 {
+    assert_eq!(a.len(), b.len(), "row counts");
+    let mut worst = 0.0f64;
+    for (x, y) in a.iter().zip(b) {
+        assert_eq!(x.frame, y.frame);
+        assert_eq!(x.status, y.status, "frame {}", x.frame);
+        for (i, (p, q)) in x.state.iter().zip(&y.state).enumerate() {
+            let d = (p - q).abs();
+            assert!(d <= 1e-5, "frame {} parameter {i}: {p} vs {q}", x.frame);
+            worst = worst.max(d);
+        }
+        for (p, q) in x.vertices.iter().zip(&y.vertices) {
+            assert!((p[0] - q[0]).abs() <= 1e-3 && (p[1] - q[1]).abs() <= 1e-3);
+        }
+    }
+    worst
+}
+
+/// `facetrack run FILE` on the reference sequence, writing to `out`.
+pub fn run_cmd(file: &str, r: &Reference, out: &Path) -> std::process::Command {
+    let mut c = bin();
+    c.arg("run")
+        .arg(root().join(file))
+        .arg("--input")
+        .arg(&r.video)
+        .arg("--init")
+        .arg(&r.init)
+        .arg("--out")
+        .arg(out);
+    c
+}
+
+/// A `facetrack run` going on: the launcher's process, its run id, and the thread that
+/// collects its stderr (joined: the whole text).
+pub struct LiveRun {
+    /// The launcher.
+    pub child: std::process::Child,
+    /// The run id it announced.
+    pub run: facetrack::pipeline::ipc::RunId,
+    /// Collects stderr until the launcher exits.
+    pub stderr: std::thread::JoinHandle<String>,
+}
+
+/// The run id the launcher announces on stderr.
+pub fn run_id_of(stderr_line: &str) -> Option<facetrack::pipeline::ipc::RunId> {
+    let rest = stderr_line.strip_prefix("facetrack run: run ")?;
+    rest.split(',').next()?.parse().ok()
+}
+
+/// Spawns `cmd` (a `facetrack run` of the seven-stage graph) with stderr piped and waits
+/// until every stage is up: the capture, started last, has its node, and the run has
+/// its eight nodes (seven stages and the launcher).
+pub fn start_run(cmd: &mut Command) -> LiveRun {
+    use std::io::{BufRead, BufReader};
+    use std::time::{Duration, Instant};
+    let mut child = cmd.stderr(std::process::Stdio::piped()).spawn().unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let stderr = std::thread::spawn(move || {
+        let mut all = String::new();
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            if let Some(id) = run_id_of(&line) {
+                let _ = tx.send(id);
+            }
+            all += &line;
+            all += "\n";
+        }
+        all
+    });
+    let run = rx
+        .recv_timeout(Duration::from_secs(60))
+        .expect("the launcher announces its run id");
+    let t = Instant::now();
+    let mut alive = Vec::new();
+    while t.elapsed() < Duration::from_secs(60) {
+        alive = facetrack::pipeline::ipc::nodes_of_run(run).unwrap();
+        if alive.iter().any(|n| n.ends_with("/capture")) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert_eq!(alive.len(), 8, "seven stages and the launcher: {alive:?}");
+    LiveRun { child, run, stderr }
 }
