@@ -58,6 +58,9 @@ enum Cmd {
         /// in OUT/pose.png and OUT/animation.png.
         #[arg(long)]
         gt: Option<PathBuf>,
+        /// Also write OUT/states.jsonl (one JSON object per frame).
+        #[arg(long)]
+        jsonl: bool,
         /// Stop after this many frames.
         #[arg(long)]
         max_frames: Option<usize>,
@@ -327,6 +330,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             overlay,
             no_reacquire,
             gt,
+            jsonl,
         } => {
             let mut config = TrackerConfig::default();
             if raw {
@@ -347,6 +351,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     reacquire: !no_reacquire,
                     ..Default::default()
                 },
+                jsonl,
             })?;
             println!(
                 "tracked {} frames ({} lost, {} reacquired, shot cuts at {:?}): training {:.3} s, tracking {:.3} ms/frame",
@@ -359,6 +364,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             );
             println!("wrote {}", s.states.display());
             println!("wrote {}", s.events.display());
+            if jsonl {
+                println!("wrote {}", s.states.with_extension("jsonl").display());
+            }
             print_plots(&s.states, gt.as_deref())?;
             if let Some(o) = &overlay {
                 println!("wrote {}", o.display());
@@ -445,8 +453,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 facetrack::eval::format_table(&r.noisy)
             );
             let path = out.join("sensitivity.json");
-            std::fs::write(&path, serde_json::to_string_pretty(&r)? + "\n")
-                .with_context(|| format!("writing {}", path.display()))?;
+            facetrack::io::write_atomic(
+                &path,
+                (serde_json::to_string_pretty(&r)? + "\n").as_bytes(),
+            )
+            .with_context(|| format!("writing {}", path.display()))?;
             println!(
                 "AU MAE mean: {:.4} without, {:.4} with pose noise\nwrote {}",
                 r.clean.au_mae_mean,
@@ -562,8 +573,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             })?;
             print!("{}", app::bench_pipeline::format_table(&r));
             let json = work.join("bench-pipeline.json");
-            std::fs::write(&json, serde_json::to_string_pretty(&r)? + "\n")
-                .with_context(|| format!("writing {}", json.display()))?;
+            facetrack::io::write_atomic(
+                &json,
+                (serde_json::to_string_pretty(&r)? + "\n").as_bytes(),
+            )
+            .with_context(|| format!("writing {}", json.display()))?;
             println!("wrote {}", json.display());
         }
         Cmd::Bench { json, runs, model } => {
@@ -572,8 +586,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if let Some(parent) = json.parent() {
                 std::fs::create_dir_all(parent).ok();
             }
-            std::fs::write(&json, serde_json::to_string_pretty(&r)? + "\n")
-                .with_context(|| format!("writing {}", json.display()))?;
+            facetrack::io::write_atomic(
+                &json,
+                (serde_json::to_string_pretty(&r)? + "\n").as_bytes(),
+            )
+            .with_context(|| format!("writing {}", json.display()))?;
             println!("wrote {}", json.display());
         }
     }

@@ -203,14 +203,17 @@ pub fn write_png_with(path: &Path, fig: &Figure, text: bool) -> Result<PlotInfo,
         }
         root.present().map_err(|e| draw_err(&e))?;
     }
+    // Through a partial file renamed when complete: a plot under its name is whole.
+    let partial = crate::io::partial_path(path);
     image::save_buffer_with_format(
-        path,
+        &partial,
         &buf,
         fig.width,
         fig.height,
         image::ExtendedColorType::Rgb8,
         image::ImageFormat::Png,
     )
+    .and_then(|()| std::fs::rename(&partial, path).map_err(image::ImageError::IoError))
     .map_err(|e| PlotError::Write {
         path: path.to_path_buf(),
         message: e.to_string(),

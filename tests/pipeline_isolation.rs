@@ -8,10 +8,10 @@
 //! whose log the first test reads.
 
 use std::sync::Mutex;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use facetrack::io::states_csv::read_states;
-use facetrack::pipeline::ipc::nodes_of_run;
+use facetrack::pipeline::ipc::{node_states_of_run, nodes_of_run};
 
 mod common;
 use common::{
@@ -44,9 +44,21 @@ fn a_killed_runs_stale_resources_are_removed_by_name_at_the_next_start() {
     );
     child.wait().unwrap();
     reader.join().unwrap();
-    // The processes are gone (the stages a moment after the launcher); their nodes stay
-    // behind, dead, until someone cleans up.
-    std::thread::sleep(Duration::from_millis(300));
+    // The processes die (the stages a moment after the launcher: under load, a process
+    // unmapping large shared memory can take a while); their nodes stay behind, dead,
+    // until someone cleans up.
+    let t = Instant::now();
+    loop {
+        let states = node_states_of_run(run).unwrap();
+        if states.iter().all(|(_, alive)| !alive) {
+            break;
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(60),
+            "still alive a minute after SIGKILL: {states:?}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
     let stale = nodes_of_run(run).unwrap();
     assert_eq!(stale.len(), 8, "the killed run's nodes: {stale:?}");
 

@@ -40,6 +40,7 @@ fn track(clip: &str, name: &str) -> (TrackSummary, Vec<StateRow>, Vec<serde_json
         max_frames: None,
         overlay: None,
         session: SessionOptions::default(),
+        jsonl: true,
     })
     .unwrap_or_else(|e| panic!("tracking {clip}: {e}"));
     let rows = read_states(&s.states).unwrap();
@@ -48,6 +49,23 @@ fn track(clip: &str, name: &str) -> (TrackSummary, Vec<StateRow>, Vec<serde_json
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
+    // states.jsonl has the same frames and statuses as states.csv.
+    let jsonl = std::fs::read_to_string(out.join("states.jsonl")).unwrap();
+    let lines: Vec<serde_json::Value> = jsonl
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), rows.len());
+    for (l, r) in lines.iter().zip(&rows) {
+        assert_eq!(l["frame"].as_u64(), Some(r.frame));
+        assert_eq!(l["status"].as_str(), Some(r.status.as_str()));
+        assert_eq!(
+            l["b"][5].is_null(),
+            r.state[5].is_nan(),
+            "frame {}",
+            r.frame
+        );
+    }
     let _ = std::fs::remove_dir_all(Path::new(&out));
     (s, rows, events)
 }

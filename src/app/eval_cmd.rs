@@ -234,7 +234,7 @@ fn au_report(
 
 fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<(), AppError> {
     let text = serde_json::to_string_pretty(value).map_err(|e| AppError::Other(e.to_string()))?;
-    std::fs::write(path, text + "\n").map_err(io_err(path))
+    crate::io::write_atomic(path, (text + "\n").as_bytes()).map_err(io_err(path))
 }
 
 fn plot_err(e: plot::PlotError) -> AppError {
@@ -262,6 +262,7 @@ fn track(
         max_frames,
         overlay: None,
         session: super::session::SessionOptions::default(),
+        jsonl: false,
     })?;
     Ok(states_csv::read_states(&s.states)?)
 }

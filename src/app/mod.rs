@@ -105,6 +105,10 @@ pub struct TrackOptions {
     pub overlay: Option<PathBuf>,
     /// Loss, shot cuts and re-acquisition.
     pub session: session::SessionOptions,
+    /// Also write OUT/states.jsonl: one JSON object per frame (`frame`, `status`, `b` with
+    /// the rotations in radians, `residuals`; `null` for a lost frame's values), the
+    /// sink's format without the lineage.
+    pub jsonl: bool,
 }
 
 /// What a tracking run produced.
@@ -201,6 +205,13 @@ pub fn track_video(opts: &TrackOptions) -> Result<TrackSummary, AppError> {
     let mut session =
         session::Session::new(&model, camera, opts.config.clone(), opts.session.clone());
     let mut writer = StatesWriter::create(&states_path)?;
+    let jsonl_path = opts.out.join("states.jsonl");
+    let mut jsonl = if opts.jsonl {
+        let f = std::fs::File::create(&jsonl_path).map_err(io_err(&jsonl_path))?;
+        Some(std::io::BufWriter::new(f))
+    } else {
+        None
+    };
     let mut overlay = match &opts.overlay {
         Some(p) => {
             let fps = reader.info().fps;
@@ -246,6 +257,16 @@ pub fn track_video(opts: &TrackOptions) -> Result<TrackSummary, AppError> {
             &out.residuals,
             &out.pts,
         ))?;
+        if let Some(w) = jsonl.as_mut() {
+            use std::io::Write as _;
+            let line = serde_json::json!({
+                "frame": frames,
+                "status": out.status.as_str(),
+                "b": out.state.to_vec(),
+                "residuals": out.residuals,
+            });
+            writeln!(w, "{line}").map_err(io_err(&jsonl_path))?;
+        }
         if let Some(o) = overlay.as_mut() {
             o.write(&view, &out.pts, out.status, frames as u64)?;
         }
@@ -257,6 +278,10 @@ pub fn track_video(opts: &TrackOptions) -> Result<TrackSummary, AppError> {
     }
     progress.finish_and_clear();
     writer.flush()?;
+    if let Some(mut w) = jsonl {
+        use std::io::Write as _;
+        w.flush().map_err(io_err(&jsonl_path))?;
+    }
     if let Some(o) = overlay {
         o.finish()?;
     }
@@ -300,7 +325,7 @@ fn write_events(path: &Path, events: &[session::Event]) -> Result<(), AppError> 
         text.push_str(&serde_json::to_string(e).map_err(|e| AppError::Other(e.to_string()))?);
         text.push('\n');
     }
-    std::fs::write(path, text).map_err(io_err(path))
+    crate::io::write_atomic(path, text.as_bytes()).map_err(io_err(path))
 }
 
 /// `facetrack eval`: compares states.csv with gt.csv; writes the JSON report if asked.
@@ -323,7 +348,7 @@ pub fn eval_files(
     if let Some(j) = json {
         let text =
             serde_json::to_string_pretty(&report).map_err(|e| AppError::Other(e.to_string()))?;
-        std::fs::write(j, text + "\n").map_err(io_err(j))?;
+        crate::io::write_atomic(j, (text + "\n").as_bytes()).map_err(io_err(j))?;
     }
     Ok(report)
 }
@@ -598,6 +623,7 @@ pub fn sensitivity(
             max_frames,
             overlay: None,
             session: session::SessionOptions::default(),
+            jsonl: false,
         };
         let s = track_video(&opts)?;
         reports.push(eval_files(

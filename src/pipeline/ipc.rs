@@ -379,19 +379,28 @@ pub fn cleanup_dead_nodes(config: &Config) -> Result<CleanupReport, IpcError> {
 /// The names of the iceoryx2 nodes (alive or dead) of run `run`: empty once every process
 /// of the run has ended cleanly.
 pub fn nodes_of_run(run: RunId) -> Result<Vec<String>, IpcError> {
+    Ok(node_states_of_run(run)?
+        .into_iter()
+        .map(|(name, _)| name)
+        .collect())
+}
+
+/// The iceoryx2 nodes of run `run` with whether each is alive (`false`: dead, its
+/// process gone, its resources waiting for a clean-up).
+pub fn node_states_of_run(run: RunId) -> Result<Vec<(String, bool)>, IpcError> {
     use iceoryx2::node::NodeView;
     let prefix = format!("{NAME_PREFIX}/{run}/");
     let mut names = Vec::new();
     Node::<ipc::Service>::list(&default_config(), |state| {
-        let details = match &state {
-            NodeState::Alive(v) => v.details().clone(),
-            NodeState::Dead(v) => v.details().clone(),
-            NodeState::Inaccessible(_) | NodeState::Undefined(_) => None,
+        let (details, alive) = match &state {
+            NodeState::Alive(v) => (v.details().clone(), true),
+            NodeState::Dead(v) => (v.details().clone(), false),
+            NodeState::Inaccessible(_) | NodeState::Undefined(_) => (None, false),
         };
         if let Some(d) = details {
             let name = d.name().as_str().to_string();
             if name.starts_with(&prefix) {
-                names.push(name);
+                names.push((name, alive));
             }
         }
         CallbackProgression::Continue

@@ -67,8 +67,6 @@
 //! with its `thread_name`, and the process is named after all of them.
 
 use std::fmt::Write as _;
-use std::fs::File;
-use std::io::{BufWriter, Write as _};
 use std::path::{Path, PathBuf};
 
 use hdrhistogram::Histogram;
@@ -785,25 +783,19 @@ fn write_json<T: Serialize>(path: &Path, value: &T, pretty: bool) -> Result<(), 
         path: path.to_path_buf(),
         source,
     };
-    let file = File::create(path).map_err(io_err)?;
-    let mut w = BufWriter::new(file);
+    let mut w = Vec::new();
     let written = if pretty {
         serde_json::to_writer_pretty(&mut w, value)
     } else {
         serde_json::to_writer(&mut w, value)
     };
-    written.map_err(|e| {
-        if e.is_io() {
-            io_err(e.into())
-        } else {
-            ProfileError::Json {
-                path: path.to_path_buf(),
-                source: e,
-            }
-        }
+    written.map_err(|e| ProfileError::Json {
+        path: path.to_path_buf(),
+        source: e,
     })?;
-    w.write_all(b"\n").map_err(io_err)?;
-    w.flush().map_err(io_err)
+    w.push(b'\n');
+    // Whole or not at all: a report under its final name is complete.
+    crate::io::write_atomic(path, &w).map_err(io_err)
 }
 
 #[cfg(test)]

@@ -123,7 +123,8 @@ impl FaceDetector {
     /// Faces are searched on the frame scaled down so that its longer side is at most
     /// [`DetectOptions::search_side`] pixels, upright, then turned by each of
     /// [`DetectOptions::angles`] (the frontal cascade misses heads rolled more than about
-    /// 10°); eyes are searched at full resolution in each face's box. The first face with
+    /// 10°); eyes are searched in each face's box at full resolution, the face scaled
+    /// down to at most 160 px wide. The first face with
     /// both eyes wins (the largest at that angle), else, unless
     /// [`DetectOptions::require_eyes`], the largest face seen upright, without eyes.
     pub fn detect_with(
@@ -144,7 +145,8 @@ impl FaceDetector {
         }
         let long = frame.width().max(frame.height()) as f64;
         let scale = (opts.search_side.max(64) as f64 / long).min(1.0);
-        let small = if scale < 1.0 {
+        let scaled;
+        let small: &Mat = if scale < 1.0 {
             let mut s = Mat::default();
             opencv::imgproc::resize(
                 &eq,
@@ -155,9 +157,10 @@ impl FaceDetector {
                 opencv::imgproc::INTER_AREA,
             )
             .map_err(cv("scaling the frame down"))?;
-            s
+            scaled = s;
+            &scaled
         } else {
-            eq.clone()
+            &eq
         };
         let min_side = ((frame.width().min(frame.height()) as f64 / 20.0 * scale) as i32).max(24);
         let centre = [
@@ -169,16 +172,16 @@ impl FaceDetector {
         for angle_deg in angles {
             let (img, img_small);
             let (full, search) = if angle_deg == 0.0 {
-                (&eq, &small)
+                (&eq, small)
             } else {
                 img = rotate(&eq, angle_deg, centre)?;
-                let c_small = [centre[0] * scale, centre[1] * scale];
-                img_small = if scale < 1.0 {
-                    rotate(&small, angle_deg, c_small)?
+                if scale < 1.0 {
+                    let c_small = [centre[0] * scale, centre[1] * scale];
+                    img_small = rotate(small, angle_deg, c_small)?;
+                    (&img, &img_small)
                 } else {
-                    img.clone()
-                };
-                (&img, &img_small)
+                    (&img, &img)
+                }
             };
             let found = self.faces_with_eyes(search, full, scale, min_side, opts.fine_pass)?;
             // Back to the frame: undo the turn.

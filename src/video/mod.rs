@@ -657,10 +657,13 @@ impl fmt::Display for Codec {
 ///
 /// The stream is always 8-bit colour: gray frames are written as BGR with equal
 /// channels (so with [`Codec::Ffv1`] they still read back exactly, as gray or as BGR).
-/// Call [`VideoWriter::finish`] to close the file and see errors; dropping the writer
-/// also closes it, silently.
+/// Frames go to a partial file beside the output ([`partial_path`]:
+/// `.NAME.partial.EXT`), renamed to the output by [`VideoWriter::finish`]: a video under
+/// its final name is always complete, and a run that dies leaves only the partial file.
+/// Dropping the writer without `finish` closes the partial file and leaves it there.
 pub struct VideoWriter {
     path: PathBuf,
+    partial: PathBuf,
     codec: Codec,
     width: usize,
     height: usize,
@@ -746,8 +749,9 @@ impl VideoWriter {
             ));
         }
         let size = Size::new(width as i32, height as i32);
+        let partial = partial_path(path);
         let writer = videoio::VideoWriter::new_with_backend(
-            path.as_os_str(),
+            partial.as_os_str(),
             file_backend(),
             codec.fourcc_i32(),
             fps,
@@ -769,6 +773,7 @@ impl VideoWriter {
         }
         Ok(Self {
             path: path.to_path_buf(),
+            partial,
             codec,
             width,
             height,
@@ -826,21 +831,41 @@ impl VideoWriter {
         Ok(())
     }
 
-    /// Flushes and closes the file.
+    /// Flushes and closes the file, and gives it its final name.
     pub fn finish(mut self) -> Result<(), VideoError> {
         let context = || format!("closing video {}", self.path.display());
         self.writer
             .release()
             .map_err(|e| VideoError::opencv(context(), e))?;
-        if !self.path.is_file() {
+        if !self.partial.is_file() {
             return Err(VideoError::OpenCv {
                 context: context(),
                 message: "the writer left no file behind; check free disk space and permissions"
                     .into(),
             });
         }
-        Ok(())
+        std::fs::rename(&self.partial, &self.path).map_err(|e| VideoError::OpenCv {
+            context: context(),
+            message: format!(
+                "cannot rename the finished {} to it: {e}",
+                self.partial.display()
+            ),
+        })
     }
+}
+
+/// Where [`VideoWriter`] writes until it is finished: `DIR/.NAME.partial.EXT` for
+/// `DIR/NAME.EXT` (the extension kept, as it chooses the container).
+pub fn partial_path(path: &Path) -> PathBuf {
+    let stem = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let name = match path.extension() {
+        Some(ext) => format!(".{stem}.partial.{}", ext.to_string_lossy()),
+        None => format!(".{stem}.partial"),
+    };
+    path.with_file_name(name)
 }
 
 /// Reads a still image (JPEG, PNG, PPM/PGM, BMP, ... whatever OpenCV's imgcodecs
@@ -1341,6 +1366,38 @@ mod tests {
         send::<VideoReader>();
         send::<VideoWriter>();
         send::<VideoError>();
+    }
+
+    #[test]
+    fn a_video_gets_its_name_only_when_finished() {
+        let dir = scratch_dir("partial");
+        let path = dir.join("clip.mkv");
+        let partial = partial_path(&path);
+        assert_eq!(partial, dir.join(".clip.partial.mkv"));
+        assert_eq!(
+            partial_path(Path::new("out/run/overlay.mp4")),
+            Path::new("out/run/.overlay.partial.mp4")
+        );
+        let mut wr = VideoWriter::create(&path, 10.0, 32, 24, Codec::Ffv1).expect("create");
+        for v in [10u8, 200] {
+            let f = Frame::filled(32, 24, PixelFormat::Gray8, v);
+            wr.write(f.view().expect("view")).expect("write");
+        }
+        assert!(!path.exists(), "no final name before finish");
+        assert!(partial.is_file(), "frames go to the partial file");
+        wr.finish().expect("finish");
+        assert!(!partial.exists(), "renamed");
+        let mut r = VideoReader::open(&path).expect("open");
+        assert_eq!(r.read_gray().expect("read").expect("frame 0").data[0], 10);
+        assert_eq!(r.read_gray().expect("read").expect("frame 1").data[0], 200);
+        assert!(r.read_gray().expect("read").is_none());
+        // A writer dropped unfinished (a run that fails) leaves only the partial file.
+        let path2 = dir.join("dropped.mkv");
+        let mut wr = VideoWriter::create(&path2, 10.0, 32, 24, Codec::Ffv1).expect("create");
+        let f = Frame::filled(32, 24, PixelFormat::Gray8, 1);
+        wr.write(f.view().expect("view")).expect("write");
+        drop(wr);
+        assert!(!path2.exists() && partial_path(&path2).is_file());
     }
 
     #[test]
