@@ -512,6 +512,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             overrides.extend(set);
             let g = facetrack::graph::load_with_overrides(&graph, &overrides)?;
+            g.graph.permissions.apply();
             if in_process || g.graph.transport == facetrack::graph::Transport::InProcess {
                 let r = facetrack::pipeline::run_in_process(&g, Default::default())?;
                 print!("{}", r.format_table());
@@ -637,6 +638,8 @@ fn print_plots(states: &std::path::Path, gt: Option<&std::path::Path>) -> anyhow
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // What facetrack creates is the user's alone unless a graph says otherwise.
+    facetrack::graph::Permissions::User.apply();
     let level = match cli.verbose {
         0 => tracing::Level::WARN,
         1 => tracing::Level::INFO,

@@ -7,6 +7,7 @@
 //! second test's processes could clean up the first test's killed run before the run
 //! whose log the first test reads.
 
+use std::os::unix::fs::PermissionsExt;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
@@ -37,6 +38,19 @@ fn a_killed_runs_stale_resources_are_removed_by_name_at_the_next_start() {
             .process_group(0)
             .stdout(std::process::Stdio::null()),
     );
+    // Its shared memory is the user's alone (the graph's default `permissions: User`):
+    // while it runs, every iceoryx2 data segment is 0600 (the tests of this binary take
+    // turns, so the segments are this run's).
+    let segments: Vec<_> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".data"))
+        .collect();
+    assert!(!segments.is_empty(), "the run has shared memory");
+    for e in &segments {
+        let mode = e.metadata().unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode & 0o077, 0, "{:?} is {mode:o}", e.path());
+    }
     // SAFETY: kill(2) with a valid process group and signal has no memory effects.
     assert_eq!(
         unsafe { libc::kill(-(child.id() as i32), libc::SIGKILL) },
@@ -121,6 +135,45 @@ fn two_runs_at_once_on_different_inputs_each_get_their_own_states() {
     // every parameter and the statuses); the two inputs' states are far apart.
     max_delta(&r.states, &s1);
     max_delta(&solo2, &s2);
+    // The outputs are the user's alone: files 0600, the folder 0700.
+    for f in ["states.csv", "overlay.mp4", "pose.png"] {
+        let mode = std::fs::metadata(out1.join(f))
+            .unwrap()
+            .permissions()
+            .mode()
+            & 0o777;
+        assert_eq!(mode, 0o600, "{f}: {mode:o}");
+    }
     let apart = r.states[FRAMES - 1].state[1] - solo2[FRAMES - 1].state[1];
     assert!(apart.abs() > 1e-3, "the two inputs differ: {apart}");
+}
+
+#[test]
+fn a_graph_can_open_what_its_run_creates_to_everyone() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let r = reference();
+    let d = tmp("open");
+    let text = std::fs::read_to_string(root().join("pipelines/in-process.ron")).unwrap();
+    let end = text.rfind(')').unwrap();
+    let graph = d.join("open.ron");
+    std::fs::write(
+        &graph,
+        format!("{}    permissions: All,\n)\n", &text[..end]),
+    )
+    .unwrap();
+    let out = d.join("out");
+    run_ok(
+        bin()
+            .arg("run")
+            .arg(&graph)
+            .arg("--input")
+            .arg(&r.video)
+            .arg("--init")
+            .arg(&r.init)
+            .arg("--out")
+            .arg(&out),
+    );
+    let mode = |p: &std::path::Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
+    assert_eq!(mode(&out.join("states.csv")), 0o644);
+    assert_eq!(mode(&out), 0o755);
 }

@@ -94,6 +94,8 @@
 //!   (optional Chrome trace output).
 //! - `limits` (optional): [`LimitOverrides`], explicit overrides of the iceoryx2 limits
 //!   that are otherwise derived from the graph ([`Limits`]).
+//! - `permissions` (default `User`): [`Permissions`], who may read the files, folders and
+//!   shared memory the run creates: `User` (0600/0700), `Group` or `All`.
 //!
 //! # Use
 //!
@@ -142,6 +144,42 @@ pub struct Graph {
     /// Explicit overrides of the derived iceoryx2 limits.
     #[serde(default)]
     pub limits: Option<LimitOverrides>,
+    /// Who may read the files and shared memory the run creates (default `User`).
+    #[serde(default)]
+    pub permissions: Permissions,
+}
+
+/// Who may read what a run creates: output files, folders and shared memory (applied as
+/// the processes' umask, [`Permissions::apply`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Permissions {
+    /// Only the user running facetrack (umask 077: files 0600, folders 0700).
+    #[default]
+    User,
+    /// The user and their group may read (umask 027).
+    Group,
+    /// Everyone may read (umask 022).
+    All,
+}
+
+impl Permissions {
+    /// The umask of this setting.
+    pub fn umask(self) -> u32 {
+        match self {
+            Permissions::User => 0o077,
+            Permissions::Group => 0o027,
+            Permissions::All => 0o022,
+        }
+    }
+
+    /// Makes this process (and the processes it starts) create files, folders and shared
+    /// memory with these permissions at most.
+    pub fn apply(self) {
+        // SAFETY: umask(2) only changes this process's file-creation mask.
+        unsafe {
+            libc::umask(self.umask() as libc::mode_t);
+        }
+    }
 }
 
 /// The message transport.

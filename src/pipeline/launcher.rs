@@ -211,17 +211,15 @@ fn reader<R: std::io::Read + Send + 'static>(
     })
 }
 
-/// The command line of stage `name` (the [`super::process`] protocol).
-fn stage_command(
-    graph_path: &Path,
+/// The executable of stage `index`: the built-in kind's next to facetrack (or in
+/// `stage_dir`), or the graph's `exec` program.
+fn stage_program(
     graph: &ValidGraph,
     index: usize,
-    run: RunId,
-    opts: &LaunchOptions,
     stage_dir: &Path,
-) -> Result<Command, LaunchError> {
+) -> Result<PathBuf, LaunchError> {
     let s = &graph.stages[index];
-    let program = match &s.source {
+    Ok(match &s.source {
         StageSource::Kind(k) => {
             let p = stage_executable(stage_dir, k.name);
             if !p.is_file() {
@@ -234,7 +232,20 @@ fn stage_command(
             p
         }
         StageSource::Exec(p) => p.clone(),
-    };
+    })
+}
+
+/// The command line of stage `name` (the [`super::process`] protocol).
+fn stage_command(
+    graph_path: &Path,
+    graph: &ValidGraph,
+    index: usize,
+    run: RunId,
+    opts: &LaunchOptions,
+    stage_dir: &Path,
+) -> Result<Command, LaunchError> {
+    let s = &graph.stages[index];
+    let program = stage_program(graph, index, stage_dir)?;
     let mut cmd = Command::new(&program);
     cmd.arg("--graph")
         .arg(graph_path)
@@ -317,6 +328,16 @@ pub fn launch(graph_path: &Path, opts: &LaunchOptions) -> Result<LaunchReport, L
             graph.stages.len(),
             graph.file
         );
+    }
+    if opts.verbose {
+        // Only the executables the graph names run: say which, resolved.
+        let programs = (0..graph.stages.len())
+            .map(|i| {
+                stage_program(&graph, i, &stage_dir)
+                    .map(|p| format!("{}={}", graph.stages[i].name, p.display()))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        eprintln!("facetrack run: executables: {}", programs.join(", "));
     }
     let cleaned = node.startup_cleanup();
     if cleaned.removed > 0 {

@@ -226,6 +226,7 @@ pub fn service_config(graph: &ValidGraph, stage: &str, port: &str) -> ServiceCon
 /// Runs stage `args.stage` of the graph until the run ends; returns its profile.
 pub fn run_stage(args: &StageArgs, kinds: &[&str]) -> Result<StageProfile, ProcessError> {
     let graph = crate::graph::load_with_overrides(&args.graph, &args.sets)?;
+    graph.graph.permissions.apply();
     let stage = graph
         .stage(&args.stage)
         .ok_or_else(|| {
