@@ -84,7 +84,10 @@ fn a_killed_runs_stale_resources_are_removed_by_name_at_the_next_start() {
         .find(|l| l.contains("removed the stale resources of"))
         .unwrap_or_else(|| panic!("no clean-up line:\n{text}"));
     for name in &stale {
-        assert!(line.contains(name.as_str()), "{name} not named in: {line}");
+        assert!(
+            line.contains(name.as_str()),
+            "{name} not named in: {line}\n{text}"
+        );
     }
     assert!(
         nodes_of_run(run).unwrap().is_empty(),

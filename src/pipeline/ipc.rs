@@ -337,6 +337,8 @@ pub struct CleanupReport {
     pub removed_names: Vec<String>,
     /// Dead nodes that could not be removed (permissions, or another process cleaning).
     pub failed: usize,
+    /// Their names and iceoryx2's reason.
+    pub failed_names: Vec<String>,
     /// Live nodes seen.
     pub alive: usize,
 }
@@ -344,32 +346,53 @@ pub struct CleanupReport {
 /// Lists the iceoryx2 nodes of `config` and removes the stale resources of the dead ones
 /// (processes that died without cleaning up, e.g. after SIGKILL).
 pub fn cleanup_dead_nodes(config: &Config) -> Result<CleanupReport, IpcError> {
-    let mut dead = Vec::new();
+    use iceoryx2::node::NodeView;
     let mut report = CleanupReport::default();
-    Node::<ipc::Service>::list(config, |state| {
-        match state {
-            NodeState::Dead(view) => dead.push(view),
-            NodeState::Alive(_) => report.alive += 1,
-            NodeState::Inaccessible(_) | NodeState::Undefined(_) => report.failed += 1,
-        }
-        CallbackProgression::Continue
-    })
-    .map_err(|e| IpcError::Cleanup {
-        reason: format!("{e:?}"),
-    })?;
-    for view in dead {
-        use iceoryx2::node::NodeView;
-        let name = view
-            .details()
-            .as_ref()
-            .map(|d| d.name().as_str().to_string())
-            .unwrap_or_default();
-        match view.blocking_remove_stale_resources(Duration::from_millis(500)) {
-            Ok(()) => {
-                report.removed += 1;
-                report.removed_names.push(name);
+    // A node killed in the middle of an operation on a service can fail its first removal
+    // (iceoryx2 reports an internal error while the service is being touched by the
+    // living): dead nodes that fail are tried again, up to three passes.
+    for pass in 0..3 {
+        let mut dead = Vec::new();
+        let mut alive = 0;
+        Node::<ipc::Service>::list(config, |state| {
+            match state {
+                NodeState::Dead(view) => dead.push(view),
+                NodeState::Alive(_) => alive += 1,
+                NodeState::Inaccessible(_) | NodeState::Undefined(_) => {}
             }
-            Err(_) => report.failed += 1,
+            CallbackProgression::Continue
+        })
+        .map_err(|e| IpcError::Cleanup {
+            reason: format!("{e:?}"),
+        })?;
+        report.alive = alive;
+        report.failed = 0;
+        report.failed_names.clear();
+        if dead.is_empty() {
+            break;
+        }
+        if pass > 0 {
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        for view in dead {
+            let name = view
+                .details()
+                .as_ref()
+                .map(|d| d.name().as_str().to_string())
+                .unwrap_or_default();
+            match view.blocking_remove_stale_resources(Duration::from_millis(500)) {
+                Ok(()) => {
+                    report.removed += 1;
+                    report.removed_names.push(name);
+                }
+                Err(e) => {
+                    report.failed += 1;
+                    report.failed_names.push(format!("{name} ({e:?})"));
+                }
+            }
+        }
+        if report.failed == 0 {
+            break;
         }
     }
     report.removed_names.sort();

@@ -347,6 +347,15 @@ pub fn launch(graph_path: &Path, opts: &LaunchOptions) -> Result<LaunchReport, L
             cleaned.removed_names.join(", ")
         );
     }
+    if cleaned.failed > 0 {
+        eprintln!(
+            "facetrack run: could not remove the stale resources of {} dead node(s): {}; \
+             remove them with a later run, or delete /tmp/iceoryx2 and /dev/shm/iox2_* when \
+             no facetrack runs",
+            cleaned.failed,
+            cleaned.failed_names.join(", ")
+        );
+    }
     // Progress: the sink's republished final states (one of the external subscribers).
     let progress: Option<Subscriber<FinalStateMsg>> = match sink {
         Some(i) => {
