@@ -804,6 +804,19 @@ struct OverlayPlan {
     writer: Option<crate::video::overlay::Overlay>,
 }
 
+/// The vertices of final state `m`: projected again in f64 by `projector` when there is
+/// one (the rows then match `facetrack track`'s exactly), else the message's f32 ones.
+fn vertices_of(projector: &mut Option<Tracker>, m: &FinalStateMsg) -> Vec<[f64; 2]> {
+    match projector.as_mut() {
+        Some(t) => t.project_vertices(&m.state.b),
+        None => m
+            .vertices
+            .iter()
+            .map(|v| [v[0] as f64, v[1] as f64])
+            .collect(),
+    }
+}
+
 /// The sink: writes states.csv (the rows of `facetrack track`), optionally
 /// states.jsonl, and hands each final state back for republishing.
 pub struct Sink {
@@ -902,14 +915,7 @@ impl Sink {
                 &plan.faces,
             )?),
         };
-        let pts: Vec<[f64; 2]> = match self.projector.as_mut() {
-            Some(t) => t.project_vertices(&s.b),
-            None => m
-                .vertices
-                .iter()
-                .map(|v| [v[0] as f64, v[1] as f64])
-                .collect(),
-        };
+        let pts = vertices_of(&mut self.projector, m);
         o.write(&view, &pts, s.status()?, s.seq)?;
         Ok(())
     }
@@ -924,14 +930,7 @@ impl Sink {
                 s.seq, self.next_seq
             )));
         }
-        let pts: Vec<[f64; 2]> = match self.projector.as_mut() {
-            Some(t) => t.project_vertices(&s.b),
-            None => m
-                .vertices
-                .iter()
-                .map(|v| [v[0] as f64, v[1] as f64])
-                .collect(),
-        };
+        let pts = vertices_of(&mut self.projector, m);
         self.writer
             .write(&row(s.seq, status, &s.b, &s.residuals, &pts))?;
         if let Some((p, w)) = self.jsonl.as_mut() {
