@@ -466,8 +466,8 @@ fn state_messages_of_another_run_are_rejected() {
 }
 
 /// Non-finite states arriving at the reference-update stage (the receiver that closes
-/// each frame) are refused: the frame keeps the previous state, is marked `Lost`, and
-/// sends no reference update; the lost frames are counted in the final states.
+/// each frame) are refused: the frame keeps the previous state and references, is marked
+/// `Lost`; the lost frames are counted in the final states.
 #[test]
 fn non_finite_states_are_rejected_and_counted_as_lost() {
     use facetrack::io::states_csv::Status;
@@ -499,6 +499,8 @@ fn non_finite_states_are_rejected_and_counted_as_lost() {
     )
     .unwrap();
     let run = 0x5eed;
+    // The references before each frame: the trained ones, then each frame's update.
+    let mut previous: Vec<Vec<f32>> = tracker.sfis().iter().map(|s| s.x_ref.clone()).collect();
     let mut stage = ReferenceUpdate::new(tracker, run);
     let mut nan = b0;
     nan[7] = f64::NAN;
@@ -518,12 +520,15 @@ fn non_finite_states_are_rejected_and_counted_as_lost() {
                 out.final_state.state.b, b0,
                 "frame {seq} keeps the previous state"
             );
-            assert!(out
-                .references
-                .iter()
-                .all(|r| r.header.len == 0 && r.data.is_empty()));
+            // A lost frame leaves the references as they were (and sends them whole, so
+            // that a restarted CCA stage can take them from any update).
+            for (r, p) in out.references.iter().zip(&previous) {
+                assert_eq!(r.header.len as usize, p.len(), "frame {seq}");
+                assert_eq!(&r.data[..], &p[..], "frame {seq} keeps the references");
+            }
             lost += 1;
         }
+        previous = out.references.iter().map(|r| r.data.to_vec()).collect();
     }
     assert_eq!(lost, 2);
 }

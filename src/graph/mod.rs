@@ -80,7 +80,14 @@
 //!     and defaults are filled in; for `exec` stages they are passed through unchecked.
 //!   - `restart` (default `(policy: Never)`): [`Restart`]: `policy` `Never` |
 //!     `OnFailure`; `max_restarts` (default 3) within `window_s` seconds (default 60),
-//!     waiting `backoff_ms` (default 500) before each.
+//!     waiting `backoff_ms` (default 500) before each. Between processes a stage that
+//!     exits non-zero or is killed is then started again and takes over where the dead
+//!     one was (`crate::pipeline::recovery`: no frame lost or written twice, the same
+//!     states as an uninterrupted run); one failure more than `max_restarts` within the
+//!     window ends the run, naming the stage and its last error. With `Never` the run
+//!     ends at the first failure. `stall_ms` (default 10000, 0: off): a stage busy on
+//!     one message, or stopped (SIGSTOP), for longer has stalled: it is killed and
+//!     handled as a failure.
 //!   - `ports`: `exec` stages only, required there: `(name, direction: In | Out,
 //!     message: Frame | State | Patch | RefUpdate | FinalState, required: true,
 //!     many: false)` ([`PortDecl`]). Built-in kinds have fixed ports.
@@ -315,6 +322,10 @@ pub struct Restart {
     pub backoff_ms: u64,
     /// The window `max_restarts` counts in, seconds.
     pub window_s: u64,
+    /// Between processes: a stage busy on one message, or stopped, for longer than this
+    /// has stalled; it is killed and handled as a failure (restarted, or the run ends).
+    /// Milliseconds; 0: never.
+    pub stall_ms: u64,
 }
 
 impl Default for Restart {
@@ -324,6 +335,7 @@ impl Default for Restart {
             max_restarts: 3,
             backoff_ms: 500,
             window_s: 60,
+            stall_ms: 10_000,
         }
     }
 }

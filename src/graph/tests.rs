@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use crate::graph::{
     apply_override, load, parse, parse_syntax, parse_with_overrides, to_dot, GraphError,
-    MessageType, Problem, StageSource, Transport, Value,
+    MessageType, Problem, Restart, StageSource, Transport, ValidGraph, ValidStage, Value,
 };
 
 const DEFAULT: &str = include_str!("../../pipeline.ron");
@@ -131,7 +131,18 @@ fn shipped_graphs_validate() {
     assert_eq!(default.graph.transport, Transport::Ipc);
     let in_process = load(&root().join("pipelines/in-process.ron")).expect("in-process.ron");
     assert_eq!(in_process.graph.transport, Transport::InProcess);
-    assert_eq!(in_process.stages, default.stages);
+    // The same stages; only the processes of the default graph restart (threads cannot).
+    let without_restart = |g: &ValidGraph| {
+        g.stages
+            .iter()
+            .map(|s| ValidStage {
+                restart: Restart::default(),
+                ..s.clone()
+            })
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(without_restart(&in_process), without_restart(&default));
+    assert!(default.stages.iter().all(|s| s.restart.restarts()));
     assert_eq!(in_process.links, default.links);
     let fused = load(&root().join("pipelines/fused.ron")).expect("fused.ron");
     assert!(fused.stage("patch-warp").is_none());
@@ -797,7 +808,7 @@ fn limits_of_the_default_graph() {
     // patch-warp, reference-update and the sink (overlay), plus the three unfused CCA
     // stages reading frame 0.
     assert_eq!(frames.subscribers, 6);
-    assert_eq!(frames.publishers, 1);
+    assert_eq!(frames.publishers, 2, "the capture restarts on failure");
     assert_eq!(frames.loans, 2);
     assert_eq!(
         frames.buffer, 6,

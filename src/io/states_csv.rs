@@ -523,6 +523,56 @@ impl<W: Write> StatesWriter<W> {
 }
 
 impl StatesWriter<std::io::BufWriter<std::fs::File>> {
+    /// Continues the states file at `path` that a killed writer left: a partly written
+    /// last line is cut off, the rows before it are checked (they must read back), and
+    /// new rows are appended after them. Returns the writer and the rows kept. A missing
+    /// or empty file is created with its header.
+    pub fn resume(path: &Path) -> Result<(Self, Vec<StateRow>), CsvError> {
+        let io = |source| CsvError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let bytes = match std::fs::read(path) {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
+            Err(e) => return Err(io(e)),
+        };
+        let whole = bytes.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
+        if whole == 0 {
+            return Ok((Self::create(path)?, Vec::new()));
+        }
+        let rows = match std::str::from_utf8(&bytes[..whole]) {
+            Ok(text) => parse_states(text, &path.display().to_string())?,
+            Err(e) => {
+                let line = bytes[..e.valid_up_to()]
+                    .iter()
+                    .filter(|&&b| b == b'\n')
+                    .count()
+                    + 1;
+                return Err(CsvError::NotUtf8 {
+                    file: path.display().to_string(),
+                    line,
+                });
+            }
+        };
+        let file = std::fs::OpenOptions::new()
+            .write(true)
+            .open(path)
+            .map_err(io)?;
+        file.set_len(whole as u64).map_err(io)?;
+        let mut file = file;
+        std::io::Seek::seek(&mut file, std::io::SeekFrom::End(0)).map_err(io)?;
+        let lines = rows.len() + 1;
+        let w = StatesWriter {
+            out: std::io::BufWriter::new(file),
+            name: path.display().to_string(),
+            line: String::with_capacity(16 * N_COLUMNS),
+            lines,
+            last: rows.last().map(|r| (r.frame, lines)),
+        };
+        Ok((w, rows))
+    }
+
     /// Creates (or truncates) the file at `path` and writes the header.
     pub fn create(path: &Path) -> Result<Self, CsvError> {
         let file = std::fs::File::create(path).map_err(|source| CsvError::Io {

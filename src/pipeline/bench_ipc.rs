@@ -534,7 +534,7 @@ fn wrapped_receive(ports: &WrappedPorts) -> Result<(), IpcError> {
             }
         }
         match ports.waiter.wait_until(Some(deadline))? {
-            Wake::Ready(_) => {}
+            Wake::Ready(_) | Wake::Recovery => {}
             Wake::Deadline => return Err(bench_err("wrapped peer timed out")),
             Wake::Shutdown(r) => return Err(bench_err(format!("shutdown: {r:?}"))),
         }

@@ -453,6 +453,9 @@ pub struct IpcNode {
     shutdown_service: String,
     shutdown_notifier: Notifier<ipc::Service>,
     shutdown_listener: Listener<ipc::Service>,
+    recovery_service: String,
+    recovery_notifier: Notifier<ipc::Service>,
+    recovery_listener: Listener<ipc::Service>,
 }
 
 impl fmt::Debug for IpcNode {
@@ -514,6 +517,16 @@ impl IpcNode {
             .listener_builder()
             .create()
             .map_err(|e| port_error(&shutdown_service, "listener", format!("{e:?}"), &cfg))?;
+        let recovery_service = service_name(run, CONTROL_STAGE, "recovery")?;
+        let event = open_event(&node, &recovery_service, &cfg)?;
+        let recovery_notifier = event
+            .notifier_builder()
+            .create()
+            .map_err(|e| port_error(&recovery_service, "notifier", format!("{e:?}"), &cfg))?;
+        let recovery_listener = event
+            .listener_builder()
+            .create()
+            .map_err(|e| port_error(&recovery_service, "listener", format!("{e:?}"), &cfg))?;
         Ok(IpcNode {
             node,
             run,
@@ -522,6 +535,9 @@ impl IpcNode {
             shutdown_service,
             shutdown_notifier,
             shutdown_listener,
+            recovery_service,
+            recovery_notifier,
+            recovery_listener,
         })
     }
 
@@ -560,6 +576,31 @@ impl IpcNode {
                 service: self.shutdown_service.clone(),
                 reason: format!("{e:?}"),
             })
+    }
+
+    /// Tells every stage of the run that a restarted stage has rejoined: each one then
+    /// sends its last messages again ([`Publisher::resend`]) so that whatever the dead
+    /// process had taken and not answered reaches its successor ([`Wake::Recovery`]).
+    pub fn request_recovery(&self) -> Result<(), IpcError> {
+        self.recovery_notifier
+            .notify()
+            .map(|_| ())
+            .map_err(|e| IpcError::Notify {
+                service: self.recovery_service.clone(),
+                reason: format!("{e:?}"),
+            })
+    }
+
+    /// Consumes the pending recovery notifications; whether there was one.
+    pub fn take_recovery(&self) -> Result<bool, IpcError> {
+        let mut any = false;
+        self.recovery_listener
+            .try_wait(|_| any = true)
+            .map_err(|e| IpcError::Receive {
+                service: self.recovery_service.clone(),
+                reason: format!("{e:?}"),
+            })?;
+        Ok(any)
     }
 
     /// Creates the frame publisher of this stage's output `port`. `initial_max_len` is the
@@ -644,6 +685,8 @@ impl IpcNode {
             service,
             publisher,
             notifier,
+            kept: RefCell::new(std::collections::VecDeque::new()),
+            keep: Cell::new(0),
         })
     }
 
@@ -1002,6 +1045,18 @@ impl FramePublisher {
             })
     }
 
+    /// The sequence number the next frame gets (0 at creation).
+    pub fn next_seq(&self) -> u64 {
+        self.seq.get()
+    }
+
+    /// Numbers the next frame `seq` (a restarted capture resumes at the first frame the
+    /// run has not finished; a frame sent again keeps its number). Later frames count on
+    /// from it.
+    pub fn set_next_seq(&self, seq: u64) {
+        self.seq.set(seq);
+    }
+
     /// Loans `len` bytes of shared memory for the next frame. Write them once (decode
     /// straight into them), then [`FrameSampleMut::send`].
     pub fn loan(&self, len: usize) -> Result<FrameLoan<'_>, IpcError> {
@@ -1349,6 +1404,9 @@ pub struct Publisher<T: Message> {
     service: String,
     publisher: RawPublisher<ipc::Service, T, ()>,
     notifier: Notifier<ipc::Service>,
+    /// The last `keep` messages sent, for [`Publisher::resend`].
+    kept: RefCell<std::collections::VecDeque<T>>,
+    keep: Cell<usize>,
 }
 
 impl<T: Message> fmt::Debug for Publisher<T> {
@@ -1377,8 +1435,42 @@ impl<T: Message> Publisher<T> {
             })
     }
 
+    /// Keeps the last `n` messages sent, to send them again with [`Publisher::resend`]
+    /// (0, the default: none).
+    pub fn keep_last(&self, n: usize) {
+        self.keep.set(n);
+        let mut kept = self.kept.borrow_mut();
+        while kept.len() > n {
+            kept.pop_front();
+        }
+    }
+
+    /// Sends the kept messages again, oldest first (after a peer restarted: the dead
+    /// process may have taken them without answering); returns how many. Receivers drop
+    /// what they already had.
+    pub fn resend(&self) -> Result<usize, IpcError> {
+        self.update_connections()?;
+        let kept: Vec<T> = self.kept.borrow().iter().copied().collect();
+        for v in &kept {
+            self.send_only(*v)?;
+        }
+        Ok(kept.len())
+    }
+
     /// Sends `value` to every subscriber, then wakes them.
     pub fn send(&self, value: T) -> Result<(), IpcError> {
+        let keep = self.keep.get();
+        if keep > 0 {
+            let mut kept = self.kept.borrow_mut();
+            if kept.len() == keep {
+                kept.pop_front();
+            }
+            kept.push_back(value);
+        }
+        self.send_only(value)
+    }
+
+    fn send_only(&self, value: T) -> Result<(), IpcError> {
         self.publisher
             .send_copy(value)
             .map_err(|e| IpcError::Send {
@@ -1513,12 +1605,16 @@ pub enum Wake {
     Deadline,
     /// The run is shutting down.
     Shutdown(ShutdownReason),
+    /// A restarted stage rejoined the run ([`IpcNode::request_recovery`]): consume it
+    /// with [`IpcNode::take_recovery`] and send the last messages again.
+    Recovery,
 }
 
 #[derive(Debug, Clone, Copy)]
 enum Slot {
     Input(InputId),
     Shutdown,
+    Recovery,
 }
 
 /// Sleeps until any watched input has data, a deadline passes or shutdown is requested
@@ -1613,6 +1709,12 @@ impl Waiter {
         self.attach(&node.shutdown_listener, Slot::Shutdown)
     }
 
+    /// Watches the run's recovery event ([`IpcNode::request_recovery`]); a wait then ends
+    /// with [`Wake::Recovery`] until [`IpcNode::take_recovery`] consumed it.
+    pub fn watch_recovery<'w, 'a>(&'w self, node: &'a IpcNode) -> Result<Watch<'w, 'a>, IpcError> {
+        self.attach(&node.recovery_listener, Slot::Recovery)
+    }
+
     /// Waits at most `timeout` (`None`: without limit).
     pub fn wait(&self, timeout: Option<Duration>) -> Result<Wake, IpcError> {
         self.wait_until(timeout.and_then(|t| Instant::now().checked_add(t)))
@@ -1640,6 +1742,7 @@ impl Waiter {
             };
             let mut ready = Vec::new();
             let mut shutdown = false;
+            let mut recovery = false;
             let result = {
                 let slots = self.slots.borrow();
                 self.waitset
@@ -1648,6 +1751,7 @@ impl Waiter {
                             match slots.get(&id) {
                                 Some(Slot::Input(i)) if !ready.contains(i) => ready.push(*i),
                                 Some(Slot::Shutdown) => shutdown = true,
+                                Some(Slot::Recovery) => recovery = true,
                                 Some(Slot::Input(_)) | None => {}
                             }
                             CallbackProgression::Continue
@@ -1671,6 +1775,9 @@ impl Waiter {
             }
             if !ready.is_empty() {
                 return Ok(Wake::Ready(Ready(ready)));
+            }
+            if recovery {
+                return Ok(Wake::Recovery);
             }
         }
     }

@@ -11,15 +11,21 @@
 //!    printed `ready`; then starts the capture, so that frame 0 reaches every stage.
 //! 4. While the run goes, shows progress (frames, fps) from the sink's final states,
 //!    forwards every stage's output prefixed with its name, and watches the processes:
-//!    a stage that exits with an error stops the run (shutdown event to every stage, a
-//!    kill after a grace period) and the run fails naming it and its error. Ctrl-C does
-//!    the same and exits 130.
+//!    a stage that exits with an error, is killed, or stalls (busy on one message, or
+//!    stopped, past its `stall_ms`: it is killed) is restarted when its `restart` policy
+//!    allows it ([`super::recovery`]: after the backoff, the dead node's resources are
+//!    removed, the new process gets `FACETRACK_RESTART` (the capture also
+//!    `FACETRACK_RESUME_FRAME`), and once it is ready the run's recovery event makes
+//!    every stage send its last messages again). Otherwise, or once the budget
+//!    (`max_restarts` within `window_s`) is spent, the run stops (shutdown event to every
+//!    stage, a kill after a grace period) and fails naming the stage and its error.
+//!    Ctrl-C stops the run and exits 130.
 //! 5. At the end, gathers each stage's profile into a [`RunProfile`] (the printed table;
 //!    report.json and trace.json with `--profile DIR`) and checks that every captured
 //!    frame reached the sink.
 //!
-//! The only timed wake-up is the launcher's own 4 Hz check of its children (exit status
-//! and progress line); the stages wait on events only.
+//! The only timed wake-up is the launcher's own 4 Hz check of its children (exit status,
+//! stalls and progress line); the stages wait on events only.
 
 use std::collections::HashMap;
 use std::io::{BufRead, BufReader, IsTerminal, Write};
@@ -33,7 +39,8 @@ use thiserror::Error;
 use super::ipc::{IpcError, IpcNode, RunId, ShutdownReason, Subscriber, Waiter, Wake};
 use super::messages::FinalStateMsg;
 use super::process::{service_config, PROFILE_PREFIX, READY_LINE};
-use super::profile::{ProfileError, RunProfile, StageProfile};
+use super::profile::{ProfileError, RestartRecord, RunProfile, StageProfile};
+use super::recovery;
 use crate::graph::{GraphError, StageSource, ValidGraph, Value};
 
 /// Errors of a multi-process run.
@@ -81,6 +88,23 @@ pub enum LaunchError {
         /// The stage.
         stage: String,
         /// Its exit status.
+        status: String,
+        /// Its last error line.
+        message: String,
+    },
+    /// A stage kept failing: its restart budget is spent.
+    #[error(
+        "stage `{stage}` failed ({status}) after {restarts} restart(s) within {window_s} s, \
+         its restart budget (`max_restarts`); its last error: {message}"
+    )]
+    RestartBudget {
+        /// The stage.
+        stage: String,
+        /// Restarts within the window.
+        restarts: u32,
+        /// The window, seconds.
+        window_s: u64,
+        /// Its last exit status.
         status: String,
         /// Its last error line.
         message: String,
@@ -181,6 +205,46 @@ struct Running {
     child: Child,
     status: Option<std::process::ExitStatus>,
     last_error: String,
+    /// Since when the process has been seen stopped (SIGSTOP).
+    stopped_since: Option<Instant>,
+}
+
+/// Whether process `pid` is stopped (state `T` or `t` in /proc).
+fn is_stopped(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .ok()
+        .and_then(|s| {
+            let rest = &s[s.rfind(')')? + 1..];
+            rest.split_whitespace()
+                .next()
+                .map(|st| st == "T" || st == "t")
+        })
+        .unwrap_or(false)
+}
+
+/// Why stage `r` has stalled, if it has: busy on one message (its heartbeat in
+/// `run_dir`) or stopped for longer than `limit`.
+fn stalled(r: &mut Running, run_dir: Option<&Path>, limit: Duration) -> Option<String> {
+    if is_stopped(r.child.id()) {
+        let since = *r.stopped_since.get_or_insert_with(Instant::now);
+        if since.elapsed() > limit {
+            return Some(format!(
+                "stalled: stopped for {:.1} s (stall_ms {})",
+                since.elapsed().as_secs_f64(),
+                limit.as_millis()
+            ));
+        }
+    } else {
+        r.stopped_since = None;
+    }
+    let busy = run_dir.and_then(|d| recovery::Beat::busy_for(&recovery::beat_path(d, &r.name)))?;
+    (busy > limit).then(|| {
+        format!(
+            "stalled: busy on one message for {:.1} s (stall_ms {})",
+            busy.as_secs_f64(),
+            limit.as_millis()
+        )
+    })
 }
 
 fn reader<R: std::io::Read + Send + 'static>(
@@ -236,6 +300,15 @@ fn stage_program(
 }
 
 /// The command line of stage `name` (the [`super::process`] protocol).
+/// How a stage process is started again: its restart count, the run folder, and for
+/// the capture the frame to resume at.
+#[derive(Debug, Clone, Default)]
+struct Restarting {
+    run_dir: Option<PathBuf>,
+    restart: u32,
+    resume_frame: u64,
+}
+
 fn stage_command(
     graph_path: &Path,
     graph: &ValidGraph,
@@ -243,6 +316,7 @@ fn stage_command(
     run: RunId,
     opts: &LaunchOptions,
     stage_dir: &Path,
+    restarting: &Restarting,
 ) -> Result<Command, LaunchError> {
     let s = &graph.stages[index];
     let program = stage_program(graph, index, stage_dir)?;
@@ -273,6 +347,13 @@ fn stage_command(
                 cmd.arg("--input").arg(format!("{}={service}", p.name));
             }
         }
+    }
+    if let Some(dir) = &restarting.run_dir {
+        cmd.env(recovery::RUN_DIR_ENV, dir);
+    }
+    if restarting.restart > 0 {
+        cmd.env(recovery::RESTART_ENV, restarting.restart.to_string())
+            .env(recovery::RESUME_ENV, restarting.resume_frame.to_string());
     }
     cmd.env("FACETRACK_RUN_ID", run.to_string())
         .env("FACETRACK_STAGE", &s.name)
@@ -356,29 +437,86 @@ pub fn launch(graph_path: &Path, opts: &LaunchOptions) -> Result<LaunchReport, L
             cleaned.failed_names.join(", ")
         );
     }
+    // Runs killed before they could remove their run folder.
+    let stale = recovery::remove_stale_run_dirs(|r| {
+        super::ipc::nodes_of_run(r).is_ok_and(|n| !n.is_empty())
+    });
+    if !stale.is_empty() {
+        eprintln!(
+            "facetrack run: removed {} run folder(s) of runs that were killed: {}",
+            stale.len(),
+            stale
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    // A run with restartable stages keeps what a restarted process needs here, and
+    // every stage its heartbeat for the stall check.
+    let run_dir = if graph
+        .stages
+        .iter()
+        .any(|s| s.restart.restarts() || s.restart.stall_ms > 0)
+    {
+        let dir = recovery::run_dir_for(run);
+        std::fs::create_dir_all(&dir).map_err(|source| LaunchError::Spawn {
+            stage: "launcher".into(),
+            path: dir.clone(),
+            source,
+        })?;
+        Some(dir)
+    } else {
+        None
+    };
+    let result = supervise(
+        graph_path, &graph, opts, &stage_dir, run, &node, capture, sink, &run_dir,
+    );
+    if let Some(dir) = &run_dir {
+        let _ = std::fs::remove_dir_all(dir);
+    }
+    result
+}
+
+/// Starts the stages, watches them (restarting those whose policy says so), and
+/// gathers the report.
+#[allow(clippy::too_many_arguments)]
+fn supervise(
+    graph_path: &Path,
+    graph: &ValidGraph,
+    opts: &LaunchOptions,
+    stage_dir: &Path,
+    run: RunId,
+    node: &IpcNode,
+    capture: usize,
+    sink: Option<usize>,
+    run_dir: &Option<PathBuf>,
+) -> Result<LaunchReport, LaunchError> {
+    let capture_name = graph.stages[capture].name.clone();
     // Progress: the sink's republished final states (one of the external subscribers).
     let progress: Option<Subscriber<FinalStateMsg>> = match sink {
         Some(i) => {
             let name = &graph.stages[i].name;
-            let cfg = service_config(&graph, name, "final");
+            let cfg = service_config(graph, name, "final");
             Some(node.subscriber::<FinalStateMsg>(name, "final", &cfg)?)
         }
         None => None,
     };
     let waiter = Waiter::new()?;
     let _w1 = progress.as_ref().map(|p| waiter.watch(p)).transpose()?;
-    let _w2 = waiter.watch_shutdown(&node)?;
+    let _w2 = waiter.watch_shutdown(node)?;
 
     let (tx, rx) = unbounded::<Event>();
     let mut running: Vec<Option<Running>> = (0..graph.stages.len()).map(|_| None).collect();
     let mut readers = Vec::new();
     let t_start = Instant::now();
     let spawn = |i: usize,
+                 restarting: &Restarting,
                  running: &mut Vec<Option<Running>>,
                  readers: &mut Vec<std::thread::JoinHandle<()>>|
      -> Result<(), LaunchError> {
         let s = &graph.stages[i];
-        let mut cmd = stage_command(graph_path, &graph, i, run, opts, &stage_dir)?;
+        let mut cmd = stage_command(graph_path, graph, i, run, opts, stage_dir, restarting)?;
         let mut child = cmd.spawn().map_err(|source| LaunchError::Spawn {
             stage: s.name.clone(),
             path: PathBuf::from(cmd.get_program()),
@@ -395,8 +533,13 @@ pub fn launch(graph_path: &Path, opts: &LaunchOptions) -> Result<LaunchReport, L
             child,
             status: None,
             last_error: String::new(),
+            stopped_since: None,
         });
         Ok(())
+    };
+    let first = Restarting {
+        run_dir: run_dir.clone(),
+        ..Restarting::default()
     };
 
     let mut state = LoopState {
@@ -406,12 +549,147 @@ pub fn launch(graph_path: &Path, opts: &LaunchOptions) -> Result<LaunchReport, L
         failure: None,
         verbose: opts.verbose,
     };
+    let mut budget: Vec<Budget> = graph.stages.iter().map(|_| Budget::default()).collect();
+    let mut restarts: Vec<RestartRecord> = Vec::new();
+    let mut live = Progress::default();
+    // Restarts stage `i`, which just failed with `status`, if its policy allows; waits
+    // until the new process is ready, then raises the run's recovery event. Returns the
+    // error that ends the run otherwise.
+    let mut restart = |i: usize,
+                       status: String,
+                       running: &mut Vec<Option<Running>>,
+                       readers: &mut Vec<std::thread::JoinHandle<()>>,
+                       state: &mut LoopState,
+                       live: &mut Progress,
+                       restarts: &mut Vec<RestartRecord>|
+     -> Result<(), LaunchError> {
+        let policy = &graph.stages[i].restart;
+        let mut status = status;
+        loop {
+            // Its last words first.
+            std::thread::sleep(Duration::from_millis(50));
+            drain_events(&rx, running, state);
+            let (name, message) = running[i]
+                .as_ref()
+                .map(|r| (r.name.clone(), r.last_error.clone()))
+                .unwrap_or_default();
+            if !policy.restarts() {
+                return Err(LaunchError::StageFailed {
+                    stage: name,
+                    status: status.to_string(),
+                    message,
+                });
+            }
+            let window = Duration::from_secs(policy.window_s);
+            let b = &mut budget[i];
+            b.times.retain(|t| t.elapsed() <= window);
+            if b.times.len() as u32 >= policy.max_restarts {
+                return Err(LaunchError::RestartBudget {
+                    stage: name,
+                    restarts: b.times.len() as u32,
+                    window_s: policy.window_s,
+                    status: status.to_string(),
+                    message,
+                });
+            }
+            b.times.push(Instant::now());
+            b.total += 1;
+            let n = b.total;
+            if let Some(p) = &progress {
+                while let Ok(Some(m)) = p.receive() {
+                    live.add(&m, Instant::now());
+                }
+            }
+            let resume_frame = live.frames;
+            eprintln!(
+                "facetrack run: stage `{name}` failed ({status}){}; restart {} of {} within \
+                 {} s in {} ms, at frame {resume_frame}",
+                if message.is_empty() {
+                    String::new()
+                } else {
+                    format!(": {message}")
+                },
+                b.times.len(),
+                policy.max_restarts,
+                policy.window_s,
+                policy.backoff_ms
+            );
+            restarts.push(RestartRecord {
+                stage: name.clone(),
+                restart: n,
+                status: status.to_string(),
+                last_error: message,
+                frame: resume_frame,
+                at_s: t_start.elapsed().as_secs_f64(),
+            });
+            std::thread::sleep(Duration::from_millis(policy.backoff_ms));
+            // The dead process's ports and shared memory go before its successor opens
+            // the same services.
+            match node.cleanup_dead_nodes() {
+                Ok(c) if c.removed > 0 => eprintln!(
+                    "facetrack run: removed the resources of {}",
+                    c.removed_names.join(", ")
+                ),
+                _ => {}
+            }
+            state.ready[i] = false;
+            let again = Restarting {
+                run_dir: run_dir.clone(),
+                restart: n,
+                resume_frame,
+            };
+            spawn(i, &again, running, readers)?;
+            match wait_ready(&rx, running, state, |j| j == i) {
+                Ok(()) => break,
+                Err(LaunchError::StageFailed { stage, .. }) if stage == graph.stages[i].name => {
+                    if let Some(st) = running[i].as_ref().and_then(|r| r.status) {
+                        status = st.to_string();
+                    }
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        node.request_recovery()?;
+        Ok(())
+    };
+
     let mut idle_cpu = Vec::new();
     let result = (|| -> Result<(), LaunchError> {
         for i in (0..graph.stages.len()).filter(|&i| i != capture) {
-            spawn(i, &mut running, &mut readers)?;
+            spawn(i, &first, &mut running, &mut readers)?;
         }
-        wait_ready(&rx, &mut running, &mut state, |i| i != capture)?;
+        loop {
+            match wait_ready(&rx, &mut running, &mut state, |i| i != capture) {
+                Ok(()) => break,
+                Err(LaunchError::StageFailed { stage, .. }) => {
+                    let i = graph
+                        .stages
+                        .iter()
+                        .position(|s| s.name == stage)
+                        .unwrap_or(0);
+                    let status = running[i].as_ref().and_then(|r| r.status);
+                    match status {
+                        Some(st) => restart(
+                            i,
+                            st.to_string(),
+                            &mut running,
+                            &mut readers,
+                            &mut state,
+                            &mut live,
+                            &mut restarts,
+                        )?,
+                        None => {
+                            return Err(LaunchError::StageFailed {
+                                stage,
+                                status: "unknown".into(),
+                                message: String::new(),
+                            })
+                        }
+                    }
+                }
+                Err(e) => return Err(e),
+            }
+        }
         if let Some(d) = opts.idle_probe {
             let before: Vec<Option<Duration>> = running
                 .iter()
@@ -427,7 +705,7 @@ pub fn launch(graph_path: &Path, opts: &LaunchOptions) -> Result<LaunchReport, L
                 }
             }
         }
-        spawn(capture, &mut running, &mut readers)?;
+        spawn(capture, &first, &mut running, &mut readers)?;
         Ok(())
     })();
     let mut interrupted = None;
@@ -436,7 +714,6 @@ pub fn launch(graph_path: &Path, opts: &LaunchOptions) -> Result<LaunchReport, L
     }
 
     // The run: wait for every process to end.
-    let mut live = Progress::default();
     let mut last_print = Instant::now();
     let mut shutdown_at: Option<Instant> = None;
     let is_tty = std::io::stderr().is_terminal();
@@ -471,22 +748,63 @@ pub fn launch(graph_path: &Path, opts: &LaunchOptions) -> Result<LaunchReport, L
         }
         drain_events(&rx, &mut running, &mut state);
         let mut all_done = true;
-        for r in running.iter_mut().flatten() {
+        let mut failed = None;
+        for (i, r) in running.iter_mut().enumerate() {
+            let Some(r) = r.as_mut() else { continue };
             if r.status.is_none() {
                 match r.child.try_wait() {
                     Ok(Some(st)) => {
                         r.status = Some(st);
-                        if !st.success() && state.failure.is_none() && interrupted.is_none() {
-                            state.failure = Some(LaunchError::StageFailed {
-                                stage: r.name.clone(),
-                                status: st.to_string(),
-                                message: r.last_error.clone(),
-                            });
+                        if !st.success() && failed.is_none() {
+                            failed = Some((i, st.to_string()));
                         }
                     }
                     Ok(None) => all_done = false,
                     Err(_) => {}
                 }
+            }
+        }
+        // Stalls: a stage busy on one message, or stopped, past its `stall_ms` is
+        // killed and handled as a failure.
+        if failed.is_none() && state.failure.is_none() && interrupted.is_none() && !ending {
+            for (i, r) in running.iter_mut().enumerate() {
+                let Some(r) = r.as_mut().filter(|r| r.status.is_none()) else {
+                    continue;
+                };
+                let limit = graph.stages[i].restart.stall_ms;
+                if limit == 0 {
+                    continue;
+                }
+                if let Some(why) = stalled(r, run_dir.as_deref(), Duration::from_millis(limit)) {
+                    let _ = r.child.kill();
+                    r.status = r.child.wait().ok();
+                    failed = Some((i, why));
+                    break;
+                }
+            }
+        }
+        if let Some((i, st)) = failed {
+            // A stage died mid-run: restart it unless the run is ending anyway.
+            if state.failure.is_none() && interrupted.is_none() && !ending {
+                match restart(
+                    i,
+                    st,
+                    &mut running,
+                    &mut readers,
+                    &mut state,
+                    &mut live,
+                    &mut restarts,
+                ) {
+                    Ok(()) => all_done = false,
+                    Err(e) => state.failure = Some(e),
+                }
+            } else if state.failure.is_none() && interrupted.is_none() {
+                let r = running[i].as_ref();
+                state.failure = Some(LaunchError::StageFailed {
+                    stage: r.map(|r| r.name.clone()).unwrap_or_default(),
+                    status: st,
+                    message: r.map(|r| r.last_error.clone()).unwrap_or_default(),
+                });
             }
         }
         if (state.failure.is_some() || interrupted.is_some()) && shutdown_at.is_none() {
@@ -549,6 +867,7 @@ pub fn launch(graph_path: &Path, opts: &LaunchOptions) -> Result<LaunchReport, L
         wall_s,
         transport: "Ipc".into(),
         graph: graph.file.clone(),
+        restarts,
     };
     if let Some(dir) = &opts.profile_dir {
         profile.write(dir)?;
@@ -570,6 +889,13 @@ pub fn launch(graph_path: &Path, opts: &LaunchOptions) -> Result<LaunchReport, L
     })
 }
 
+/// The restarts of one stage: when (for the window) and how many in all.
+#[derive(Debug, Default)]
+struct Budget {
+    times: Vec<Instant>,
+    total: u32,
+}
+
 /// The live progress line, from the sink's final states: frames, frames per second, and
 /// per stage the p50 over the last [`Progress::WINDOW`] frames of the time from the
 /// previous stage's send stamp to its own (lineage), i.e. its service plus the hop in.
@@ -587,7 +913,12 @@ impl Progress {
 
     fn add(&mut self, m: &FinalStateMsg, now: Instant) {
         use super::messages::{LINEAGE_FINAL, LINEAGE_SEED, LINEAGE_SFI, LINEAGE_SINK};
-        self.frames += 1;
+        // Frames come in order; one sent again after a restart is counted once. (The
+        // count is the next frame's number: a queue overflow cannot make it lag.)
+        if m.state.seq < self.frames {
+            return;
+        }
+        self.frames = m.state.seq + 1;
         self.first.get_or_insert(now);
         self.last = Some(now);
         let l = &m.state.lineage;
@@ -734,8 +1065,8 @@ mod tests {
     use super::*;
     use crate::pipeline::messages::{StateMsg, N_LINEAGE};
 
-    fn final_with(lineage: [u64; N_LINEAGE]) -> FinalStateMsg {
-        let mut state = StateMsg::new(1, 1, [0.0; crate::model::N_STATE]);
+    fn final_with(seq: u64, lineage: [u64; N_LINEAGE]) -> FinalStateMsg {
+        let mut state = StateMsg::new(1, seq, [0.0; crate::model::N_STATE]);
         state.lineage = lineage;
         FinalStateMsg {
             state,
@@ -748,7 +1079,7 @@ mod tests {
         let mut p = Progress::default();
         let t0 = Instant::now();
         // Frame 0 (no lineage) counts as a frame but not in the medians.
-        p.add(&final_with([0; N_LINEAGE]), t0);
+        p.add(&final_with(0, [0; N_LINEAGE]), t0);
         for (k, extra) in [0u64, 1000, 2000].into_iter().enumerate() {
             // seed 1 ms, then +400 µs (pose), +200 (upper), +300 (mouth), +100 (ref),
             // +50 + extra (sink).
@@ -764,10 +1095,15 @@ mod tests {
                 0,
             ];
             p.add(
-                &final_with(l),
+                &final_with(k as u64 + 1, l),
                 t0 + Duration::from_millis(10 * (k as u64 + 1)),
             );
         }
+        // A frame sent again after a restart is counted once.
+        p.add(
+            &final_with(3, [0; N_LINEAGE]),
+            t0 + Duration::from_millis(40),
+        );
         let line = p.line();
         // 3 frames after the first in 30 ms: 100 fps.
         assert!(line.starts_with("frames      4    100.0 fps"), "{line}");

@@ -34,6 +34,7 @@ pub mod launcher;
 pub mod messages;
 pub mod process;
 pub mod profile;
+pub mod recovery;
 pub mod stages;
 
 pub use inprocess::{run_in_process, PipelineError, RunOptions, RunReport, StageReport};

@@ -36,10 +36,12 @@
 //! references ([`Tracker::reference_sfi`], bit-identical to the trained ones), patch-warp
 //! its camera.
 
-use std::collections::BTreeMap;
+use std::cell::RefCell;
+use std::collections::{BTreeMap, VecDeque};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use std::rc::Rc;
 use std::str::FromStr;
 
 use thiserror::Error;
@@ -56,6 +58,7 @@ use super::messages::{
     LINEAGE_REQUEST, LINEAGE_SINK, N_LINEAGE,
 };
 use super::profile::{ProfileError, Recorder, StageProfile};
+use super::recovery::{self, Checkpoint, PersonFile, RecoveryError};
 use super::stages::{
     sfi_of_kind, Capture, CcaStage, FrameInput, Pacing, PatchWarp, Person, ReferenceUpdate, Sink,
     StageError,
@@ -91,6 +94,9 @@ pub enum ProcessError {
     /// Profiling failed.
     #[error(transparent)]
     Profile(#[from] ProfileError),
+    /// A restart file could not be read or written.
+    #[error(transparent)]
+    Recovery(#[from] RecoveryError),
     /// The run was interrupted (SIGINT / SIGTERM, or another stage failed) while this
     /// stage was waiting for `what`.
     #[error("interrupted ({reason:?}) while waiting for {what}")]
@@ -267,6 +273,15 @@ pub fn run_stage(args: &StageArgs, kinds: &[&str]) -> Result<StageProfile, Proce
         stage: &stage,
         node: &node,
         run: args.run,
+        run_dir: recovery::run_dir_from_env(),
+        restart: recovery::restart_from_env(),
+        resend: RefCell::new(Vec::new()),
+        beat: match recovery::run_dir_from_env() {
+            Some(dir) if stage.restart.stall_ms > 0 => Some(recovery::Beat::create(
+                &recovery::beat_path(&dir, &stage.name),
+            )?),
+            _ => None,
+        },
     };
     let t0 = monotonic_ns();
     let rec = match kind.as_str() {
@@ -344,11 +359,133 @@ struct Ctx<'a> {
     stage: &'a ValidStage,
     node: &'a IpcNode,
     run: RunId,
+    /// The run folder ([`recovery`]), when the run has restartable stages.
+    run_dir: Option<PathBuf>,
+    /// This process's restart count (0: the first process of the stage).
+    restart: u32,
+    /// What goes out again when a restarted peer rejoins ([`Wake::Recovery`]).
+    resend: RefCell<Vec<Rc<dyn Resend>>>,
+    /// Busy or waiting, for the launcher's stall check.
+    beat: Option<recovery::Beat>,
+}
+
+/// An output whose last messages can be sent again after a peer restarted.
+trait Resend {
+    /// Sends them again; returns how many.
+    fn send_again(&self) -> Result<usize, IpcError>;
+}
+
+impl<T: Message> Resend for Publisher<T> {
+    fn send_again(&self) -> Result<usize, IpcError> {
+        self.resend()
+    }
 }
 
 impl Ctx<'_> {
     fn name(&self) -> &str {
         &self.stage.name
+    }
+
+    /// Whether this stage may be restarted: it then keeps what its next process needs
+    /// in the run folder.
+    fn restartable(&self) -> bool {
+        self.run_dir.is_some() && self.stage.restart.restarts()
+    }
+
+    /// Whether any stage of the run may be restarted: every stage then keeps its last
+    /// messages, to send them again when the restarted one rejoins.
+    fn recovering_run(&self) -> bool {
+        self.run_dir.is_some() && self.graph.stages.iter().any(|s| s.restart.restarts())
+    }
+
+    /// How many final states to keep for sending again: the capture's frames in flight,
+    /// plus one.
+    fn keep_finals(&self) -> usize {
+        let window = self
+            .graph
+            .stages
+            .iter()
+            .find(|s| s.kind_name() == "capture")
+            .and_then(|s| s.params.get("max_in_flight"))
+            .and_then(Value::as_int)
+            .unwrap_or(2)
+            .max(1) as usize;
+        window + 1
+    }
+
+    /// The publisher of output `port`, keeping its last `keep` messages for a restart
+    /// of a peer (in a run with restartable stages).
+    fn publisher_keeping<T: Message>(
+        &self,
+        port: &str,
+        keep: usize,
+    ) -> Result<Rc<Publisher<T>>, ProcessError> {
+        let p = Rc::new(self.publisher::<T>(port)?);
+        if self.recovering_run() && keep > 0 {
+            p.keep_last(keep);
+            self.resend.borrow_mut().push(p.clone());
+        }
+        Ok(p)
+    }
+
+    /// Handles the run's recovery event: sends the kept messages again.
+    fn on_recovery(&self) -> Result<(), ProcessError> {
+        if !self.node.take_recovery()? {
+            return Ok(());
+        }
+        let mut n = 0;
+        for r in self.resend.borrow().iter() {
+            n += r.send_again()?;
+        }
+        let mut out = std::io::stdout().lock();
+        let _ = writeln!(out, "a restarted stage rejoined: sent {n} message(s) again");
+        let _ = out.flush();
+        Ok(())
+    }
+
+    /// [`next`], handling the run's recovery event while waiting.
+    fn next<I: Inbound>(
+        &self,
+        input: &I,
+        waiter: &Waiter,
+        what: &str,
+    ) -> Result<Option<(I::Item, u64)>, ProcessError> {
+        next_with(input, waiter, what, self.beat.as_ref(), &|| {
+            self.on_recovery()
+        })
+    }
+
+    /// Frame 0 from `frames` (a restarted process skips the frames in flight before it:
+    /// the capture keeps frame 0 in flight until frame 1 is finished). `None`: the run
+    /// ended first.
+    fn frame0(
+        &self,
+        frames: &FrameSubscriber,
+        waiter: &Waiter,
+        rec: &mut Recorder,
+    ) -> Result<Option<super::ipc::Frame>, ProcessError> {
+        loop {
+            let Some((f, _)) = self.next(frames, waiter, "frame 0")? else {
+                return Ok(None);
+            };
+            rec.count_received(1);
+            if f.seq() == 0 {
+                return Ok(Some(f));
+            }
+        }
+    }
+
+    /// The person kept in the run folder by this stage's earlier process, if any.
+    fn kept_person(&self) -> Result<Option<Person>, ProcessError> {
+        let Some(dir) = self.run_dir.as_ref().filter(|_| self.restart > 0) else {
+            return Ok(None);
+        };
+        let Some(p) = recovery::load_person(dir, self.name())? else {
+            return Ok(None);
+        };
+        let mut models = std::collections::HashMap::new();
+        let model = stage_model(&self.stage.name, &self.stage.params, &mut models)?;
+        Ok(Some(Person::new(model, p.init, p.width, p.height)))
     }
 
     fn publisher<T: Message>(&self, port: &str) -> Result<Publisher<T>, ProcessError> {
@@ -440,6 +577,14 @@ impl Ctx<'_> {
             &view0,
             &self.input_name(),
         )?;
+        if let Some(dir) = self.run_dir.as_ref().filter(|_| self.restartable()) {
+            let kept = PersonFile {
+                init: init.clone(),
+                width: frame0.width() as usize,
+                height: frame0.height() as usize,
+            };
+            recovery::save_person(dir, self.name(), &kept)?;
+        }
         Ok(Person::new(
             model,
             init,
@@ -546,13 +691,33 @@ pub fn next<I: Inbound>(
     waiter: &Waiter,
     what: &str,
 ) -> Result<Option<(I::Item, u64)>, ProcessError> {
+    next_with(input, waiter, what, None, &|| Ok(()))
+}
+
+/// [`next`], calling `on_recovery` when the waiter reports the run's recovery event.
+/// While it waits, `beat` says so.
+fn next_with<I: Inbound>(
+    input: &I,
+    waiter: &Waiter,
+    what: &str,
+    beat: Option<&recovery::Beat>,
+    on_recovery: &dyn Fn() -> Result<(), ProcessError>,
+) -> Result<Option<(I::Item, u64)>, ProcessError> {
     let t = monotonic_ns();
     loop {
         if let Some(v) = input.take()? {
             return Ok(Some((v, monotonic_ns().saturating_sub(t))));
         }
-        match waiter.wait_until(None)? {
+        if let Some(b) = beat {
+            b.idle()?;
+        }
+        let wake = waiter.wait_until(None);
+        if let Some(b) = beat {
+            b.busy()?;
+        }
+        match wake? {
             Wake::Ready(_) | Wake::Deadline => {}
+            Wake::Recovery => on_recovery()?,
             // The shutdown and the last messages can wake us together: whatever is
             // queued is still delivered (the next call finds the shutdown again).
             Wake::Shutdown(ShutdownReason::Requested) => {
@@ -590,6 +755,74 @@ fn str_of<'a>(params: &'a BTreeMap<String, Value>, name: &str) -> Option<&'a str
 // capture
 // ---------------------------------------------------------------------------------------
 
+/// The wire description of a decoded frame.
+fn meta_of(frame: &super::stages::FrameRef) -> Result<FrameMeta, ProcessError> {
+    let f = &frame.frame;
+    let format = WirePixelFormat::from_code(format_code(f.format))
+        .ok_or_else(|| StageError::Protocol(format!("unsupported pixel format {:?}", f.format)))?;
+    Ok(FrameMeta {
+        t_capture_ns: frame.header.t_capture_ns,
+        width: f.width as u32,
+        height: f.height as u32,
+        stride: f.stride as u32,
+        format,
+    })
+}
+
+/// The frames the capture sent that the run has not finished, kept to be sent again
+/// when a restarted stage rejoins (it may have died holding one); frame 0 is kept until
+/// frame 1 is finished, since a restarted CCA stage may need to train on it.
+struct InFlight {
+    publisher: Rc<super::ipc::FramePublisher>,
+    frames: RefCell<VecDeque<super::stages::FrameRef>>,
+}
+
+impl InFlight {
+    fn push(&self, f: super::stages::FrameRef) {
+        self.frames.borrow_mut().push_back(f);
+    }
+
+    /// Frames before `finished` came back: drop them (but frame 0 while frame 1 is out).
+    fn finished(&self, finished: u64) {
+        self.frames
+            .borrow_mut()
+            .retain(|f| f.header.seq >= finished || (f.header.seq == 0 && finished < 2));
+    }
+}
+
+impl Resend for InFlight {
+    fn send_again(&self) -> Result<usize, IpcError> {
+        self.publisher.update_connections()?;
+        let next = self.publisher.next_seq();
+        let frames = self.frames.borrow();
+        let mut result = Ok(frames.len());
+        for f in frames.iter() {
+            self.publisher.set_next_seq(f.header.seq);
+            let meta = match meta_of(f) {
+                Ok(m) => m,
+                Err(e) => {
+                    result = Err(IpcError::Send {
+                        service: self.publisher.service().to_string(),
+                        reason: e.to_string(),
+                    });
+                    break;
+                }
+            };
+            let sent = self
+                .publisher
+                .loan(f.frame.data.len())
+                .and_then(|l| l.write_from_slice(&f.frame.data))
+                .and_then(|s| s.send(meta));
+            if let Err(e) = sent {
+                result = Err(e);
+                break;
+            }
+        }
+        self.publisher.set_next_seq(next);
+        result
+    }
+}
+
 fn capture(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
     let p = &ctx.stage.params;
     let input = PathBuf::from(str_of(p, "input").unwrap_or_default());
@@ -608,11 +841,30 @@ fn capture(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
         .max(1) as u64;
     let size = super::stages::camera_size(p);
     let mut cap = Capture::open_sized(&input, ctx.run.0, max_frames, pacing, size)?;
+    // A restarted capture resumes at the first frame the sink has not written.
+    let resume = if ctx.restart > 0 {
+        recovery::resume_from_env()
+    } else {
+        0
+    };
+    if resume > 0 {
+        let at = cap.skip(resume)?;
+        println!("resuming at frame {at}");
+    }
     if p.get("preload").and_then(Value::as_bool).unwrap_or(false) {
         cap.preload()?;
     }
     let cfg = service_config(ctx.graph, ctx.name(), "frames");
-    let publisher = ctx.node.frame_publisher("frames", &cfg, 640 * 480)?;
+    let publisher = Rc::new(ctx.node.frame_publisher("frames", &cfg, 640 * 480)?);
+    publisher.set_next_seq(cap.frames());
+    let in_flight = Rc::new(InFlight {
+        publisher: publisher.clone(),
+        frames: RefCell::new(VecDeque::new()),
+    });
+    let keep_frames = ctx.recovering_run();
+    if keep_frames {
+        ctx.resend.borrow_mut().push(in_flight.clone());
+    }
     let done = ctx.subscriber::<FinalStateMsg>("done")?.ok_or_else(|| {
         StageError::Protocol(
             "input `done` is not linked: between processes the capture must see the final \
@@ -623,20 +875,30 @@ fn capture(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
     let waiter = Waiter::new()?;
     let _w1 = waiter.watch(&done)?;
     let _w2 = waiter.watch_shutdown(ctx.node)?;
+    let _w3 = waiter.watch_recovery(ctx.node)?;
     ctx.ready();
 
-    let mut sent = 0u64;
-    let mut finished = 0u64; // frames whose final state came back
+    let mut sent = cap.frames(); // the next frame's number
+    let mut finished = sent; // frames whose final state came back
     let mut dropped = 0u64;
     let ended = |what: &str| ProcessError::Interrupted {
         reason: ShutdownReason::Requested,
         what: what.to_string(),
+    };
+    let take = |m: &FinalStateMsg, finished: &mut u64, sent: u64, rec: &mut Recorder| {
+        take_done(ctx, m, finished, sent, rec)?;
+        in_flight.finished(*finished);
+        Ok::<(), ProcessError>(())
     };
     // A decoded frame waits for room in the pipeline, so that decoding the next frame
     // overlaps the tracking of the last; a preloaded frame is taken (and stamped) only
     // once there is room.
     let preloaded = p.get("preload").and_then(Value::as_bool).unwrap_or(false);
     loop {
+        // Each frame is one message for the stall check (the capture rarely waits).
+        if let Some(b) = &ctx.beat {
+            b.next_message()?;
+        }
         let t_decode = monotonic_ns();
         let mut frame = if preloaded { None } else { cap.next_frame()? };
         if !preloaded && frame.is_none() {
@@ -645,13 +907,14 @@ fn capture(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
         let decode_ns = monotonic_ns().saturating_sub(t_decode);
         // Back-pressure: at most `window` frames in flight (realtime pacing drops instead).
         let t_wait = monotonic_ns();
-        while pacing == Pacing::AsFastAsPossible && sent - finished >= window {
-            let (m, _) = next(&done, &waiter, "a final state on `done`")?
+        while pacing == Pacing::AsFastAsPossible && sent.saturating_sub(finished) >= window {
+            let (m, _) = ctx
+                .next(&done, &waiter, "a final state on `done`")?
                 .ok_or_else(|| ended("a final state on `done`"))?;
-            take_done(ctx, &m, &mut finished, &mut rec)?;
+            take(&m, &mut finished, sent, &mut rec)?;
         }
         while let Some(m) = done.receive()? {
-            take_done(ctx, &m, &mut finished, &mut rec)?;
+            take(&m, &mut finished, sent, &mut rec)?;
         }
         let wait_ns = monotonic_ns().saturating_sub(t_wait);
         if preloaded {
@@ -660,23 +923,25 @@ fn capture(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
         let Some(frame) = frame else {
             break;
         };
-        if sent - finished >= window {
+        if frame.header.seq < finished {
+            // Finished by the process this one replaces (its copy was still in flight).
+            sent = sent.max(frame.header.seq + 1);
+            publisher.set_next_seq(sent);
+            continue;
+        }
+        if sent.saturating_sub(finished) >= window {
             dropped += 1;
             continue;
         }
         let start = monotonic_ns();
-        let f = &frame.frame;
-        let format = WirePixelFormat::from_code(format_code(f.format)).ok_or_else(|| {
-            StageError::Protocol(format!("unsupported pixel format {:?}", f.format))
-        })?;
-        let sample = publisher.loan(f.data.len())?.write_from_slice(&f.data)?;
-        sample.send(FrameMeta {
-            t_capture_ns: frame.header.t_capture_ns,
-            width: f.width as u32,
-            height: f.height as u32,
-            stride: f.stride as u32,
-            format,
-        })?;
+        let meta = meta_of(&frame)?;
+        let sample = publisher
+            .loan(frame.frame.data.len())?
+            .write_from_slice(&frame.frame.data)?;
+        sample.send(meta)?;
+        if keep_frames {
+            in_flight.push(frame);
+        }
         // Service time: decode + publish (the wait for room in between is not); the
         // trace slice starts at the decode.
         let publish_ns = monotonic_ns().saturating_sub(start);
@@ -691,33 +956,42 @@ fn capture(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
     }
     // The end of the input: wait for every frame to come back, then end the run.
     while finished < sent {
-        let (m, _) = next(&done, &waiter, "the last final states")?
+        let (m, _) = ctx
+            .next(&done, &waiter, "the last final states")?
             .ok_or_else(|| ended("the last final states"))?;
-        take_done(ctx, &m, &mut finished, &mut rec)?;
+        take(&m, &mut finished, sent, &mut rec)?;
     }
     if dropped > 0 {
         eprintln!("realtime pacing dropped {dropped} frame(s) the pipeline could not take");
     }
-    rec.set_frames(sent);
+    rec.set_frames(sent.max(finished));
     ctx.node.request_shutdown()?;
     Ok(rec)
 }
 
-/// One final state back on capture's `done`: they come in frame order.
+/// One final state back on capture's `done`: they come in frame order; one sent again
+/// after a restart (an older frame) is dropped.
 fn take_done(
     ctx: &Ctx<'_>,
     msg: &FinalStateMsg,
     finished: &mut u64,
+    sent: u64,
     rec: &mut Recorder,
 ) -> Result<(), ProcessError> {
     msg.validate(ctx.run.0).map_err(StageError::from)?;
     // No hop latency here: the capture reads `done` when it is about to decode, so the
     // age of a message says nothing about the transport.
     rec.count_received(1);
-    if msg.state.seq != *finished {
+    let seq = msg.state.seq;
+    if seq < *finished {
+        return Ok(());
+    }
+    // A restarted capture may see frames its predecessor sent come back before it
+    // reaches them itself.
+    if seq != *finished || (seq >= sent && ctx.restart == 0) {
         return Err(StageError::Protocol(format!(
-            "final state of frame {} came back when frame {finished} was expected",
-            msg.state.seq
+            "final state of frame {seq} came back when frame {finished} was expected \
+             ({sent} frames sent)"
         ))
         .into());
     }
@@ -733,16 +1007,15 @@ fn patch_warp(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError
     let frames = ctx.frames("frames")?;
     let requests = ctx.subscribers::<StateMsg>("requests")?;
     let patches = ctx.publisher::<PatchMsg>("patches")?;
-    // The SFI of each requester.
-    let mut sfis = Vec::new();
-    for (from, _) in &requests {
-        let kind = ctx.graph.stage(from).map(|s| s.kind_name()).unwrap_or("");
-        sfis.push(sfi_of_kind(kind).ok_or_else(|| {
-            StageError::Protocol(format!(
-                "requests from `{from}` (kind `{kind}`): only CCA stages request patches"
-            ))
-        })?);
-    }
+    let sfis: Vec<usize> = requests
+        .iter()
+        .map(|(from, _)| {
+            ctx.graph
+                .stage(from)
+                .and_then(|s| sfi_of_kind(s.kind_name()))
+                .unwrap_or(0)
+        })
+        .collect();
     let links: Vec<String> = requests
         .iter()
         .map(|(from, _)| ctx.link_name(from, "requests"))
@@ -750,21 +1023,37 @@ fn patch_warp(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError
     let w_frames = Waiter::new()?;
     let _f1 = w_frames.watch(&frames)?;
     let _f2 = w_frames.watch_shutdown(ctx.node)?;
+    let _f3 = w_frames.watch_recovery(ctx.node)?;
     let w_req = Waiter::new()?;
     let mut _watches = Vec::new();
     for (_, s) in &requests {
         _watches.push(w_req.watch(s)?);
     }
     _watches.push(w_req.watch_shutdown(ctx.node)?);
+    _watches.push(w_req.watch_recovery(ctx.node)?);
     ctx.ready();
 
-    let Some((mut held, _)) = next(&frames, &w_frames, "frame 0")? else {
+    let kept = ctx.kept_person()?;
+    let Some((mut held, _)) = ctx.next(&frames, &w_frames, "frame 0")? else {
         return Ok(rec);
     };
     rec.count_received(1);
-    let person = ctx.person(&held)?;
+    let person = match kept {
+        Some(p) => p,
+        None => {
+            // A restarted process that did not keep the person yet: frame 0 is still in
+            // flight (the capture keeps it), wait for it.
+            while held.seq() != 0 {
+                drop(held);
+                held = must(ctx.next(&frames, &w_frames, "frame 0")?, "frame 0")?.0;
+                rec.count_received(1);
+            }
+            ctx.person(&held)?
+        }
+    };
     let mut pw = PatchWarp::new(&person, TrackerConfig::default(), ctx.run.0)?;
     let mut out = PatchMsg::zeroed();
+    let mut stale = 0u64;
     'serve: loop {
         let t_wait = monotonic_ns();
         let mut any = false;
@@ -777,11 +1066,18 @@ fn patch_warp(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError
                 if sent > 0 {
                     rec.record_hop(&links[i], start.saturating_sub(sent));
                 }
+                if req.seq < held.seq() {
+                    // A request sent again after a restart, for a frame every stage is
+                    // past: nobody waits for its answer.
+                    stale += 1;
+                    continue;
+                }
                 // Frames come in order and requests never go back in time: keep the
                 // newest frame only.
                 while held.seq() < req.seq {
                     drop(held);
-                    let Some((f, _)) = next(&frames, &w_frames, &format!("frame {}", req.seq))?
+                    let Some((f, _)) =
+                        ctx.next(&frames, &w_frames, &format!("frame {}", req.seq))?
                     else {
                         break 'serve;
                     };
@@ -803,8 +1099,16 @@ fn patch_warp(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError
         if any {
             continue;
         }
-        match w_req.wait_until(None)? {
+        if let Some(b) = &ctx.beat {
+            b.idle()?;
+        }
+        let wake = w_req.wait_until(None);
+        if let Some(b) = &ctx.beat {
+            b.busy()?;
+        }
+        match wake? {
             Wake::Ready(_) | Wake::Deadline => {}
+            Wake::Recovery => ctx.on_recovery()?,
             Wake::Shutdown(ShutdownReason::Requested) => break,
             Wake::Shutdown(reason) => {
                 return Err(ProcessError::Interrupted {
@@ -813,6 +1117,11 @@ fn patch_warp(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError
                 })
             }
         }
+    }
+    if stale > 0 {
+        println!(
+            "dropped {stale} request(s) for frames already closed (sent again after a restart)"
+        );
     }
     Ok(rec)
 }
@@ -845,7 +1154,16 @@ fn cca(ctx: &Ctx<'_>, mut rec: Recorder, fused: bool) -> Result<Recorder, Proces
     } else {
         None
     };
-    let training = if fused {
+    // A restarted stage that kept its training needs no frame 0.
+    let trained_file = ctx
+        .run_dir
+        .as_ref()
+        .map(|d| recovery::trained_path(d, ctx.name()));
+    let kept = match (&trained_file, ctx.kept_person()?) {
+        (Some(path), Some(person)) if path.is_file() => Some((path.clone(), person)),
+        _ => None,
+    };
+    let training = if fused || kept.is_some() {
         None
     } else {
         Some(training_frames(ctx)?)
@@ -855,50 +1173,81 @@ fn cca(ctx: &Ctx<'_>, mut rec: Recorder, fused: bool) -> Result<Recorder, Proces
     } else {
         Some(ctx.linked::<PatchMsg>("patches")?.0)
     };
-    let out = ctx.publisher::<StateMsg>("state")?;
+    let out = ctx.publisher_keeping::<StateMsg>("state", 1)?;
     let requests = if fused {
         None
     } else {
-        Some(ctx.publisher::<StateMsg>("requests")?)
+        Some(ctx.publisher_keeping::<StateMsg>("requests", 1)?)
     };
     let w_state = Waiter::new()?;
     let _s1 = w_state.watch(&states)?;
     let _s2 = w_state.watch_shutdown(ctx.node)?;
+    let _s3 = w_state.watch_recovery(ctx.node)?;
     let w_ref = Waiter::new()?;
     let _r1 = references.as_ref().map(|r| w_ref.watch(r)).transpose()?;
     let _r2 = w_ref.watch_shutdown(ctx.node)?;
+    let _r3 = w_ref.watch_recovery(ctx.node)?;
     let w_frames = Waiter::new()?;
     let _f1 = frames.as_ref().map(|f| w_frames.watch(f)).transpose()?;
     let _f2 = w_frames.watch_shutdown(ctx.node)?;
+    let _f3 = w_frames.watch_recovery(ctx.node)?;
     let w_train = Waiter::new()?;
     let t1 = training.as_ref().map(|f| w_train.watch(f)).transpose()?;
     let t2 = w_train.watch_shutdown(ctx.node)?;
+    let t3 = w_train.watch_recovery(ctx.node)?;
     let w_patch = Waiter::new()?;
     let _p1 = patches.as_ref().map(|p| w_patch.watch(p)).transpose()?;
     let _p2 = w_patch.watch_shutdown(ctx.node)?;
+    let _p3 = w_patch.watch_recovery(ctx.node)?;
     ctx.ready();
 
-    let got = match (&frames, &training) {
-        (Some(f), _) => next(f, &w_frames, "frame 0")?,
-        (None, Some(t)) => next(t, &w_train, "frame 0")?,
-        (None, None) => None,
+    let mut held = None;
+    let mut stage = match kept {
+        Some((path, person)) => {
+            println!("rejoining with the SFI trained by the earlier process");
+            CcaStage::rejoin(k, &person, ctx.config(), &path, ctx.run.0)?
+        }
+        None => {
+            // Frame 0 (a restarted process waits for it: the capture keeps it in flight
+            // until frame 1 is finished).
+            let input = match (&frames, &training) {
+                (Some(f), _) => Some((f, &w_frames)),
+                (None, Some(t)) => Some((t, &w_train)),
+                (None, None) => None,
+            };
+            let Some((input, waiter)) = input else {
+                return Ok(rec);
+            };
+            let Some(frame0) = ctx.frame0(input, waiter, &mut rec)? else {
+                return Ok(rec);
+            };
+            let person = ctx.person(&frame0)?;
+            let view0 = frame0.checked_view().map_err(StageError::from)?;
+            let mut stage = match str_of(&ctx.stage.params, "trained") {
+                Some(path) => CcaStage::load(k, &person, ctx.config(), Path::new(path), ctx.run.0)?,
+                None => CcaStage::train(k, &person, &view0, ctx.config(), ctx.run.0)?,
+            };
+            if let Some(path) = trained_file.as_ref().filter(|_| ctx.restartable()) {
+                stage.save(path)?;
+            }
+            if ctx.restart > 0 {
+                stage.set_rejoining();
+            }
+            // An unfused stage needed frame 0 only: stop reading frames.
+            if fused {
+                held = Some(frame0);
+            }
+            stage
+        }
     };
-    let Some((frame0, _)) = got else {
-        return Ok(rec);
-    };
-    rec.count_received(1);
-    let person = ctx.person(&frame0)?;
-    let view0 = frame0.checked_view().map_err(StageError::from)?;
-    let mut stage = match str_of(&ctx.stage.params, "trained") {
-        Some(path) => CcaStage::load(k, &person, ctx.config(), Path::new(path), ctx.run.0)?,
-        None => CcaStage::train(k, &person, &view0, ctx.config(), ctx.run.0)?,
-    };
-    // An unfused stage needed frame 0 only: stop reading frames.
-    let mut held = if fused { Some(frame0) } else { None };
-    drop((t1, t2));
+    drop((t1, t2, t3));
     drop(training);
-    while let Some((state, wait_ns)) = next(&states, &w_state, "a state")? {
+    while let Some((state, wait_ns)) = ctx.next(&states, &w_state, "a state")? {
         rec.count_received(1);
+        // A state sent again after a restart, already handled.
+        if stage.is_stale(state.seq) {
+            continue;
+        }
         if let Some(h) = hop_ns(&state.lineage) {
             rec.record_hop(&state_link, h);
         }
@@ -906,12 +1255,12 @@ fn cca(ctx: &Ctx<'_>, mut rec: Recorder, fused: bool) -> Result<Recorder, Proces
             match &references {
                 Some(r) => {
                     let (m, _) = must(
-                        next(r, &w_ref, &format!("the reference update of frame {seq}"))?,
+                        ctx.next(r, &w_ref, &format!("the reference update of frame {seq}"))?,
                         "a reference update",
                     )?;
                     rec.count_received(1);
-                    // Every CCA stage sees every SFI's update: apply only its own.
-                    if m.header.sfi as usize == k {
+                    // Every CCA stage sees every SFI's update: apply only its own, once.
+                    if m.header.sfi as usize == k && !stage.has_reference(m.header.seq) {
                         stage
                             .on_reference_parts(&m.header, m.values().map_err(StageError::from)?)?;
                     }
@@ -930,13 +1279,17 @@ fn cca(ctx: &Ctx<'_>, mut rec: Recorder, fused: bool) -> Result<Recorder, Proces
                 }
             }
         }
+        // A rejoining stage may learn only now that the frame is closed.
+        if stage.is_stale(state.seq) {
+            continue;
+        }
         let start = monotonic_ns();
         let result = if let Some(frames) = &frames {
             while held.as_ref().is_none_or(|f| f.seq() < state.seq) {
                 // Return the old sample before taking the next.
                 drop(held.take());
                 let (f, _) = must(
-                    next(frames, &w_frames, &format!("frame {}", state.seq))?,
+                    ctx.next(frames, &w_frames, &format!("frame {}", state.seq))?,
                     "a frame",
                 )?;
                 rec.count_received(1);
@@ -954,23 +1307,39 @@ fn cca(ctx: &Ctx<'_>, mut rec: Recorder, fused: bool) -> Result<Recorder, Proces
             let rec_ref = &mut rec;
             stage.on_state_with(state, |mut req| {
                 req.lineage[LINEAGE_REQUEST] = monotonic_ns();
+                let (seq, iter) = (req.seq, req.stage_iter);
                 requests
                     .send(req)
                     .map_err(|e| StageError::Protocol(e.to_string()))?;
                 loop {
-                    let got = next(patches, &w_patch, "a patch")
+                    let got = ctx
+                        .next(patches, &w_patch, "a patch")
                         .map_err(|e| StageError::Protocol(e.to_string()))?;
                     let (p, _) = got.ok_or_else(|| {
                         StageError::Protocol("the run ended while a patch was expected".into())
                     })?;
                     rec_ref.count_received(1);
-                    // Every CCA stage sees every patch: skip the other SFIs'.
-                    if p.header.sfi as usize == k {
+                    // Every CCA stage sees every patch: skip the other SFIs', and answers
+                    // to requests sent again after a restart.
+                    if p.header.sfi as usize == k
+                        && p.header.seq == seq
+                        && p.header.stage_iter == iter
+                    {
                         return Ok(Box::new(p));
                     }
                 }
             })?
         };
+        if state.b.iter().all(|v| v.is_finite()) && !result.b.iter().all(|v| v.is_finite()) {
+            // This stage's correction broke the state: the frame will be lost.
+            if rec.count_health("non-finite state") == 1 {
+                eprintln!(
+                    "frame {}: this stage's correction is not finite; reference-update marks \
+                     the frame lost and the next one starts from the last good state",
+                    state.seq
+                );
+            }
+        }
         out.send(result)?;
         rec.record("state", state.seq, wait_ns, start, monotonic_ns());
     }
@@ -984,75 +1353,188 @@ fn cca(ctx: &Ctx<'_>, mut rec: Recorder, fused: bool) -> Result<Recorder, Proces
 fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
     let frames = ctx.frames("frames")?;
     let (states, state_link) = ctx.linked::<StateMsg>("state")?;
-    let seeds = ctx.publisher::<StateMsg>("state")?;
-    let finals = ctx.publisher::<FinalStateMsg>("final")?;
-    let refs = ctx.publisher::<RefUpdateMsg>("reference")?;
+    let keep = ctx.keep_finals();
+    let seeds = ctx.publisher_keeping::<StateMsg>("state", 1)?;
+    let finals = ctx.publisher_keeping::<FinalStateMsg>("final", keep)?;
+    let refs = ctx.publisher_keeping::<RefUpdateMsg>("reference", super::messages::N_SFI)?;
     let w_frames = Waiter::new()?;
     let _f1 = w_frames.watch(&frames)?;
     let _f2 = w_frames.watch_shutdown(ctx.node)?;
+    let _f3 = w_frames.watch_recovery(ctx.node)?;
     let w_state = Waiter::new()?;
     let _s1 = w_state.watch(&states)?;
     let _s2 = w_state.watch_shutdown(ctx.node)?;
+    let _s3 = w_state.watch_recovery(ctx.node)?;
     ctx.ready();
 
-    let Some((frame0, _)) = next(&frames, &w_frames, "frame 0")? else {
-        return Ok(rec);
-    };
-    rec.count_received(1);
-    let person = ctx.person(&frame0)?;
-    let view0 = frame0.checked_view().map_err(StageError::from)?;
     let config = ctx.config();
-    // The frame-0 references: those of the trained-model file the CCA stages load, or
-    // computed from frame 0 as their training does.
-    let sfis = match ctx.trained_file() {
-        Some(path) => crate::track::store::load(&person.model, &path)
-            .map_err(StageError::from)?
-            .sfis()
-            .to_vec(),
-        None => (0..config.sfis.len())
-            .map(|k| {
-                Tracker::reference_sfi(
-                    &person.model,
-                    &view0,
-                    &person.b0(),
-                    &person.init.shape_units,
-                    person.camera,
-                    config.clone(),
-                    k,
-                )
-            })
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(StageError::from)?,
+    let ckpt_path = ctx
+        .run_dir
+        .as_ref()
+        .filter(|_| ctx.restartable())
+        .map(|d| recovery::checkpoint_path(d, ctx.name()));
+    let kept = match (&ckpt_path, ctx.restart > 0) {
+        (Some(path), true) => match (Checkpoint::read(path)?, ctx.kept_person()?) {
+            (Some((_, bytes)), Some(person)) => {
+                Some((recovery::ReferenceCheckpoint::decode(&bytes, path)?, person))
+            }
+            _ => None,
+        },
+        _ => None,
     };
-    let mut ru = ReferenceUpdate::new(
-        person.tracker(config, sfis).map_err(StageError::from)?,
-        ctx.run.0,
-    );
-    finals.send(ru.init_final(frame0.header()))?;
-    drop(frame0);
+    // Opened once the references' sizes are known: room for them and `keep` finals.
+    let open_ckpt = |ru: &ReferenceUpdate| -> Result<Option<Checkpoint>, ProcessError> {
+        ckpt_path
+            .as_deref()
+            .map(|path| {
+                let lens: Vec<usize> = ru
+                    .checkpoint(Vec::new())
+                    .references
+                    .iter()
+                    .map(Vec::len)
+                    .collect();
+                Checkpoint::create(path, recovery::ReferenceCheckpoint::max_len(&lens, keep))
+            })
+            .transpose()
+            .map_err(ProcessError::from)
+    };
+    let mut ckpt: Option<Checkpoint>;
+    let mut recent: VecDeque<FinalStateMsg> = VecDeque::with_capacity(keep + 1);
     let mut msg = RefUpdateMsg::zeroed();
+    let send_refs =
+        |ru: &ReferenceUpdate, seq: u64, msg: &mut RefUpdateMsg| -> Result<(), ProcessError> {
+            let c = ru.checkpoint(Vec::new());
+            for (k, r) in c.references.iter().enumerate() {
+                msg.header = super::messages::RefUpdateHeader {
+                    run_id: ctx.run.0,
+                    seq,
+                    sfi: k as u32,
+                    len: r.len() as u32,
+                    alpha: config.alpha as f32,
+                    _pad: 0,
+                };
+                let n = r.len().min(msg.values.len());
+                msg.values[..n].copy_from_slice(&r[..n]);
+                refs.send(*msg)?;
+            }
+            Ok(())
+        };
+    let mut ru = match kept {
+        Some((c, person)) => {
+            let sfis = c
+                .references
+                .iter()
+                .enumerate()
+                .map(|(k, r)| Tracker::reference_sfi_from(&person.model, &config, k, r.clone()))
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(StageError::from)?;
+            let ru = ReferenceUpdate::rejoin(
+                person
+                    .tracker(config.clone(), sfis)
+                    .map_err(StageError::from)?,
+                ctx.run.0,
+                &c,
+            )?;
+            println!("rejoining after frame {} (checkpoint)", c.seq);
+            ckpt = open_ckpt(&ru)?;
+            // What the earlier process sent last may have died with it: send it again.
+            if c.seq > 0 {
+                send_refs(&ru, c.seq, &mut msg)?;
+            }
+            for f in &c.finals {
+                finals.send(*f)?;
+                recent.push_back(*f);
+            }
+            ru
+        }
+        None => {
+            let Some(frame0) = ctx.frame0(&frames, &w_frames, &mut rec)? else {
+                return Ok(rec);
+            };
+            let person = ctx.person(&frame0)?;
+            let view0 = frame0.checked_view().map_err(StageError::from)?;
+            // The frame-0 references: those of the trained-model file the CCA stages
+            // load, or computed from frame 0 as their training does.
+            let sfis = match ctx.trained_file() {
+                Some(path) => crate::track::store::load(&person.model, &path)
+                    .map_err(StageError::from)?
+                    .sfis()
+                    .to_vec(),
+                None => (0..config.sfis.len())
+                    .map(|k| {
+                        Tracker::reference_sfi(
+                            &person.model,
+                            &view0,
+                            &person.b0(),
+                            &person.init.shape_units,
+                            person.camera,
+                            config.clone(),
+                            k,
+                        )
+                    })
+                    .collect::<Result<Vec<_>, _>>()
+                    .map_err(StageError::from)?,
+            };
+            let mut ru = ReferenceUpdate::new(
+                person
+                    .tracker(config.clone(), sfis)
+                    .map_err(StageError::from)?,
+                ctx.run.0,
+            );
+            let f0 = ru.init_final(frame0.header());
+            recent.push_back(f0);
+            ckpt = open_ckpt(&ru)?;
+            // Kept before it is sent: whatever was sent, a restart can send again.
+            if let Some(c) = ckpt.as_mut() {
+                c.write(0, &ru.checkpoint(recent.iter().copied().collect()).encode())?;
+            }
+            finals.send(f0)?;
+            ru
+        }
+    };
     loop {
-        let Some((frame, wait_ns)) = next(&frames, &w_frames, "the next frame")? else {
+        let Some((frame, wait_ns)) = ctx.next(&frames, &w_frames, "the next frame")? else {
             break;
         };
         rec.count_received(1);
+        if frame.seq() <= ru.last_seq() {
+            // Sent again after a restart: closed already.
+            continue;
+        }
         seeds.send(ru.seed(frame.header())?)?;
-        let (state, state_wait_ns) = must(
-            next(
-                &states,
-                &w_state,
-                &format!("the state of frame {}", frame.seq()),
-            )?,
-            "a state",
-        )?;
+        let (state, state_wait_ns) = loop {
+            let (s, w) = must(
+                ctx.next(
+                    &states,
+                    &w_state,
+                    &format!("the state of frame {}", frame.seq()),
+                )?,
+                "a state",
+            )?;
+            rec.count_received(1);
+            // A state of an earlier frame, sent again after a restart.
+            if s.seq >= frame.seq() {
+                break (s, w);
+            }
+        };
         // Service time: closing the frame (the CCA stages' work before is waited for).
         let start = monotonic_ns();
         let wait_ns = wait_ns + state_wait_ns;
-        rec.count_received(1);
         if let Some(h) = hop_ns(&state.lineage) {
             rec.record_hop(&state_link, h);
         }
         let out = ru.on_state(state, &frame)?;
+        health(&mut rec, &out.final_state);
+        if let Some(c) = ckpt.as_mut() {
+            if recent.len() == keep {
+                recent.pop_front();
+            }
+            recent.push_back(out.final_state);
+            c.write(
+                ru.last_seq(),
+                &ru.checkpoint(recent.iter().copied().collect()).encode(),
+            )?;
+        }
         for r in &out.references {
             msg.header = r.header;
             let n = r.data.len().min(msg.values.len());
@@ -1065,6 +1547,30 @@ fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, Proces
     Ok(rec)
 }
 
+/// Counts (and logs the first of) the health events of a closed frame: lost on a
+/// non-finite state, or a pose residual past the loss threshold of `facetrack track`.
+fn health(rec: &mut Recorder, f: &FinalStateMsg) {
+    let s = &f.state;
+    let limit = crate::track::health::HealthConfig::default().max_pose_residual;
+    if s.status().ok() == Some(crate::io::states_csv::Status::Lost) {
+        if rec.count_health("lost (non-finite state)") == 1 {
+            eprintln!(
+                "frame {}: the state is not finite: frame lost, the next starts from frame {}'s",
+                s.seq,
+                s.seq.saturating_sub(1)
+            );
+        }
+    } else if s.residuals[0] > limit
+        && rec.count_health("pose residual over the loss threshold") == 1
+    {
+        eprintln!(
+            "frame {}: pose residual {:.2} over {} (`facetrack track` would call the face lost \
+             and search for it again; the graph goes on tracking)",
+            s.seq, s.residuals[0], limit
+        );
+    }
+}
+
 // ---------------------------------------------------------------------------------------
 // sink
 // ---------------------------------------------------------------------------------------
@@ -1074,12 +1580,33 @@ fn sink(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
     let out = PathBuf::from(str_of(p, "out").unwrap_or_default());
     let jsonl = p.get("jsonl").and_then(Value::as_bool).unwrap_or(false);
     let (finals, link) = ctx.linked::<FinalStateMsg>("final")?;
-    let republish = ctx.publisher::<FinalStateMsg>("final")?;
-    // Between processes the vertex columns come from the message (f32).
-    let mut sink = Sink::create(&out, jsonl, None)?;
+    let republish = ctx.publisher_keeping::<FinalStateMsg>("final", ctx.keep_finals())?;
+    // Between processes the vertex columns come from the message (f32). A restarted
+    // sink continues the states.csv of the one before.
+    let mut sink = if ctx.restart > 0 {
+        let s = Sink::resume(&out, jsonl, None)?;
+        println!("resuming states.csv after {} rows", s.rows());
+        s
+    } else {
+        Sink::create(&out, jsonl, None)?.durable(ctx.restartable())
+    };
     if sink_overlay(ctx.graph, ctx.stage)? {
         let model = FaceModel::load_default(None).map_err(StageError::from)?;
         sink = sink.with_overlay(capture_fps(ctx.graph), model.faces());
+        if ctx.restart > 0 {
+            let input = ctx.input_name();
+            let n = sink.redraw(Path::new(&input))?;
+            if n < sink.rows() {
+                eprintln!(
+                    "overlay: frames 0..{} could not be drawn again (the input {input} cannot \
+                     be read again): the overlay starts at frame {}",
+                    sink.rows(),
+                    sink.rows()
+                );
+            } else {
+                println!("overlay: drew the {n} frames written before the restart again");
+            }
+        }
     }
     // Linked frames are read (and drawn on with an overlay), in place.
     let frames = match ctx.graph.links_to(ctx.name(), "frames").next() {
@@ -1089,20 +1616,28 @@ fn sink(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
     let w = Waiter::new()?;
     let _w1 = w.watch(&finals)?;
     let _w2 = w.watch_shutdown(ctx.node)?;
+    let _w3 = w.watch_recovery(ctx.node)?;
     let w_frames = Waiter::new()?;
     let _f1 = frames.as_ref().map(|f| w_frames.watch(f)).transpose()?;
     let _f2 = w_frames.watch_shutdown(ctx.node)?;
+    let _f3 = w_frames.watch_recovery(ctx.node)?;
     ctx.ready();
     let mut held: Option<super::ipc::Frame> = None;
-    while let Some((mut m, wait_ns)) = next(&finals, &w, "a final state")? {
+    while let Some((mut m, wait_ns)) = ctx.next(&finals, &w, "a final state")? {
         rec.count_received(1);
         let start = monotonic_ns();
         m.validate(ctx.run.0).map_err(StageError::from)?;
+        if m.state.seq < sink.next_seq() {
+            // Written already (sent again after a restart): pass it on once more, the
+            // capture may not have had it.
+            republish.send(m)?;
+            continue;
+        }
         if let Some(frames) = &frames {
             while held.as_ref().is_none_or(|f| f.seq() < m.state.seq) {
                 drop(held.take());
                 let (f, _) = must(
-                    next(frames, &w_frames, &format!("frame {}", m.state.seq))?,
+                    ctx.next(frames, &w_frames, &format!("frame {}", m.state.seq))?,
                     "a frame",
                 )?;
                 rec.count_received(1);

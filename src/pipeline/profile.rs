@@ -211,6 +211,9 @@ pub struct StageProfile {
     /// End of the last recorded message, ns (0: none).
     #[serde(default)]
     pub last_ns: u64,
+    /// Health events by kind (non-finite states, residuals past the loss threshold).
+    #[serde(default)]
+    pub health: std::collections::BTreeMap<String, u64>,
 }
 
 impl StageProfile {
@@ -262,6 +265,7 @@ pub struct Recorder {
     events_dropped: u64,
     first_ns: u64,
     last_ns: u64,
+    health: std::collections::BTreeMap<String, u64>,
 }
 
 fn histogram(precision: u8) -> Result<Histogram<u64>, ProfileError> {
@@ -305,6 +309,7 @@ impl Recorder {
             events_dropped: 0,
             first_ns: 0,
             last_ns: 0,
+            health: Default::default(),
         };
         r.preallocate();
         Ok(r)
@@ -409,6 +414,14 @@ impl Recorder {
         self.received = self.received.saturating_add(n);
     }
 
+    /// Counts one health event `what` (e.g. "non-finite state"): returns how many there
+    /// were, this one included, so that the caller can log the first.
+    pub fn count_health(&mut self, what: &str) -> u64 {
+        let n = self.health.entry(what.to_string()).or_insert(0);
+        *n += 1;
+        *n
+    }
+
     /// Sets the number of frames this stage saw (the sink: rows written).
     pub fn set_frames(&mut self, frames: u64) {
         self.frames = frames;
@@ -448,6 +461,7 @@ impl Recorder {
             events_dropped: self.events_dropped,
             first_ns: self.first_ns,
             last_ns: self.last_ns,
+            health: self.health.clone(),
             wall_ns,
             cpu_ns: process_cpu_ns(),
         }
@@ -488,6 +502,26 @@ pub struct RunProfile {
     pub transport: String,
     /// The graph (its file or name).
     pub graph: String,
+    /// The stages restarted during the run, in order.
+    #[serde(default)]
+    pub restarts: Vec<RestartRecord>,
+}
+
+/// One restart of a stage (a crash, a non-zero exit or a kill), as the launcher saw it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RestartRecord {
+    /// The stage.
+    pub stage: String,
+    /// Its restart count after this one (1 for the first).
+    pub restart: u32,
+    /// How the dead process ended (exit status or signal).
+    pub status: String,
+    /// The last line it wrote on stderr.
+    pub last_error: String,
+    /// The first frame the sink had not written when it was restarted.
+    pub frame: u64,
+    /// When, seconds from the start of the run.
+    pub at_s: f64,
 }
 
 /// `a / b`, 0 when `b` is not positive or the result is not finite.
@@ -568,6 +602,7 @@ impl RunProfile {
                     "count": s.count,
                     "received": s.received,
                     "frames": s.frames,
+                    "health": s.health,
                     "service_us": {
                         "mean": s.service_us.mean,
                         "p50": s.service_us.p50,
@@ -609,6 +644,7 @@ impl RunProfile {
             "end_to_end_us": e2e,
             "stages": stages,
             "links": links,
+            "restarts": self.restarts,
         })
     }
 
@@ -774,6 +810,26 @@ impl RunProfile {
             e2e,
             self.hops_per_frame()
         );
+        for s in self.stages.iter().filter(|s| !s.health.is_empty()) {
+            let counts: Vec<String> = s.health.iter().map(|(k, n)| format!("{n} {k}")).collect();
+            let _ = writeln!(out, "health of `{}`: {}", s.stage, counts.join(", "));
+        }
+        for r in &self.restarts {
+            let _ = writeln!(
+                out,
+                "restart {} of `{}` at {:.2} s, frame {}, after {}{}",
+                r.restart,
+                r.stage,
+                r.at_s,
+                r.frame,
+                r.status,
+                if r.last_error.is_empty() {
+                    String::new()
+                } else {
+                    format!(": {}", r.last_error)
+                }
+            );
+        }
         out
     }
 }
@@ -824,6 +880,7 @@ mod tests {
             events_dropped: 0,
             first_ns: 0,
             last_ns: 0,
+            health: Default::default(),
             wall_ns: 0,
             cpu_ns: None,
         }
@@ -1031,13 +1088,22 @@ mod tests {
                 max: 16.0,
             },
         });
-        let c = stage("pose", 300, 15, Vec::new());
+        let mut c = stage("pose", 300, 15, Vec::new());
+        c.health.insert("non-finite state".to_owned(), 2);
         RunProfile {
             stages: vec![a, b, c],
             frames: 10,
             wall_s: 4.0,
             transport: "ipc".to_owned(),
             graph: "pipeline.ron".to_owned(),
+            restarts: vec![RestartRecord {
+                stage: "pose".to_owned(),
+                restart: 1,
+                status: "signal: 9 (SIGKILL)".to_owned(),
+                last_error: String::new(),
+                frame: 7,
+                at_s: 1.5,
+            }],
         }
     }
 
@@ -1061,6 +1127,12 @@ mod tests {
         assert_eq!(j["links"][0]["stage"], "sink");
         assert_eq!(j["links"][0]["p50_us"], 8.0);
         assert_eq!(j["links"][0]["p99_us"], 15.0);
+        assert_eq!(j["restarts"][0]["stage"], "pose");
+        assert_eq!(j["stages"][2]["health"]["non-finite state"], 2);
+        assert_eq!(j["restarts"][0]["frame"], 7);
+        assert!(r
+            .format_table()
+            .contains("restart 1 of `pose` at 1.50 s, frame 7, after signal: 9 (SIGKILL)\n"));
 
         let empty = RunProfile {
             stages: Vec::new(),
@@ -1068,6 +1140,7 @@ mod tests {
             wall_s: 0.0,
             transport: String::new(),
             graph: String::new(),
+            restarts: Vec::new(),
         };
         assert_eq!(empty.hops_per_frame(), 0.0);
         assert_eq!(empty.fps(), 0.0);
@@ -1144,7 +1217,12 @@ mod tests {
         let r = run();
         let t = r.format_table();
         let lines: Vec<&str> = t.lines().collect();
-        assert_eq!(lines.len(), 1 + 3 + 2 + 1);
+        // Header, 3 stages, header + 1 link, totals, health, restart.
+        assert_eq!(lines.len(), 1 + 3 + 2 + 1 + 1 + 1);
+        assert!(
+            t.contains("\nhealth of `pose`: 2 non-finite state\n"),
+            "{t}"
+        );
         assert!(lines[0].starts_with("stage"));
         assert!(lines[1].starts_with("capture  capture"));
         assert!(lines[1].trim_end().ends_with("25.0"));

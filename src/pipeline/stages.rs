@@ -399,6 +399,24 @@ impl Capture {
         Ok(Some(f))
     }
 
+    /// Skips the first `n` frames (a restarted capture resumes where the run is): a file
+    /// is decoded up to frame `n`, so the frames that follow are exactly the ones the
+    /// first process would have sent; a camera is live, its next frame becomes frame `n`.
+    /// Returns the frames skipped (fewer when the input ends first).
+    pub fn skip(&mut self, n: u64) -> Result<u64, StageError> {
+        if self.reader.is_camera() {
+            self.seq = n;
+            return Ok(n);
+        }
+        while self.seq < n {
+            if self.reader.read_gray()?.is_none() {
+                break;
+            }
+            self.seq += 1;
+        }
+        Ok(self.seq)
+    }
+
     /// Whether [`Capture::preload`] was called.
     pub fn is_preloaded(&self) -> bool {
         self.preloaded.is_some()
@@ -419,6 +437,11 @@ pub struct CcaStage {
     run_id: u64,
     /// Frames whose reference update has been applied (0: the frame-0 reference).
     applied_through: u64,
+    /// A restarted stage: the first reference update it gets (a full x_ref) may be of any
+    /// later frame.
+    rejoining: bool,
+    /// The last state processed (duplicates sent again after a restart are dropped).
+    last_state: Option<u64>,
 }
 
 impl CcaStage {
@@ -452,15 +475,20 @@ impl CcaStage {
         path: &Path,
         run_id: u64,
     ) -> Result<Self, StageError> {
+        let trained = Self::stored_sfi(person, path, k)?;
+        Self::from_trained(k, person, config, trained, run_id)
+    }
+
+    /// SFI `index` of the trained-model file `path`.
+    fn stored_sfi(person: &Person, path: &Path, index: usize) -> Result<TrainedSfi, StageError> {
         let stored = crate::track::store::load(&person.model, path)?;
-        let trained = stored.sfis().get(k).cloned().ok_or_else(|| {
+        stored.sfis().get(index).cloned().ok_or_else(|| {
             StageError::Protocol(format!(
-                "{}: holds {} SFIs, SFI {k} wanted",
+                "{}: holds {} SFIs, SFI {index} wanted",
                 path.display(),
                 stored.sfis().len()
             ))
-        })?;
-        Self::from_trained(k, person, config, trained, run_id)
+        })
     }
 
     /// A stage over an already trained SFI `k`.
@@ -482,7 +510,67 @@ impl CcaStage {
             tracker: person.tracker(config, vec![trained])?,
             run_id,
             applied_through: 0,
+            rejoining: false,
+            last_state: None,
         })
+    }
+
+    /// A restarted stage: the SFI kept in the run folder (`path`, written by
+    /// [`CcaStage::save`] after training). Its reference is brought up to date by the
+    /// first reference update it receives, of whatever frame.
+    pub fn rejoin(
+        k: usize,
+        person: &Person,
+        config: TrackerConfig,
+        path: &Path,
+        run_id: u64,
+    ) -> Result<Self, StageError> {
+        let trained = Self::stored_sfi(person, path, 0)?;
+        let want = &config.sfis[k].spec.name;
+        if trained.template.spec().name != *want {
+            return Err(StageError::Protocol(format!(
+                "{}: holds SFI `{}`, this stage tracks `{want}`",
+                path.display(),
+                trained.template.spec().name
+            )));
+        }
+        let mut s = Self::from_trained(k, person, config, trained, run_id)?;
+        s.rejoining = true;
+        Ok(s)
+    }
+
+    /// Marks a restarted stage that trained anew: its reference comes from the first
+    /// reference update it gets, of whatever frame.
+    pub fn set_rejoining(&mut self) {
+        self.rejoining = true;
+    }
+
+    /// Saves the trained SFI to `path` (for [`CcaStage::rejoin`]).
+    pub fn save(&self, path: &Path) -> Result<(), StageError> {
+        // A tracker of this one SFI (the stored file describes what it holds).
+        let t = &self.tracker;
+        let mut config = t.config().clone();
+        config.sfis = vec![config.sfis[self.sfi].clone()];
+        let one = Tracker::from_parts(
+            t.model(),
+            t.shape_units(),
+            *t.camera(),
+            config,
+            *t.b0(),
+            vec![self.trained().clone()],
+        )?;
+        Ok(crate::track::store::save(&one, path)?)
+    }
+
+    /// Whether state `seq` was already handled: it was processed, or its frame is closed
+    /// (its reference update arrived). Such states are sent again after a restart.
+    pub fn is_stale(&self, seq: u64) -> bool {
+        self.last_state.is_some_and(|l| seq <= l) || (seq > 0 && seq <= self.applied_through)
+    }
+
+    /// Whether the reference update of frame `seq` was applied already (a duplicate).
+    pub fn has_reference(&self, seq: u64) -> bool {
+        seq <= self.applied_through && !self.rejoining
     }
 
     /// The SFI index.
@@ -496,10 +584,11 @@ impl CcaStage {
     }
 
     /// The frame whose reference update must be applied before state `seq` is
-    /// processed, if it has not been yet.
+    /// processed, if it has not been yet (a rejoining stage needs one of any frame).
     pub fn reference_needed(&self, seq: u64) -> Option<u64> {
         let need = seq.saturating_sub(1);
-        (need > self.applied_through).then_some(self.applied_through + 1)
+        (need > self.applied_through || (self.rejoining && need > 0))
+            .then_some(self.applied_through + 1)
     }
 
     /// Applies the reference update of one frame (they must come in frame order).
@@ -515,6 +604,13 @@ impl CcaStage {
     ) -> Result<(), StageError> {
         let n = self.trained().x_ref.len();
         validate_ref_update(header, data.len(), self.sfi, n)?;
+        if self.rejoining && header.run_id == self.run_id && !data.is_empty() {
+            // A full x_ref: where the run is, whatever the frame.
+            self.tracker.set_reference(0, data)?;
+            self.applied_through = header.seq;
+            self.rejoining = false;
+            return Ok(());
+        }
         if header.run_id != self.run_id || header.seq != self.applied_through + 1 {
             return Err(StageError::Protocol(format!(
                 "reference update of frame {} (run {:#x}) after frame {}",
@@ -539,7 +635,8 @@ impl CcaStage {
         Ok(())
     }
 
-    fn finish(&self, mut state: StateMsg, b: State) -> StateMsg {
+    fn finish(&mut self, mut state: StateMsg, b: State) -> StateMsg {
+        self.last_state = Some(state.seq);
         state.b = b;
         state.stage_iter = self.tracker.config().iterations as u32;
         state.lineage[LINEAGE_SFI + self.sfi] = super::messages::monotonic_ns();
@@ -709,6 +806,52 @@ impl ReferenceUpdate {
         }
     }
 
+    /// A restarted stage: `tracker` (built over [`Tracker::reference_sfi_from`] SFIs)
+    /// set to the state and references of checkpoint `ckpt`.
+    pub fn rejoin(
+        mut tracker: Tracker,
+        run_id: u64,
+        ckpt: &super::recovery::ReferenceCheckpoint,
+    ) -> Result<Self, StageError> {
+        if ckpt.references.len() != tracker.sfis().len() {
+            return Err(StageError::Protocol(format!(
+                "the checkpoint has {} references, the tracker {} SFIs",
+                ckpt.references.len(),
+                tracker.sfis().len()
+            )));
+        }
+        for (k, r) in ckpt.references.iter().enumerate() {
+            tracker.set_reference(k, r)?;
+        }
+        tracker.set_state(ckpt.b);
+        Ok(Self {
+            tracker,
+            run_id,
+            last_seq: ckpt.seq,
+        })
+    }
+
+    /// The last frame closed.
+    pub fn last_seq(&self) -> u64 {
+        self.last_seq
+    }
+
+    /// What a restarted stage needs to take over after the last frame closed, with the
+    /// last final states sent.
+    pub fn checkpoint(&self, finals: Vec<FinalStateMsg>) -> super::recovery::ReferenceCheckpoint {
+        super::recovery::ReferenceCheckpoint {
+            seq: self.last_seq,
+            b: *self.tracker.state(),
+            references: self
+                .tracker
+                .sfis()
+                .iter()
+                .map(|s| s.x_ref.clone())
+                .collect(),
+            finals,
+        }
+    }
+
     fn final_msg(&mut self, state: StateMsg) -> FinalStateMsg {
         let pts = self.tracker.project_vertices(&state.b);
         let mut vertices = [[0f32; 2]; N_VERTICES];
@@ -761,11 +904,9 @@ impl ReferenceUpdate {
         let alpha = self.tracker.config().alpha as f32;
         let mut references = Vec::with_capacity(self.tracker.sfis().len());
         for k in 0..self.tracker.sfis().len() {
-            let data: Arc<[f32]> = if res.status == Status::Tracked {
-                self.tracker.sfis()[k].x_ref.as_slice().into()
-            } else {
-                Arc::from(Vec::new())
-            };
+            // Always the whole x_ref (unchanged on a lost frame): a restarted CCA stage
+            // takes its reference from the first update it gets.
+            let data: Arc<[f32]> = self.tracker.sfis()[k].x_ref.as_slice().into();
             references.push(RefUpdate {
                 header: RefUpdateHeader {
                     run_id: self.run_id,
@@ -804,6 +945,27 @@ struct OverlayPlan {
     writer: Option<crate::video::overlay::Overlay>,
 }
 
+impl OverlayPlan {
+    /// The overlay writer, created at the size of the first frame drawn.
+    fn writer_for(
+        &mut self,
+        view: &FrameView<'_>,
+    ) -> Result<&mut crate::video::overlay::Overlay, StageError> {
+        if self.writer.is_none() {
+            self.writer = Some(crate::video::overlay::Overlay::create(
+                &self.path,
+                self.fps,
+                view.width(),
+                view.height(),
+                &self.faces,
+            )?);
+        }
+        self.writer
+            .as_mut()
+            .ok_or_else(|| StageError::Protocol("the overlay writer was not created".into()))
+    }
+}
+
 /// The vertices of final state `m`: projected again in f64 by `projector` when there is
 /// one (the rows then match `facetrack track`'s exactly), else the message's f32 ones.
 fn vertices_of(projector: &mut Option<Tracker>, m: &FinalStateMsg) -> Vec<[f64; 2]> {
@@ -827,6 +989,10 @@ pub struct Sink {
     path: PathBuf,
     rows: u64,
     next_seq: u64,
+    /// Flush every row at once (a restartable sink: states.csv is its checkpoint).
+    durable: bool,
+    /// Rows found in states.csv by [`Sink::resume`], to draw again into a new overlay.
+    resumed: Vec<crate::io::states_csv::StateRow>,
 }
 
 impl std::fmt::Debug for Sink {
@@ -868,7 +1034,93 @@ impl Sink {
             path,
             rows: 0,
             next_seq: 0,
+            durable: false,
+            resumed: Vec::new(),
         })
+    }
+
+    /// A restarted sink: continues `out/states.csv` after its last whole row (a line
+    /// cut by the kill is dropped), and states.jsonl after as many lines. Rows are then
+    /// written through at once ([`Sink::durable`]).
+    pub fn resume(out: &Path, jsonl: bool, projector: Option<Tracker>) -> Result<Self, StageError> {
+        let path = out.join("states.csv");
+        let (writer, rows) = StatesWriter::resume(&path)?;
+        let jsonl = if jsonl {
+            let p = out.join("states.jsonl");
+            let text = std::fs::read(&p).unwrap_or_default();
+            // Keep as many whole lines as states.csv has rows (the JSON line of a frame is
+            // written first, so there may be one more).
+            let mut end = 0;
+            for _ in 0..rows.len() {
+                match text[end..].iter().position(|&b| b == b'\n') {
+                    Some(i) => end += i + 1,
+                    None => break,
+                }
+            }
+            let f = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&p)
+                .and_then(|f| f.set_len(end as u64).map(|_| f))
+                .map_err(|source| StageError::Io {
+                    path: p.clone(),
+                    source,
+                })?;
+            Some((p, BufWriter::new(f)))
+        } else {
+            None
+        };
+        let n = rows.len() as u64;
+        Ok(Self {
+            writer,
+            jsonl,
+            overlay: None,
+            projector,
+            path,
+            rows: n,
+            next_seq: n,
+            durable: true,
+            resumed: rows,
+        })
+    }
+
+    /// Writes every row through at once (for a sink that may be restarted).
+    pub fn durable(mut self, on: bool) -> Self {
+        self.durable = on;
+        self
+    }
+
+    /// The frame whose final state comes next.
+    pub fn next_seq(&self) -> u64 {
+        self.next_seq
+    }
+
+    /// After [`Sink::resume`] with an overlay: draws the rows already written again, on
+    /// the frames of `input` decoded anew, so that the overlay has every frame. Returns
+    /// the frames drawn (0 for a camera, whose frames are gone: the overlay then starts
+    /// at the restart, and the caller says so).
+    pub fn redraw(&mut self, input: &Path) -> Result<u64, StageError> {
+        let rows = std::mem::take(&mut self.resumed);
+        let Some(plan) = self.overlay.as_mut() else {
+            return Ok(0);
+        };
+        if rows.is_empty() || crate::video::camera_index(&input.display().to_string()).is_some() {
+            return Ok(0);
+        }
+        let mut reader = VideoReader::open(input)?;
+        let mut drawn = 0;
+        for r in &rows {
+            let Some(frame) = reader.read_gray()? else {
+                break;
+            };
+            let view = frame.view().map_err(|e| {
+                StageError::Protocol(format!("{}: frame {}: {e}", input.display(), r.frame))
+            })?;
+            plan.writer_for(&view)?
+                .write(&view, &r.vertices, r.status, r.frame)?;
+            drawn += 1;
+        }
+        Ok(drawn)
     }
 
     /// Also writes `out/overlay.mp4` at `fps`, the mesh of `faces` drawn on the frames
@@ -905,18 +1157,9 @@ impl Sink {
         };
         let s = &m.state;
         let view = frame.view_for(s.seq, || format!("overlay: final state {}", s.seq))?;
-        let o = match &mut plan.writer {
-            Some(o) => o,
-            None => plan.writer.insert(crate::video::overlay::Overlay::create(
-                &plan.path,
-                plan.fps,
-                view.width(),
-                view.height(),
-                &plan.faces,
-            )?),
-        };
         let pts = vertices_of(&mut self.projector, m);
-        o.write(&view, &pts, s.status()?, s.seq)?;
+        plan.writer_for(&view)?
+            .write(&view, &pts, s.status()?, s.seq)?;
         Ok(())
     }
 
@@ -931,8 +1174,7 @@ impl Sink {
             )));
         }
         let pts = vertices_of(&mut self.projector, m);
-        self.writer
-            .write(&row(s.seq, status, &s.b, &s.residuals, &pts))?;
+        // The JSON line first: a resumed sink keeps as many JSON lines as CSV rows.
         if let Some((p, w)) = self.jsonl.as_mut() {
             let line = serde_json::json!({
                 "frame": s.seq,
@@ -945,6 +1187,17 @@ impl Sink {
                 path: p.clone(),
                 source,
             })?;
+        }
+        self.writer
+            .write(&row(s.seq, status, &s.b, &s.residuals, &pts))?;
+        if self.durable {
+            if let Some((p, w)) = self.jsonl.as_mut() {
+                w.flush().map_err(|source| StageError::Io {
+                    path: p.clone(),
+                    source,
+                })?;
+            }
+            self.writer.flush()?;
         }
         self.rows += 1;
         self.next_seq += 1;

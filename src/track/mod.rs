@@ -385,9 +385,34 @@ impl Tracker {
         let mut t = Self::untrained_for_sfi(model, b0, shape_units, camera, config, k)?;
         let sc = t.config.sfis[k].clone();
         let template = Template::new(&t.model, &sc.spec)?;
-        let n = template.len();
-        let mut x_ref = vec![0.0f32; n];
+        let mut x_ref = vec![0.0f32; template.len()];
         t.warp_into(&template, frame0, b0, &mut x_ref)?;
+        Self::reference_sfi_from(model, &t.config, k, x_ref)
+    }
+
+    /// SFI `k`'s template with the reference `x_ref` and no G (a restarted
+    /// reference-update stage takes its references from its checkpoint).
+    pub fn reference_sfi_from(
+        model: &FaceModel,
+        config: &TrackerConfig,
+        k: usize,
+        x_ref: Vec<f32>,
+    ) -> Result<TrainedSfi, TrackError> {
+        let sc = config.sfis.get(k).cloned().ok_or_else(|| {
+            TrackError::Config(format!(
+                "SFI index {k} out of range: the configuration has {} SFIs",
+                config.sfis.len()
+            ))
+        })?;
+        let template = Template::new(model, &sc.spec)?;
+        let n = template.len();
+        if x_ref.len() != n {
+            return Err(TrackError::Config(format!(
+                "reference for SFI `{}` has {} values, the template has {n}",
+                sc.spec.name,
+                x_ref.len()
+            )));
+        }
         let p = sc.params.len();
         Ok(TrainedSfi {
             template,

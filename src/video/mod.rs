@@ -190,6 +190,11 @@ impl fmt::Debug for VideoReader {
 }
 
 impl VideoReader {
+    /// Whether this reads a camera (`/dev/videoN`), whose frames cannot be read again.
+    pub fn is_camera(&self) -> bool {
+        camera_index(&self.path.display().to_string()).is_some()
+    }
+
     /// Opens a video file.
     ///
     /// A missing file gives [`VideoError::NotFound`]; a file OpenCV cannot open (not a

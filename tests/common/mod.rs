@@ -70,28 +70,32 @@ pub struct Reference {
 
 pub fn reference() -> &'static Reference {
     static R: OnceLock<Reference> = OnceLock::new();
-    R.get_or_init(|| {
-        let d = tmp("ref");
-        let syn = d.join("syn");
-        run_ok(
-            bin()
-                .args(["synth", "--scenario", "talk", "--frames"])
-                .arg(FRAMES.to_string())
-                .arg("--out")
-                .arg(&syn),
-        );
-        let trk = d.join("trk");
-        run_ok(&mut track_cmd(
-            &syn.join("video.avi"),
-            &syn.join("init.ron"),
-            &trk,
-        ));
-        Reference {
-            video: syn.join("video.avi"),
-            init: syn.join("init.ron"),
-            states: read_states(&trk.join("states.csv")).unwrap(),
-        }
-    })
+    R.get_or_init(|| talk_reference(FRAMES, "ref"))
+}
+
+/// A synthetic `talk` sequence of `frames` frames (in the temporary folder `name`) and
+/// the library tracker's states on it.
+pub fn talk_reference(frames: usize, name: &str) -> Reference {
+    let d = tmp(name);
+    let syn = d.join("syn");
+    run_ok(
+        bin()
+            .args(["synth", "--scenario", "talk", "--frames"])
+            .arg(frames.to_string())
+            .arg("--out")
+            .arg(&syn),
+    );
+    let trk = d.join("trk");
+    run_ok(&mut track_cmd(
+        &syn.join("video.avi"),
+        &syn.join("init.ron"),
+        &trk,
+    ));
+    Reference {
+        video: syn.join("video.avi"),
+        init: syn.join("init.ron"),
+        states: read_states(&trk.join("states.csv")).unwrap(),
+    }
 }
 
 /// Largest |Δ| over every parameter and residual of every frame; asserts the rows

@@ -1,0 +1,661 @@
+//! What a stage keeps so that a restarted process can take its place
+//! ([`super::launcher`] restarts stages whose graph entry says `restart: (policy:
+//! OnFailure, ..)`).
+//!
+//! A run with restartable stages has a run folder (`/dev/shm/facetrack-<run>`, or the
+//! temporary folder when there is no `/dev/shm`; mode 0700 under the run's umask) named
+//! by `FACETRACK_RUN_DIR` in every stage's environment. In it:
+//!
+//! | file | written by | read by the restarted process |
+//! |---|---|---|
+//! | `<stage>.person.ron` | every model-side stage, once it resolved the person on frame 0 | the init and the frame size: no frame 0 needed again |
+//! | `<stage>.trained` | a CCA stage, after training ([`crate::track::store`] format) | G and the frame-0 reference: no training again |
+//! | `<stage>.ckpt` | reference-update, after each frame and before sending its outputs ([`Checkpoint`]) | the last frame closed, b, the three references and the last final states |
+//!
+//! The capture needs nothing: the launcher tells a restarted capture the first frame
+//! the sink has not written (`FACETRACK_RESUME_FRAME`), and the sink finds its rows in
+//! states.csv. A restarted stage gets `FACETRACK_RESTART=n` (its n-th restart).
+//!
+//! When the restarted stage is ready the launcher raises the run's recovery event
+//! ([`super::ipc::IpcNode::request_recovery`]): every stage sends its last messages
+//! again (frames in flight, the last seed, state, request, references and final
+//! states) and every receiver drops what it already had, by frame number. So nothing the
+//! dead process took and did not answer is lost, and nothing is written twice.
+
+use std::fs::{File, OpenOptions};
+use std::io::{Read, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use super::ipc::RunId;
+use super::messages::{FinalStateMsg, StateMsg, N_LINEAGE, N_SFI};
+use crate::io::init::Init;
+use crate::model::{N_STATE, N_VERTICES};
+
+/// The run folder of a run with restartable stages (set by the launcher).
+pub const RUN_DIR_ENV: &str = "FACETRACK_RUN_DIR";
+/// The restart count of a restarted stage (unset or 0 for the first process).
+pub const RESTART_ENV: &str = "FACETRACK_RESTART";
+/// For a restarted capture: the first frame the sink has not written.
+pub const RESUME_ENV: &str = "FACETRACK_RESUME_FRAME";
+
+/// Errors of the restart files.
+#[derive(Debug, Error)]
+pub enum RecoveryError {
+    /// A file could not be read or written.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The OS error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A file is damaged or of another run.
+    #[error("{}: {reason}; the run folder is damaged: stop the run and start it again", path.display())]
+    Corrupt {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RecoveryError + '_ {
+    move |source| RecoveryError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Where the run folder of `run` goes: under `/dev/shm` (memory) when it exists, else
+/// the temporary folder.
+pub fn run_dir_for(run: RunId) -> PathBuf {
+    let shm = Path::new("/dev/shm");
+    let base = if shm.is_dir() {
+        shm.to_path_buf()
+    } else {
+        std::env::temp_dir()
+    };
+    base.join(format!("facetrack-{run}"))
+}
+
+/// Removes the run folders of runs that `alive` says are over (killed runs leave them);
+/// returns the folders removed.
+pub fn remove_stale_run_dirs(alive: impl Fn(RunId) -> bool) -> Vec<PathBuf> {
+    let mut removed = Vec::new();
+    let parent = run_dir_for(RunId(0))
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_default();
+    let Ok(entries) = std::fs::read_dir(&parent) else {
+        return removed;
+    };
+    for e in entries.flatten() {
+        let name = e.file_name();
+        let Some(id) = name.to_str().and_then(|n| n.strip_prefix("facetrack-")) else {
+            continue;
+        };
+        let Ok(run) = id.parse::<RunId>() else {
+            continue;
+        };
+        if !alive(run) && std::fs::remove_dir_all(e.path()).is_ok() {
+            removed.push(e.path());
+        }
+    }
+    removed
+}
+
+/// The run folder this stage process was given, if any.
+pub fn run_dir_from_env() -> Option<PathBuf> {
+    std::env::var_os(RUN_DIR_ENV)
+        .filter(|v| !v.is_empty())
+        .map(PathBuf::from)
+}
+
+/// This process's restart count (0: the first process of its stage).
+pub fn restart_from_env() -> u32 {
+    std::env::var(RESTART_ENV)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0)
+}
+
+/// The frame a restarted capture resumes at (0 when not given).
+pub fn resume_from_env() -> u64 {
+    std::env::var(RESUME_ENV)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0)
+}
+
+/// The person a stage resolved on frame 0, as kept for its restart.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PersonFile {
+    /// The init (as resolved: its values round-trip exactly).
+    pub init: Init,
+    /// Frame width, pixels.
+    pub width: usize,
+    /// Frame height, pixels.
+    pub height: usize,
+}
+
+fn person_path(dir: &Path, stage: &str) -> PathBuf {
+    dir.join(format!("{stage}.person.ron"))
+}
+
+/// Keeps `person` for stage `stage` (atomically: a restart reads all of it or nothing).
+pub fn save_person(dir: &Path, stage: &str, person: &PersonFile) -> Result<(), RecoveryError> {
+    let path = person_path(dir, stage);
+    let text = ron::ser::to_string(person).map_err(|e| RecoveryError::Corrupt {
+        path: path.clone(),
+        reason: e.to_string(),
+    })?;
+    crate::io::write_atomic(&path, text.as_bytes()).map_err(io(&path))
+}
+
+/// The person kept for stage `stage`, if it was saved.
+pub fn load_person(dir: &Path, stage: &str) -> Result<Option<PersonFile>, RecoveryError> {
+    let path = person_path(dir, stage);
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(io(&path)(e)),
+    };
+    ron::from_str(&text)
+        .map(Some)
+        .map_err(|e| RecoveryError::Corrupt {
+            path,
+            reason: e.to_string(),
+        })
+}
+
+/// The heartbeat file of stage `stage` ([`Beat`]).
+pub fn beat_path(dir: &Path, stage: &str) -> PathBuf {
+    dir.join(format!("{stage}.beat"))
+}
+
+/// A stage's heartbeat: 8 bytes, the `CLOCK_MONOTONIC` ns since which it has been busy
+/// (working on a message), 0 while it waits. The launcher reads it to find a stage
+/// stalled on one message ([`crate::graph::Restart::stall_ms`]).
+#[derive(Debug)]
+pub struct Beat {
+    path: PathBuf,
+    file: File,
+    busy: std::cell::Cell<bool>,
+}
+
+impl Beat {
+    /// Creates the heartbeat at `path`, idle.
+    pub fn create(path: &Path) -> Result<Self, RecoveryError> {
+        let file = OpenOptions::new()
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .open(path)
+            .map_err(io(path))?;
+        let b = Self {
+            path: path.to_path_buf(),
+            file,
+            busy: std::cell::Cell::new(true),
+        };
+        b.idle()?;
+        Ok(b)
+    }
+
+    fn put(&self, v: u64) -> Result<(), RecoveryError> {
+        use std::os::unix::fs::FileExt;
+        self.file
+            .write_all_at(&v.to_le_bytes(), 0)
+            .map_err(io(&self.path))
+    }
+
+    /// The stage starts waiting.
+    pub fn idle(&self) -> Result<(), RecoveryError> {
+        if self.busy.replace(false) {
+            self.put(0)?;
+        }
+        Ok(())
+    }
+
+    /// The stage starts working.
+    pub fn busy(&self) -> Result<(), RecoveryError> {
+        if !self.busy.replace(true) {
+            self.put(super::messages::monotonic_ns().max(1))?;
+        }
+        Ok(())
+    }
+
+    /// The stage starts on its next message without waiting in between (the capture
+    /// decoding frame after frame): busy from now.
+    pub fn next_message(&self) -> Result<(), RecoveryError> {
+        self.busy.set(true);
+        self.put(super::messages::monotonic_ns().max(1))
+    }
+
+    /// How long the stage of the heartbeat at `path` has been busy, if it is.
+    pub fn busy_for(path: &Path) -> Option<std::time::Duration> {
+        let b = std::fs::read(path).ok()?;
+        let since = u64::from_le_bytes(b.get(..8)?.try_into().ok()?);
+        (since > 0).then(|| {
+            std::time::Duration::from_nanos(super::messages::monotonic_ns().saturating_sub(since))
+        })
+    }
+}
+
+/// The trained-model file of CCA stage `stage`.
+pub fn trained_path(dir: &Path, stage: &str) -> PathBuf {
+    dir.join(format!("{stage}.trained"))
+}
+
+/// The checkpoint file of stage `stage`.
+pub fn checkpoint_path(dir: &Path, stage: &str) -> PathBuf {
+    dir.join(format!("{stage}.ckpt"))
+}
+
+const SLOT_MAGIC: u64 = 0x3154_5043_4b43_5446; // "FTCKPT1" little-endian
+const SLOT_HEADER: usize = 32;
+
+/// A checkpoint file of two slots of the same room written in turn, each `[magic, seq,
+/// len, hash]` then the payload, so that a process killed in the middle of a write
+/// leaves the other slot whole; [`Checkpoint::read`] takes the whole slot of the higher
+/// `seq`.
+#[derive(Debug)]
+pub struct Checkpoint {
+    path: PathBuf,
+    file: File,
+    slot_len: u64,
+    next: u64,
+    buf: Vec<u8>,
+}
+
+/// A 64-bit hash of `bytes` (word-wise multiply-xor; it tells a torn write, it is not
+/// cryptographic).
+fn hash(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0x9E37_79B9_7F4A_7C15 ^ bytes.len() as u64;
+    let mut chunks = bytes.chunks_exact(8);
+    for c in &mut chunks {
+        let w = u64::from_le_bytes(c.try_into().unwrap_or([0; 8]));
+        h = (h ^ w).wrapping_mul(0x0100_0000_01B3_u64.wrapping_add(0xFF51_AFD7_ED55_8CCD));
+        h ^= h >> 29;
+    }
+    for &b in chunks.remainder() {
+        h = (h ^ b as u64).wrapping_mul(0x0100_0000_01B3);
+    }
+    h
+}
+
+impl Checkpoint {
+    /// Opens (or creates) the checkpoint at `path` for payloads of at most `max_len`
+    /// bytes.
+    pub fn create(path: &Path, max_len: usize) -> Result<Self, RecoveryError> {
+        let file = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(path)
+            .map_err(io(path))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            file,
+            slot_len: (SLOT_HEADER + max_len) as u64,
+            next: 0,
+            buf: Vec::new(),
+        })
+    }
+
+    /// Writes `payload` as the state after frame `seq`.
+    pub fn write(&mut self, seq: u64, payload: &[u8]) -> Result<(), RecoveryError> {
+        if (SLOT_HEADER + payload.len()) as u64 > self.slot_len {
+            return Err(RecoveryError::Corrupt {
+                path: self.path.clone(),
+                reason: format!(
+                    "a checkpoint of {} bytes, the slots hold {}",
+                    payload.len(),
+                    self.slot_len as usize - SLOT_HEADER
+                ),
+            });
+        }
+        self.buf.clear();
+        for w in [SLOT_MAGIC, seq, payload.len() as u64, hash(payload)] {
+            self.buf.extend_from_slice(&w.to_le_bytes());
+        }
+        self.buf.extend_from_slice(payload);
+        let at = (self.next % 2) * self.slot_len;
+        self.file
+            .seek(SeekFrom::Start(at))
+            .and_then(|_| self.file.write_all(&self.buf))
+            .map_err(io(&self.path))?;
+        self.next += 1;
+        Ok(())
+    }
+
+    /// The newest whole slot of the checkpoint at `path`: `(seq, payload)`; `None` when
+    /// there is no file or no whole slot.
+    pub fn read(path: &Path) -> Result<Option<(u64, Vec<u8>)>, RecoveryError> {
+        let mut bytes = Vec::new();
+        match File::open(path) {
+            Ok(mut f) => f.read_to_end(&mut bytes).map_err(io(path))?,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(io(path)(e)),
+        };
+        let slot = |at: usize| -> Option<(u64, Vec<u8>)> {
+            let word = |i: usize| {
+                bytes
+                    .get(at + 8 * i..at + 8 * i + 8)
+                    .map(|b| u64::from_le_bytes(b.try_into().unwrap_or([0; 8])))
+            };
+            if word(0)? != SLOT_MAGIC {
+                return None;
+            }
+            let (seq, len, h) = (word(1)?, usize::try_from(word(2)?).ok()?, word(3)?);
+            let start = at + SLOT_HEADER;
+            let payload = bytes.get(start..start.checked_add(len)?)?;
+            (hash(payload) == h).then(|| (seq, payload.to_vec()))
+        };
+        // The second slot starts after the first's room, which the file does not record:
+        // find its header (a torn first slot cannot be trusted for lengths either).
+        let first = slot(0);
+        let from = first.as_ref().map_or(1, |(_, p)| SLOT_HEADER + p.len());
+        let second = (from..bytes.len().saturating_sub(SLOT_HEADER - 1)).find_map(|at| {
+            (bytes.get(at..at + 8) == Some(&SLOT_MAGIC.to_le_bytes()[..]))
+                .then(|| slot(at))
+                .flatten()
+        });
+        Ok(match (first, second) {
+            (Some(a), Some(b)) => Some(if b.0 > a.0 { b } else { a }),
+            (a, b) => a.or(b),
+        })
+    }
+}
+
+/// What reference-update keeps after each frame ([`Checkpoint`] payload).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReferenceCheckpoint {
+    /// The last frame closed.
+    pub seq: u64,
+    /// The tracker's state after it.
+    pub b: [f64; N_STATE],
+    /// The references x_ref of the SFIs after it.
+    pub references: Vec<Vec<f32>>,
+    /// The last final states sent, oldest first (sent again after a restart).
+    pub finals: Vec<FinalStateMsg>,
+}
+
+struct Enc(Vec<u8>);
+
+impl Enc {
+    fn u64(&mut self, v: u64) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    fn u32(&mut self, v: u32) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    fn f64(&mut self, v: f64) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    fn f32(&mut self, v: f32) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    fn state(&mut self, s: &StateMsg) {
+        self.u64(s.run_id);
+        self.u64(s.seq);
+        s.b.iter().for_each(|v| self.f64(*v));
+        self.u32(s.status);
+        s.residuals.iter().for_each(|v| self.f64(*v));
+        s.lineage.iter().for_each(|v| self.u64(*v));
+        self.u32(s.stage_iter);
+    }
+}
+
+struct Dec<'a> {
+    bytes: &'a [u8],
+    at: usize,
+}
+
+impl Dec<'_> {
+    fn take<const N: usize>(&mut self) -> Option<[u8; N]> {
+        let b = self.bytes.get(self.at..self.at + N)?;
+        self.at += N;
+        b.try_into().ok()
+    }
+    fn u64(&mut self) -> Option<u64> {
+        self.take::<8>().map(u64::from_le_bytes)
+    }
+    fn u32(&mut self) -> Option<u32> {
+        self.take::<4>().map(u32::from_le_bytes)
+    }
+    fn f64(&mut self) -> Option<f64> {
+        self.take::<8>().map(f64::from_le_bytes)
+    }
+    fn f32(&mut self) -> Option<f32> {
+        self.take::<4>().map(f32::from_le_bytes)
+    }
+    fn state(&mut self) -> Option<StateMsg> {
+        let run_id = self.u64()?;
+        let seq = self.u64()?;
+        let mut b = [0.0; N_STATE];
+        for v in &mut b {
+            *v = self.f64()?;
+        }
+        let mut s = StateMsg::new(run_id, seq, b);
+        s.status = self.u32()?;
+        for v in &mut s.residuals {
+            *v = self.f64()?;
+        }
+        let mut lineage = [0u64; N_LINEAGE];
+        for v in &mut lineage {
+            *v = self.u64()?;
+        }
+        s.lineage = lineage;
+        s.stage_iter = self.u32()?;
+        Some(s)
+    }
+}
+
+impl ReferenceCheckpoint {
+    /// The largest payload of a checkpoint with references of `lens` values and at most
+    /// `finals` final states.
+    pub fn max_len(lens: &[usize], finals: usize) -> usize {
+        let state = 8 + 8 + 8 * N_STATE + 4 + 8 * N_SFI + 8 * N_LINEAGE + 4;
+        8 + 8 * N_STATE
+            + 4
+            + lens.iter().map(|n| 4 + 4 * n).sum::<usize>()
+            + 4
+            + finals * (state + 8 * N_VERTICES)
+    }
+
+    /// The payload bytes.
+    pub fn encode(&self) -> Vec<u8> {
+        let mut e = Enc(Vec::new());
+        e.u64(self.seq);
+        self.b.iter().for_each(|v| e.f64(*v));
+        e.u32(self.references.len() as u32);
+        for r in &self.references {
+            e.u32(r.len() as u32);
+            r.iter().for_each(|v| e.f32(*v));
+        }
+        e.u32(self.finals.len() as u32);
+        for f in &self.finals {
+            e.state(&f.state);
+            for v in &f.vertices {
+                e.f32(v[0]);
+                e.f32(v[1]);
+            }
+        }
+        e.0
+    }
+
+    /// Decodes a payload of [`ReferenceCheckpoint::encode`]; `path` names it in errors.
+    /// Counts are checked against what this build has (never trusted).
+    pub fn decode(bytes: &[u8], path: &Path) -> Result<Self, RecoveryError> {
+        let corrupt = |reason: &str| RecoveryError::Corrupt {
+            path: path.to_path_buf(),
+            reason: reason.to_string(),
+        };
+        let mut d = Dec { bytes, at: 0 };
+        let short = || corrupt("truncated reference-update checkpoint");
+        let seq = d.u64().ok_or_else(short)?;
+        let mut b = [0.0; N_STATE];
+        for v in &mut b {
+            *v = d.f64().ok_or_else(short)?;
+        }
+        let n = d.u32().ok_or_else(short)? as usize;
+        if n > N_SFI {
+            return Err(corrupt(&format!("{n} references, at most {N_SFI}")));
+        }
+        let mut references = Vec::with_capacity(n);
+        for _ in 0..n {
+            let len = d.u32().ok_or_else(short)? as usize;
+            if len > super::messages::MAX_SFI_VALUES {
+                return Err(corrupt(&format!("a reference of {len} values")));
+            }
+            let mut r = Vec::with_capacity(len);
+            for _ in 0..len {
+                r.push(d.f32().ok_or_else(short)?);
+            }
+            references.push(r);
+        }
+        let nf = d.u32().ok_or_else(short)? as usize;
+        if nf > 64 {
+            return Err(corrupt(&format!("{nf} final states kept, at most 64")));
+        }
+        let mut finals = Vec::with_capacity(nf);
+        for _ in 0..nf {
+            let state = d.state().ok_or_else(short)?;
+            let mut vertices = [[0f32; 2]; N_VERTICES];
+            for v in &mut vertices {
+                *v = [d.f32().ok_or_else(short)?, d.f32().ok_or_else(short)?];
+            }
+            finals.push(FinalStateMsg { state, vertices });
+        }
+        if d.at != bytes.len() {
+            return Err(corrupt("trailing bytes after the checkpoint"));
+        }
+        Ok(Self {
+            seq,
+            b,
+            references,
+            finals,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tmp(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("ft-ckpt-{}-{name}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    #[test]
+    fn checkpoint_keeps_the_newest_whole_slot() {
+        let dir = tmp("slots");
+        let path = dir.join("x.ckpt");
+        let _ = std::fs::remove_file(&path);
+        assert_eq!(Checkpoint::read(&path).unwrap(), None);
+        let mut c = Checkpoint::create(&path, 12).unwrap();
+        c.write(1, b"aaaaaaaa").unwrap();
+        assert_eq!(
+            Checkpoint::read(&path).unwrap(),
+            Some((1, b"aaaaaaaa".to_vec()))
+        );
+        c.write(2, b"bbbbbbbbbbbb").unwrap();
+        c.write(3, b"cccccccc").unwrap();
+        assert_eq!(
+            Checkpoint::read(&path).unwrap(),
+            Some((3, b"cccccccc".to_vec()))
+        );
+        // A write torn in slot 0 (frame 3's): frame 2's slot 1 is what remains.
+        let mut bytes = std::fs::read(&path).unwrap();
+        bytes[SLOT_HEADER + 2] ^= 0xff;
+        std::fs::write(&path, &bytes).unwrap();
+        assert_eq!(
+            Checkpoint::read(&path).unwrap(),
+            Some((2, b"bbbbbbbbbbbb".to_vec()))
+        );
+        // Payloads larger than the slots are refused.
+        assert!(c.write(4, b"thirteen byte").is_err());
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn reference_checkpoint_round_trips_and_refuses_damage() {
+        let mut f = FinalStateMsg {
+            state: StateMsg::new(7, 41, [0.25; N_STATE]),
+            vertices: [[1.5, -2.0]; N_VERTICES],
+        };
+        f.state.residuals = [0.1, 0.2, f64::NAN];
+        f.state.lineage[3] = 99;
+        let c = ReferenceCheckpoint {
+            seq: 41,
+            b: [0.5; N_STATE],
+            references: vec![vec![1.0, 2.0], vec![3.0], vec![]],
+            finals: vec![f],
+        };
+        let bytes = c.encode();
+        assert_eq!(bytes.len(), ReferenceCheckpoint::max_len(&[2, 1, 0], 1));
+        let back = ReferenceCheckpoint::decode(&bytes, Path::new("x")).unwrap();
+        assert_eq!(back.seq, 41);
+        assert_eq!(back.references, c.references);
+        assert_eq!(back.finals[0].state.lineage, f.state.lineage);
+        assert!(back.finals[0].state.residuals[2].is_nan());
+        assert_eq!(back.finals[0].vertices, f.vertices);
+        let err = ReferenceCheckpoint::decode(&bytes[..bytes.len() - 1], Path::new("x.ckpt"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("x.ckpt") && err.contains("truncated"), "{err}");
+        let mut bad = bytes.clone();
+        bad[8 + 8 * N_STATE] = 9; // 9 references
+        let err = ReferenceCheckpoint::decode(&bad, Path::new("x")).unwrap_err();
+        assert!(err.to_string().contains("9 references"), "{err}");
+    }
+
+    #[test]
+    fn beat_tells_busy_from_waiting() {
+        let dir = tmp("beat");
+        let path = beat_path(&dir, "sink");
+        let b = Beat::create(&path).unwrap();
+        assert_eq!(Beat::busy_for(&path), None);
+        b.busy().unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        let d = Beat::busy_for(&path).unwrap();
+        assert!(d >= std::time::Duration::from_millis(20), "{d:?}");
+        // Busy again while busy keeps the start.
+        b.busy().unwrap();
+        assert!(Beat::busy_for(&path).unwrap() >= d);
+        b.idle().unwrap();
+        assert_eq!(Beat::busy_for(&path), None);
+        assert_eq!(Beat::busy_for(&dir.join("missing.beat")), None);
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn person_round_trips_exactly() {
+        let dir = tmp("person");
+        let init = Init {
+            rotation_deg: (1.0 / 3.0, -7.123456789012345, 0.1),
+            translation: (0.01, -0.02, 2.5),
+            animation: vec![0.1; 9],
+            shape_units: vec![0.3; 14],
+            camera: None,
+        };
+        let p = PersonFile {
+            init,
+            width: 640,
+            height: 480,
+        };
+        assert_eq!(load_person(&dir, "pose-cca").unwrap(), None);
+        save_person(&dir, "pose-cca", &p).unwrap();
+        let back = load_person(&dir, "pose-cca").unwrap().unwrap();
+        assert_eq!(back, p);
+        assert_eq!(back.init.state(), p.init.state());
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+}
