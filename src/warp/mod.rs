@@ -27,6 +27,9 @@ use thiserror::Error;
 use crate::frame::{FrameView, PixelFormat};
 use crate::model::FaceModel;
 
+#[cfg(target_arch = "x86_64")]
+mod simd;
+
 /// Errors building or applying a warp.
 #[derive(Debug, Error)]
 pub enum WarpError {
@@ -130,6 +133,9 @@ pub struct Template {
     runs: Vec<TriRun>,
     /// Template pixel coordinates (i, j) of each patch pixel, grouped by triangle.
     coords: Vec<[f32; 2]>,
+    /// The same coordinates split into two arrays (i, then j), for the AVX2 samplers.
+    cs: Vec<f32>,
+    ct: Vec<f32>,
     /// For each raster pixel, its patch index or `u32::MAX`.
     mask: Vec<u32>,
 }
@@ -223,6 +229,8 @@ impl Template {
         Ok(Self {
             spec: spec.clone(),
             runs,
+            cs: coords.iter().map(|c| c[0]).collect(),
+            ct: coords.iter().map(|c| c[1]).collect(),
             coords,
             mask,
         })
@@ -347,6 +355,9 @@ impl Template {
             });
         }
         let mut stats = WarpStats::default();
+        let (w, h) = (frame.width() as f64, frame.height() as f64);
+        // The AVX2 samplers index the frame with i32 and read whole 32-bit words.
+        let simd = simd_available() && frame.data().len() < (i32::MAX as usize) - 8;
         for r in &self.runs {
             let [a, b, c] = r.tri.map(|i| pts[i]);
             // u = a + λb (b - a) + λc (c - a) with λ affine in (s, t).
@@ -362,24 +373,33 @@ impl Template {
                 (dv[0] * r.m[1] + dv[1] * r.m[4]) as f32,
                 (a[1] + dv[0] * r.m[2] + dv[1] * r.m[5]) as f32,
             ];
-            let coords = &self.coords[r.start..r.end];
-            let dst = &mut out[r.start..r.end];
+            let range = r.start..r.end;
+            let dst = &mut out[range.clone()];
             // The run's pixels lie inside the image triangle: when its three corners are
             // at least one pixel inside the frame, no sample needs clamping.
             let inside = |p: [f64; 2]| {
-                p[0] >= 1e-3
-                    && p[1] >= 1e-3
-                    && p[0] < (frame.width() - 1) as f64 - 1e-3
-                    && p[1] < (frame.height() - 1) as f64 - 1e-3
+                p[0] >= 1e-3 && p[1] >= 1e-3 && p[0] < w - 1.0 - 1e-3 && p[1] < h - 1.0 - 1e-3
             };
             let safe = inside(a) && inside(b) && inside(c);
+            // The AVX2 samplers read 32-bit words where the scalar ones read bytes: one
+            // more row of margin at the bottom keeps those words inside the frame.
+            let simd = simd && safe && a[1].max(b[1]).max(c[1]) < h - 2.0;
+            let coords = Coords {
+                pairs: &self.coords[range.clone()],
+                s: &self.cs[range.clone()],
+                t: &self.ct[range],
+            };
             stats.outside += match frame.format() {
                 PixelFormat::Gray8 if safe => {
-                    sample_run_gray_inside(frame, coords, au, av, dst);
+                    sample_run_gray_inside(frame, coords, au, av, simd, dst);
                     0
                 }
-                PixelFormat::Gray8 => sample_run_gray(frame, coords, au, av, dst),
-                PixelFormat::Bgr8 => sample_run_generic(frame, coords, au, av, dst),
+                PixelFormat::Gray8 => sample_run_gray(frame, coords.pairs, au, av, dst),
+                PixelFormat::Bgr8 if simd => {
+                    sample_run_bgr_inside(frame, coords, au, av, dst);
+                    0
+                }
+                PixelFormat::Bgr8 => sample_run_generic(frame, coords.pairs, au, av, dst),
             };
         }
         Ok(stats)
@@ -442,13 +462,54 @@ fn clamp_coord(u: f32, max: f32, outside: &mut usize) -> f32 {
 /// Sub-pixel resolution of the fast sampler: positions are quantised to 1/1024 pixel.
 const FRAC_BITS: u32 = 10;
 
+/// The template coordinates of one run, as pairs and as two arrays.
+#[derive(Clone, Copy)]
+struct Coords<'a> {
+    pairs: &'a [[f32; 2]],
+    s: &'a [f32],
+    t: &'a [f32],
+}
+
+/// Whether the AVX2 samplers can run (x86-64 CPUs with AVX2, detected at run time).
+#[inline]
+fn simd_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        simd::available() && !scalar_forced()
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+#[cfg(test)]
+thread_local! {
+    /// Tests set this to run the scalar samplers on an AVX2 machine.
+    static FORCE_SCALAR: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+#[cfg(test)]
+fn scalar_forced() -> bool {
+    FORCE_SCALAR.with(|f| f.get())
+}
+
+#[cfg(not(test))]
+#[inline]
+fn scalar_forced() -> bool {
+    false
+}
+
 /// Bilinear sampling of a run whose samples are all inside `[0, w−1) x [0, h−1)`, in
 /// fixed point (positions to 1/1024 pixel, exact integer interpolation of the 8-bit taps).
+/// With `simd` (AVX2 available, the run one more row above the frame's bottom, the frame
+/// indexable by i32) eight pixels at a time, with identical results.
 fn sample_run_gray_inside(
     frame: &FrameView<'_>,
-    coords: &[[f32; 2]],
+    coords: Coords<'_>,
     au: [f32; 3],
     av: [f32; 3],
+    simd: bool,
     dst: &mut [f32],
 ) {
     let data = frame.data();
@@ -457,7 +518,17 @@ fn sample_run_gray_inside(
     let mask = (1i32 << FRAC_BITS) - 1;
     let scale = 1.0 / (1u64 << (2 * FRAC_BITS)) as f32;
     let (au, av) = (au.map(|a| a * one), av.map(|a| a * one));
-    for (c, o) in coords.iter().zip(dst.iter_mut()) {
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if simd {
+        // SAFETY: `simd` is only true when the CPU has AVX2 and data.len() + 8 < i32::MAX
+        // (see `warp_raw`); a gray view has stride <= data.len() unless it is one row
+        // high, and then `simd` is false (the run must lie above row h − 2).
+        done = unsafe { simd::gray_inside(data, stride, coords.s, coords.t, au, av, dst) };
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = simd;
+    for (c, o) in coords.pairs[done..].iter().zip(dst[done..].iter_mut()) {
         // Positive (the caller checked), so adding ½ and truncating rounds to nearest.
         let u = (au[0] * c[0] + au[1] * c[1] + au[2] + 0.5) as i32;
         let v = (av[0] * c[0] + av[1] * c[1] + av[2] + 0.5) as i32;
@@ -482,6 +553,36 @@ fn sample_run_gray_inside(
         let bot = (p10 << FRAC_BITS) + (p11 - p10) * fx;
         *o = ((top << FRAC_BITS) + (bot - top) * fy) as f32 * scale;
     }
+}
+
+/// A BGR run whose samples are all inside `[0, w−1) x [0, h−1)` (and one more row above
+/// the bottom), on a CPU with AVX2: eight pixels at a time, the rest as
+/// [`sample_run_generic`], which gives the same results for such a run.
+fn sample_run_bgr_inside(
+    frame: &FrameView<'_>,
+    coords: Coords<'_>,
+    au: [f32; 3],
+    av: [f32; 3],
+    dst: &mut [f32],
+) {
+    // SAFETY: the caller only comes here when the CPU has AVX2 and
+    // data.len() + 8 < i32::MAX (see `warp_raw`); a BGR view of at least two rows has
+    // stride <= data.len().
+    #[cfg(target_arch = "x86_64")]
+    let done = unsafe {
+        simd::bgr_inside(
+            frame.data(),
+            frame.stride(),
+            coords.s,
+            coords.t,
+            au,
+            av,
+            dst,
+        )
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let done = 0;
+    sample_run_generic(frame, &coords.pairs[done..], au, av, &mut dst[done..]);
 }
 
 fn sample_run_gray(
@@ -575,7 +676,7 @@ impl Templates {
 mod tests {
     use super::*;
     use crate::frame::Frame;
-    use crate::model::{Camera, N_STATE, N_VERTICES};
+    use crate::model::{Camera, N_POSE, N_STATE, N_VERTICES};
 
     fn model() -> FaceModel {
         FaceModel::load_default(None).unwrap()
@@ -693,6 +794,71 @@ mod tests {
             // The gray fast path rounds positions to 1/1024 px: the error is at most
             // (|gx| + |gy|)/2048 with noise gradients up to 255 levels/px.
             assert!((a - b).abs() < 0.26, "{a} vs {b}");
+        }
+    }
+
+    /// Random frames (gray and colour BGR, padded strides) and poses from centred to
+    /// partly outside the frame: the AVX2 samplers (where the CPU has them) and the scalar
+    /// ones give identical bits and identical outside counts.
+    #[test]
+    fn simd_and_scalar_samplers_agree_bit_for_bit() {
+        let m = model();
+        let templates =
+            Templates::new(&m, &[SfiSpec::pose(), SfiSpec::upper(), SfiSpec::mouth()]).unwrap();
+        let (w, h) = (160usize, 120usize);
+        let mut rng = 0x1234_5678u64;
+        let mut next = || {
+            rng = rng
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (rng >> 33) as u32
+        };
+        let gstride = w + 5;
+        let cstride = 3 * w + 2;
+        // The buffers are exactly as long as the views need, so reads past the last
+        // pixel would be caught by the bounds of the slice.
+        let gray: Vec<u8> = (0..gstride * (h - 1) + w).map(|_| next() as u8).collect();
+        let bgr: Vec<u8> = (0..cstride * (h - 1) + 3 * w)
+            .map(|_| next() as u8)
+            .collect();
+        let fg = FrameView::new(w, h, gstride, PixelFormat::Gray8, &gray).unwrap();
+        let fb = FrameView::new(w, h, cstride, PixelFormat::Bgr8, &bgr).unwrap();
+        let gs = m.shape(&[]);
+        let cam = Camera::for_image(w, h);
+        let mut pts = vec![[0.0; 2]; N_VERTICES];
+        for trial in 0..40 {
+            let mut b = [0.0; N_STATE];
+            let mut r = |amp: f64| amp * ((next() as f64 / u32::MAX as f64) * 2.0 - 1.0);
+            b[0] = r(0.3);
+            b[1] = r(0.6);
+            b[2] = r(0.3);
+            // Later trials move the face towards and across the frame's edges.
+            b[3] = r(0.2 + 0.03 * trial as f64);
+            b[4] = r(0.2 + 0.03 * trial as f64);
+            b[5] = 2.5 + r(0.8);
+            for v in b[N_POSE..].iter_mut() {
+                *v = r(0.8);
+            }
+            m.project(&gs, &b, &cam, &mut pts);
+            for t in &templates.sfis {
+                for f in [&fg, &fb] {
+                    let mut fast = vec![0.0f32; t.len()];
+                    let mut slow = vec![0.0f32; t.len()];
+                    let sf = t.warp_raw(f, &pts, &mut fast).unwrap();
+                    FORCE_SCALAR.with(|c| c.set(true));
+                    let ss = t.warp_raw(f, &pts, &mut slow).unwrap();
+                    FORCE_SCALAR.with(|c| c.set(false));
+                    assert_eq!(sf, ss, "trial {trial}");
+                    for (k, (a, b)) in fast.iter().zip(&slow).enumerate() {
+                        assert_eq!(
+                            a.to_bits(),
+                            b.to_bits(),
+                            "trial {trial}, {:?}, pixel {k}: {a} vs {b}",
+                            f.format()
+                        );
+                    }
+                }
+            }
         }
     }
 
