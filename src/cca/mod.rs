@@ -99,6 +99,9 @@ use nalgebra::linalg::SymmetricTridiagonal;
 use nalgebra::{DMatrix, DMatrixView, Dyn, SymmetricEigen, SVD};
 use serde::{Deserialize, Serialize};
 
+#[cfg(target_arch = "x86_64")]
+mod simd;
+
 /// The lowest relative singular-value tolerance that [`fit`] (the Gram route) uses.
 ///
 /// Below about `√ε · d1_max` the singular values recovered from the Gram matrix are
@@ -347,8 +350,49 @@ impl LinearMap {
             out.fill(0.0);
             return;
         }
+        #[cfg(target_arch = "x86_64")]
+        if simd::available()
+            && !scalar_forced()
+            && r.len() == n
+            && out.len() == self.n_outputs
+            && self.gt.len() == n * self.n_outputs
+        {
+            // SAFETY: the CPU has AVX2 and every row of `gt` has n = r.len() values.
+            unsafe { self.apply_avx2(r, out) };
+            return;
+        }
         for (row, o) in self.gt.chunks_exact(n).zip(out.iter_mut()) {
             *o = dot_f32(row, r);
+        }
+    }
+
+    /// [`LinearMap::apply_unchecked`] through [`simd::dot_rows`], up to six rows per pass
+    /// over the residual.
+    ///
+    /// # Safety
+    ///
+    /// AVX2, `r.len() == n_inputs`, `gt.len() == n_inputs · out.len()`.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn apply_avx2(&self, r: &[f32], out: &mut [f64]) {
+        let n = r.len();
+        let mut rows = self.gt.chunks_exact(n);
+        let mut row = || rows.next().unwrap_or(&[]);
+        for o in out.chunks_mut(6) {
+            // SAFETY: AVX2, and each row has n values (the caller's lengths).
+            unsafe {
+                match o.len() {
+                    6 => o.copy_from_slice(&simd::dot_rows(
+                        [row(), row(), row(), row(), row(), row()],
+                        r,
+                    )),
+                    5 => o.copy_from_slice(&simd::dot_rows([row(), row(), row(), row(), row()], r)),
+                    4 => o.copy_from_slice(&simd::dot_rows([row(), row(), row(), row()], r)),
+                    3 => o.copy_from_slice(&simd::dot_rows([row(), row(), row()], r)),
+                    2 => o.copy_from_slice(&simd::dot_rows([row(), row()], r)),
+                    _ => o.copy_from_slice(&simd::dot_rows([row()], r)),
+                }
+            }
         }
     }
 
@@ -370,6 +414,23 @@ impl LinearMap {
         }
         Ok(())
     }
+}
+
+#[cfg(test)]
+thread_local! {
+    /// Tests set this to run the scalar dot products on an AVX2 machine.
+    static FORCE_SCALAR: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+#[cfg(test)]
+fn scalar_forced() -> bool {
+    FORCE_SCALAR.with(|f| f.get())
+}
+
+#[cfg(not(test))]
+#[inline]
+fn scalar_forced() -> bool {
+    false
 }
 
 /// `Σ a[i]·b[i]` over the common length: 16 independent `f32` lanes (vectorised by the
@@ -1589,7 +1650,17 @@ mod tests {
     #[test]
     fn apply_matches_naive_loop() {
         let mut rng = Rng(10);
-        for &(n, p) in &[(1, 1), (7, 4), (16, 5), (1003, 6), (2500, 5), (6912, 6)] {
+        for &(n, p) in &[
+            (1, 1),
+            (7, 4),
+            (16, 5),
+            (1003, 6),
+            (2500, 5),
+            (6912, 6),
+            (2049, 7),
+            (3568, 3),
+            (40, 2),
+        ] {
             let gt: Vec<f32> = (0..n * p).map(|_| rng.gauss() as f32).collect();
             let map = LinearMap {
                 n_inputs: n,
@@ -1616,6 +1687,12 @@ mod tests {
                     .map(|(&g, &x)| f64::from(g * x).abs())
                     .sum();
                 assert_eq!(checked[j], unchecked[j]);
+                // The AVX2 path (where the CPU has it) and the scalar one: identical bits.
+                let mut scalar = vec![0.0; p];
+                FORCE_SCALAR.with(|c| c.set(true));
+                map.apply_unchecked(&r, &mut scalar);
+                FORCE_SCALAR.with(|c| c.set(false));
+                assert_eq!(scalar[j].to_bits(), unchecked[j].to_bits(), "n={n} j={j}");
                 let tol = 1e-6 * scale;
                 assert!(
                     (checked[j] - naive).abs() <= tol,
