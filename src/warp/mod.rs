@@ -133,7 +133,8 @@ pub struct Template {
     runs: Vec<TriRun>,
     /// Template pixel coordinates (i, j) of each patch pixel, grouped by triangle.
     coords: Vec<[f32; 2]>,
-    /// The same coordinates split into two arrays (i, then j), for the AVX2 samplers.
+    /// The same coordinates split into two arrays (i, then j), for the AVX2 samplers,
+    /// each followed by [`PAD`] zeros so that a run's last group of eight loads whole.
     cs: Vec<f32>,
     ct: Vec<f32>,
     /// For each raster pixel, its patch index or `u32::MAX`.
@@ -229,8 +230,8 @@ impl Template {
         Ok(Self {
             spec: spec.clone(),
             runs,
-            cs: coords.iter().map(|c| c[0]).collect(),
-            ct: coords.iter().map(|c| c[1]).collect(),
+            cs: coords.iter().map(|c| c[0]).chain([0.0; PAD]).collect(),
+            ct: coords.iter().map(|c| c[1]).chain([0.0; PAD]).collect(),
             coords,
             mask,
         })
@@ -386,8 +387,8 @@ impl Template {
             let simd = simd && safe && a[1].max(b[1]).max(c[1]) < h - 2.0;
             let coords = Coords {
                 pairs: &self.coords[range.clone()],
-                s: &self.cs[range.clone()],
-                t: &self.ct[range],
+                s: &self.cs[range.start..],
+                t: &self.ct[range.start..],
             };
             stats.outside += match frame.format() {
                 PixelFormat::Gray8 if safe => {
@@ -422,16 +423,7 @@ pub fn moments(x: &[f32]) -> (f32, f32) {
     }
     // One pass for both moments, in f64 over 8 lanes (patch values are 0..255, so the
     // single-pass variance loses nothing measurable at these sizes).
-    let (mut s, mut ss) = ([0.0f64; 8], [0.0f64; 8]);
-    let chunks = x.chunks_exact(8);
-    let rest = chunks.remainder();
-    for c in chunks {
-        for k in 0..8 {
-            let v = c[k] as f64;
-            s[k] += v;
-            ss[k] += v * v;
-        }
-    }
+    let (s, ss, rest) = moment_lanes(x);
     let mut sum: f64 = s.iter().sum();
     let mut sum2: f64 = ss.iter().sum();
     for v in rest {
@@ -442,6 +434,26 @@ pub fn moments(x: &[f32]) -> (f32, f32) {
     let var = (sum2 / n - mean * mean).max(0.0);
     let inv = if var > 1e-12 { 1.0 / var.sqrt() } else { 0.0 };
     (mean as f32, inv as f32)
+}
+
+/// The eight lane sums of values and of squares of `moments` (lane `k` takes
+/// `x[k], x[k + 8], …` in order) and the values after the last whole group of eight.
+fn moment_lanes(x: &[f32]) -> ([f64; 8], [f64; 8], &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if simd_available() {
+        // SAFETY: the CPU has AVX2.
+        return unsafe { simd::moment_lanes(x) };
+    }
+    let (mut s, mut ss) = ([0.0f64; 8], [0.0f64; 8]);
+    let (chunks, rest) = x.as_chunks::<8>();
+    for c in chunks {
+        for k in 0..8 {
+            let v = c[k] as f64;
+            s[k] += v;
+            ss[k] += v * v;
+        }
+    }
+    (s, ss, rest)
 }
 
 #[inline]
@@ -462,7 +474,11 @@ fn clamp_coord(u: f32, max: f32, outside: &mut usize) -> f32 {
 /// Sub-pixel resolution of the fast sampler: positions are quantised to 1/1024 pixel.
 const FRAC_BITS: u32 = 10;
 
-/// The template coordinates of one run, as pairs and as two arrays.
+/// Zeros after the template's split coordinates (see [`Template`]'s `cs`, `ct`).
+const PAD: usize = 8;
+
+/// The template coordinates of one run: its pairs, and the split coordinates from the
+/// run's start to the end of the padded arrays.
 #[derive(Clone, Copy)]
 struct Coords<'a> {
     pairs: &'a [[f32; 2]],
@@ -518,17 +534,16 @@ fn sample_run_gray_inside(
     let mask = (1i32 << FRAC_BITS) - 1;
     let scale = 1.0 / (1u64 << (2 * FRAC_BITS)) as f32;
     let (au, av) = (au.map(|a| a * one), av.map(|a| a * one));
-    let mut done = 0;
+    // SAFETY: `simd` is only true when the CPU has AVX2 and data.len() + 8 < i32::MAX
+    // (see `warp_raw`); a gray view has stride <= data.len() unless it is one row high,
+    // and then `simd` is false (the run must lie above row h − 2).
     #[cfg(target_arch = "x86_64")]
-    if simd {
-        // SAFETY: `simd` is only true when the CPU has AVX2 and data.len() + 8 < i32::MAX
-        // (see `warp_raw`); a gray view has stride <= data.len() unless it is one row
-        // high, and then `simd` is false (the run must lie above row h − 2).
-        done = unsafe { simd::gray_inside(data, stride, coords.s, coords.t, au, av, dst) };
+    if simd && unsafe { simd::gray_inside(data, stride, coords.s, coords.t, au, av, dst) } {
+        return;
     }
     #[cfg(not(target_arch = "x86_64"))]
     let _ = simd;
-    for (c, o) in coords.pairs[done..].iter().zip(dst[done..].iter_mut()) {
+    for (c, o) in coords.pairs.iter().zip(dst.iter_mut()) {
         // Positive (the caller checked), so adding ½ and truncating rounds to nearest.
         let u = (au[0] * c[0] + au[1] * c[1] + au[2] + 0.5) as i32;
         let v = (av[0] * c[0] + av[1] * c[1] + av[2] + 0.5) as i32;
@@ -556,8 +571,8 @@ fn sample_run_gray_inside(
 }
 
 /// A BGR run whose samples are all inside `[0, w−1) x [0, h−1)` (and one more row above
-/// the bottom), on a CPU with AVX2: eight pixels at a time, the rest as
-/// [`sample_run_generic`], which gives the same results for such a run.
+/// the bottom), on a CPU with AVX2: eight pixels at a time, with the results of
+/// [`sample_run_generic`] (which it falls back to if the AVX2 kernel declines).
 fn sample_run_bgr_inside(
     frame: &FrameView<'_>,
     coords: Coords<'_>,
@@ -569,7 +584,7 @@ fn sample_run_bgr_inside(
     // data.len() + 8 < i32::MAX (see `warp_raw`); a BGR view of at least two rows has
     // stride <= data.len().
     #[cfg(target_arch = "x86_64")]
-    let done = unsafe {
+    if unsafe {
         simd::bgr_inside(
             frame.data(),
             frame.stride(),
@@ -579,10 +594,10 @@ fn sample_run_bgr_inside(
             av,
             dst,
         )
-    };
-    #[cfg(not(target_arch = "x86_64"))]
-    let done = 0;
-    sample_run_generic(frame, &coords.pairs[done..], au, av, &mut dst[done..]);
+    } {
+        return;
+    }
+    sample_run_generic(frame, coords.pairs, au, av, dst);
 }
 
 fn sample_run_gray(
@@ -892,6 +907,29 @@ mod tests {
         assert!(t
             .warp(&f.view().unwrap(), &pts, Normalisation::Raw, &mut out[1..])
             .is_err());
+    }
+
+    #[test]
+    fn simd_and_scalar_moments_agree_bit_for_bit() {
+        let mut rng = 99u64;
+        for n in [0usize, 1, 7, 8, 9, 100, 2408, 5896] {
+            let x: Vec<f32> = (0..n)
+                .map(|_| {
+                    rng = rng
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
+                    (rng >> 40) as f32 / 65536.0
+                })
+                .collect();
+            let bits = |(s, ss, rest): ([f64; 8], [f64; 8], &[f32])| {
+                (s.map(f64::to_bits), ss.map(f64::to_bits), rest.len())
+            };
+            let fast = bits(moment_lanes(&x));
+            FORCE_SCALAR.with(|c| c.set(true));
+            let slow = bits(moment_lanes(&x));
+            FORCE_SCALAR.with(|c| c.set(false));
+            assert_eq!(fast, slow, "n = {n}");
+        }
     }
 
     #[test]

@@ -15,6 +15,29 @@
 
 use std::arch::x86_64::*;
 
+/// Writes the lanes of `v` to `dst[k..k + 8]`, or only to `dst[k..]` when fewer than
+/// eight remain.
+///
+/// # Safety
+///
+/// AVX2, and `k < dst.len()`.
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn store(dst: &mut [f32], k: usize, v: __m256) {
+    let left = dst.len() - k;
+    let p = unsafe { dst.as_mut_ptr().add(k) };
+    if left >= 8 {
+        // SAFETY: k + 8 <= dst.len().
+        unsafe { _mm256_storeu_ps(p, v) };
+    } else {
+        // Lane i is stored when i < left; masked-out lanes are never touched (no fault).
+        let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(left as i32), lanes);
+        // SAFETY: the lanes stored are dst[k..dst.len()].
+        unsafe { _mm256_maskstore_ps(p, mask, v) };
+    }
+}
+
 /// Whether the AVX2 kernels can run on this CPU (detected once, then cached by `std`).
 #[inline]
 pub(super) fn available() -> bool {
@@ -22,12 +45,15 @@ pub(super) fn available() -> bool {
 }
 
 /// Gray, fixed point: as `sample_run_gray_inside` (whose arguments these are, with the
-/// template coordinates split into `cs`, `ct`), for `cs.len() / 8 * 8` pixels; returns
-/// how many pixels it wrote (the caller samples the rest).
+/// template coordinates split into `cs`, `ct`), for all of `dst`. `cs` and `ct` hold
+/// at least `dst.len() + 7` values (the template pads them), so that the last, partial
+/// group of eight can be loaded whole; its lanes past `dst.len()` are computed (clamped
+/// reads) but not stored. Returns `false`, having written nothing, when the padding is
+/// missing or the frame is too small for its words.
 ///
 /// # Safety
 ///
-/// The CPU must support AVX2 ([`available`]). `data.len() + 4 <= i32::MAX` and
+/// The CPU must support AVX2 ([`available`]). `data.len() + 8 <= i32::MAX` and
 /// `stride <= data.len()` must hold (the caller checks both), so that the clamped gather
 /// indices and offsets fit in `i32`.
 #[target_feature(enable = "avx2")]
@@ -39,11 +65,14 @@ pub(super) unsafe fn gray_inside(
     au: [f32; 3],
     av: [f32; 3],
     dst: &mut [f32],
-) -> usize {
-    let n = cs.len().min(ct.len()).min(dst.len()) / 8 * 8;
+) -> bool {
+    let n = dst.len();
+    if cs.len().min(ct.len()) < n + 7 {
+        return false;
+    }
     // The largest index whose word and the word one row below lie inside `data`.
     let Some(limit) = data.len().checked_sub(stride + 4) else {
-        return 0;
+        return false;
     };
     let limit = _mm256_set1_epi32(limit as i32);
     let zero = _mm256_setzero_si256();
@@ -67,7 +96,7 @@ pub(super) unsafe fn gray_inside(
     let base = data.as_ptr() as *const i32;
     let mut k = 0;
     while k < n {
-        // SAFETY: k + 8 <= n <= cs.len(), ct.len(), dst.len().
+        // SAFETY: k < n, so k + 8 <= n + 7 <= cs.len(), ct.len().
         let (s, t) = unsafe {
             (
                 _mm256_loadu_ps(cs.as_ptr().add(k)),
@@ -119,16 +148,15 @@ pub(super) unsafe fn gray_inside(
             _mm256_mullo_epi32(_mm256_sub_epi32(bot, top), fy),
         );
         let out = _mm256_mul_ps(_mm256_cvtepi32_ps(val), scale);
-        // SAFETY: k + 8 <= dst.len().
-        unsafe { _mm256_storeu_ps(dst.as_mut_ptr().add(k), out) };
+        // SAFETY: store(dst, k, ..) writes only inside dst.
+        unsafe { store(dst, k, out) };
         k += 8;
     }
-    n
+    true
 }
 
 /// BGR, `f32`: as `sample_run_generic` for a run whose samples need no clamping (its
-/// positions lie in `[0, w−1) x [0, h−1)`), for `cs.len() / 8 * 8` pixels; returns how
-/// many pixels it wrote.
+/// positions lie in `[0, w−1) x [0, h−1)`), for all of `dst`, padded as [`gray_inside`].
 ///
 /// # Safety
 ///
@@ -142,12 +170,15 @@ pub(super) unsafe fn bgr_inside(
     au: [f32; 3],
     av: [f32; 3],
     dst: &mut [f32],
-) -> usize {
-    let n = cs.len().min(ct.len()).min(dst.len()) / 8 * 8;
+) -> bool {
+    let n = dst.len();
+    if cs.len().min(ct.len()) < n + 7 {
+        return false;
+    }
     // The largest index whose two words (at +0 and +3) and the two one row below lie
     // inside `data`.
     let Some(limit) = data.len().checked_sub(stride + 7) else {
-        return 0;
+        return false;
     };
     let limit = _mm256_set1_epi32(limit as i32);
     let zero = _mm256_setzero_si256();
@@ -183,7 +214,7 @@ pub(super) unsafe fn bgr_inside(
     let base = data.as_ptr() as *const i32;
     let mut k = 0;
     while k < n {
-        // SAFETY: k + 8 <= n <= cs.len(), ct.len(), dst.len().
+        // SAFETY: k < n, so k + 8 <= n + 7 <= cs.len(), ct.len().
         let (s, t) = unsafe {
             (
                 _mm256_loadu_ps(cs.as_ptr().add(k)),
@@ -222,9 +253,42 @@ pub(super) unsafe fn bgr_inside(
         let top = _mm256_add_ps(l00, _mm256_mul_ps(_mm256_sub_ps(l01, l00), fx));
         let bot = _mm256_add_ps(l10, _mm256_mul_ps(_mm256_sub_ps(l11, l10), fx));
         let out = _mm256_add_ps(top, _mm256_mul_ps(_mm256_sub_ps(bot, top), fy));
-        // SAFETY: k + 8 <= dst.len().
-        unsafe { _mm256_storeu_ps(dst.as_mut_ptr().add(k), out) };
+        // SAFETY: store(dst, k, ..) writes only inside dst.
+        unsafe { store(dst, k, out) };
         k += 8;
     }
-    n
+    true
+}
+
+/// As `moments`' loop over whole groups of eight: lane `k` of `s` and `ss` accumulates
+/// the values (and squares, in `f64`) of `x[k], x[k + 8], …` in order, exactly as the
+/// scalar loop does; returns the eight partial sums of each and the values left over.
+///
+/// # Safety
+///
+/// The CPU must support AVX2 ([`available`]).
+#[target_feature(enable = "avx2")]
+pub(super) unsafe fn moment_lanes(x: &[f32]) -> ([f64; 8], [f64; 8], &[f32]) {
+    let (chunks, rest) = x.as_chunks::<8>();
+    let (mut s_lo, mut s_hi) = (_mm256_setzero_pd(), _mm256_setzero_pd());
+    let (mut ss_lo, mut ss_hi) = (_mm256_setzero_pd(), _mm256_setzero_pd());
+    for c in chunks {
+        // SAFETY: `c` is eight f32 values.
+        let v = unsafe { _mm256_loadu_ps(c.as_ptr()) };
+        let lo = _mm256_cvtps_pd(_mm256_castps256_ps128(v));
+        let hi = _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(v));
+        s_lo = _mm256_add_pd(s_lo, lo);
+        s_hi = _mm256_add_pd(s_hi, hi);
+        ss_lo = _mm256_add_pd(ss_lo, _mm256_mul_pd(lo, lo));
+        ss_hi = _mm256_add_pd(ss_hi, _mm256_mul_pd(hi, hi));
+    }
+    let (mut s, mut ss) = ([0.0f64; 8], [0.0f64; 8]);
+    // SAFETY: each store writes four f64 into an eight-element array at offset 0 or 4.
+    unsafe {
+        _mm256_storeu_pd(s.as_mut_ptr(), s_lo);
+        _mm256_storeu_pd(s.as_mut_ptr().add(4), s_hi);
+        _mm256_storeu_pd(ss.as_mut_ptr(), ss_lo);
+        _mm256_storeu_pd(ss.as_mut_ptr().add(4), ss_hi);
+    }
+    (s, ss, rest)
 }
