@@ -6,6 +6,7 @@ use std::time::Instant;
 use serde::Serialize;
 
 use super::{rendered_sequence, view_of, AppError, RenderedSequence};
+use crate::frame::{Frame, PixelFormat};
 use crate::model::FaceModel;
 use crate::track::{Tracker, TrackerConfig};
 
@@ -140,6 +141,23 @@ pub fn run(model_path: Option<&std::path::Path>, runs: usize) -> Result<BenchRep
         per_frame,
         Some(PAPER_FRAME_MS * 1e3),
     ));
+    // Video gives the tracker BGR frames: the same frames as 3-channel BGR.
+    let colour: Vec<Frame> = frames.iter().map(gray_to_bgr).collect();
+    let colour_views: Vec<_> = colour.iter().map(view_of).collect::<Result<_, _>>()?;
+    let mut per_frame = Vec::new();
+    for _ in 0..passes {
+        let mut t = tracker.clone();
+        for v in &colour_views[1..] {
+            let s = Instant::now();
+            t.track(v)?;
+            per_frame.push(s.elapsed().as_secs_f64() * 1e6);
+        }
+    }
+    lines.push(line(
+        "track one BGR frame (the same frames, 3 channels, as from video)",
+        per_frame,
+        Some(PAPER_FRAME_MS * 1e3),
+    ));
     let mut train_us = Vec::new();
     for _ in 0..5 {
         let s = Instant::now();
@@ -156,6 +174,23 @@ pub fn run(model_path: Option<&std::path::Path>, runs: usize) -> Result<BenchRep
         frame_size: [f0.width(), f0.height()],
         patch_lengths: tracker.sfis().iter().map(|s| s.template.len()).collect(),
     })
+}
+
+/// A packed BGR copy of a gray frame (B = G = R).
+fn gray_to_bgr(f: &Frame) -> Frame {
+    let mut data = Vec::with_capacity(3 * f.width * f.height);
+    for y in 0..f.height {
+        for &g in &f.data[y * f.stride..y * f.stride + f.width] {
+            data.extend_from_slice(&[g, g, g]);
+        }
+    }
+    Frame {
+        width: f.width,
+        height: f.height,
+        stride: 3 * f.width,
+        format: PixelFormat::Bgr8,
+        data,
+    }
 }
 
 /// The human table.
