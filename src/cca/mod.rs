@@ -93,7 +93,9 @@
 //!
 //! `G` is stored transposed in `f32` (`p` rows of `n`), so [`LinearMap::apply_unchecked`]
 //! is `p` contiguous dot products, accumulated in 16 independent `f32` lanes that the
-//! compiler vectorises, flushed into `f64` every 1024 elements.
+//! compiler vectorises, flushed into `f64` every 1024 elements. On x86-64 CPUs with AVX2
+//! (detected at run time) up to six rows go through one pass over the residual, with the
+//! same lanes and flushes, so the results are the same bits.
 
 use nalgebra::linalg::SymmetricTridiagonal;
 use nalgebra::{DMatrix, DMatrixView, Dyn, SymmetricEigen, SVD};

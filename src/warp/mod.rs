@@ -20,6 +20,10 @@
 //!
 //! Samples that fall outside the frame take the nearest edge pixel and are counted in
 //! [`WarpStats::outside`]; nothing is ever read out of bounds.
+//!
+//! On x86-64 CPUs with AVX2 (detected at run time) the runs that lie inside the frame are
+//! sampled eight pixels at a time, and the patch moments too, with the same arithmetic as
+//! the scalar code: the results are identical bits on any CPU.
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
