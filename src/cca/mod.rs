@@ -424,12 +424,12 @@ thread_local! {
     static FORCE_SCALAR: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
 }
 
-#[cfg(test)]
+#[cfg(all(test, target_arch = "x86_64"))]
 fn scalar_forced() -> bool {
     FORCE_SCALAR.with(|f| f.get())
 }
 
-#[cfg(not(test))]
+#[cfg(all(not(test), target_arch = "x86_64"))]
 #[inline]
 fn scalar_forced() -> bool {
     false

@@ -484,6 +484,7 @@ const PAD: usize = 8;
 /// The template coordinates of one run: its pairs, and the split coordinates from the
 /// run's start to the end of the padded arrays.
 #[derive(Clone, Copy)]
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 struct Coords<'a> {
     pairs: &'a [[f32; 2]],
     s: &'a [f32],
@@ -509,12 +510,12 @@ thread_local! {
     static FORCE_SCALAR: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
 }
 
-#[cfg(test)]
+#[cfg(all(test, target_arch = "x86_64"))]
 fn scalar_forced() -> bool {
     FORCE_SCALAR.with(|f| f.get())
 }
 
-#[cfg(not(test))]
+#[cfg(all(not(test), target_arch = "x86_64"))]
 #[inline]
 fn scalar_forced() -> bool {
     false
