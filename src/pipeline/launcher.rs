@@ -576,7 +576,7 @@ fn supervise(
             if !policy.restarts() {
                 return Err(LaunchError::StageFailed {
                     stage: name,
-                    status: status.to_string(),
+                    status,
                     message,
                 });
             }
@@ -588,7 +588,7 @@ fn supervise(
                     stage: name,
                     restarts: b.times.len() as u32,
                     window_s: policy.window_s,
-                    status: status.to_string(),
+                    status,
                     message,
                 });
             }
@@ -617,7 +617,7 @@ fn supervise(
             restarts.push(RestartRecord {
                 stage: name.clone(),
                 restart: n,
-                status: status.to_string(),
+                status: status.clone(),
                 last_error: message,
                 frame: resume_frame,
                 at_s: t_start.elapsed().as_secs_f64(),
@@ -748,15 +748,16 @@ fn supervise(
         }
         drain_events(&rx, &mut running, &mut state);
         let mut all_done = true;
-        let mut failed = None;
+        // Every stage that failed since the last look (each is handled in turn).
+        let mut failed: Vec<(usize, String)> = Vec::new();
         for (i, r) in running.iter_mut().enumerate() {
             let Some(r) = r.as_mut() else { continue };
             if r.status.is_none() {
                 match r.child.try_wait() {
                     Ok(Some(st)) => {
                         r.status = Some(st);
-                        if !st.success() && failed.is_none() {
-                            failed = Some((i, st.to_string()));
+                        if !st.success() {
+                            failed.push((i, st.to_string()));
                         }
                     }
                     Ok(None) => all_done = false,
@@ -766,7 +767,7 @@ fn supervise(
         }
         // Stalls: a stage busy on one message, or stopped, past its `stall_ms` is
         // killed and handled as a failure.
-        if failed.is_none() && state.failure.is_none() && interrupted.is_none() && !ending {
+        if failed.is_empty() && state.failure.is_none() && interrupted.is_none() && !ending {
             for (i, r) in running.iter_mut().enumerate() {
                 let Some(r) = r.as_mut().filter(|r| r.status.is_none()) else {
                     continue;
@@ -778,12 +779,12 @@ fn supervise(
                 if let Some(why) = stalled(r, run_dir.as_deref(), Duration::from_millis(limit)) {
                     let _ = r.child.kill();
                     r.status = r.child.wait().ok();
-                    failed = Some((i, why));
+                    failed.push((i, why));
                     break;
                 }
             }
         }
-        if let Some((i, st)) = failed {
+        for (i, st) in failed {
             // A stage died mid-run: restart it unless the run is ending anyway.
             if state.failure.is_none() && interrupted.is_none() && !ending {
                 match restart(
@@ -1027,7 +1028,9 @@ fn wait_ready(
             Ok(ev) => handle(ev, running, st),
             Err(_) => {
                 let exited = running.iter_mut().enumerate().find_map(|(i, r)| {
-                    let r = r.as_mut()?;
+                    // Only processes not seen ending yet (a restarted stage's replaced one
+                    // is gone; an ended one was handled).
+                    let r = r.as_mut().filter(|r| r.status.is_none())?;
                     let status = r.child.try_wait().ok().flatten()?;
                     r.status = Some(status);
                     Some((i, status))
