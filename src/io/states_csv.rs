@@ -781,6 +781,42 @@ mod tests {
         }
     }
 
+    #[test]
+    fn resume_cuts_a_partial_line_and_appends() {
+        let dir = std::env::temp_dir().join(format!("ft-csv-resume-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("states.csv");
+        // A writer killed in the middle of row 2: rows 0 and 1 whole, then half a line.
+        let mut text = text_of(&[row(0, Status::Init), row(1, Status::Tracked)]);
+        let mut third = String::new();
+        format_row(&row(2, Status::Tracked), &mut third);
+        text.push_str(&third[..third.len() / 2]);
+        std::fs::write(&path, &text).unwrap();
+        let (mut w, kept) = StatesWriter::resume(&path).unwrap();
+        assert_eq!(kept.iter().map(|r| r.frame).collect::<Vec<_>>(), [0, 1]);
+        // Frame order holds across the restart.
+        assert!(matches!(
+            w.write(&row(1, Status::Tracked)),
+            Err(CsvError::FrameOrder { frame: 1, .. })
+        ));
+        w.write(&row(2, Status::Lost)).unwrap();
+        w.finish().unwrap();
+        let back = read_states(&path).unwrap();
+        assert_eq!(back.iter().map(|r| r.frame).collect::<Vec<_>>(), [0, 1, 2]);
+        assert_eq!(back[2].status, Status::Lost);
+        // No file yet: created with its header.
+        std::fs::remove_file(&path).unwrap();
+        let (w, kept) = StatesWriter::resume(&path).unwrap();
+        assert!(kept.is_empty());
+        w.finish().unwrap();
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), header() + "\n");
+        // A damaged row before the cut is one clear error naming the file and line.
+        std::fs::write(&path, header() + "\n0,init,x\n").unwrap();
+        let err = StatesWriter::resume(&path).err().unwrap().to_string();
+        assert!(err.contains("states.csv:2:"), "{err}");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
     fn text_of(rows: &[StateRow]) -> String {
         let mut s = header();
         s.push('\n');

@@ -1230,6 +1230,55 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_resumed_sink_continues_both_files_after_their_last_whole_row() {
+        let out = std::env::temp_dir().join(format!("ft-sink-resume-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let fin = |seq: u64| FinalStateMsg {
+            state: StateMsg::new(9, seq, [0.1 * seq as f64; crate::model::N_STATE]),
+            vertices: [[1.0, 2.0]; N_VERTICES],
+        };
+        let mut sink = Sink::create(&out, true, None).unwrap().durable(true);
+        for seq in 0..3 {
+            sink.on_final(&fin(seq)).unwrap();
+        }
+        // Killed while writing frame 3: its JSON line is whole, its CSV row cut.
+        {
+            let mut j = std::fs::OpenOptions::new()
+                .append(true)
+                .open(out.join("states.jsonl"))
+                .unwrap();
+            writeln!(j, "{{\"frame\": 3}}").unwrap();
+            let mut c = std::fs::OpenOptions::new()
+                .append(true)
+                .open(out.join("states.csv"))
+                .unwrap();
+            write!(c, "3,tracked,0.3").unwrap();
+        }
+        drop(sink);
+        let mut sink = Sink::resume(&out, true, None).unwrap();
+        assert_eq!((sink.rows(), sink.next_seq()), (3, 3));
+        assert!(sink.on_final(&fin(4)).is_err(), "frame 3 comes next");
+        sink.on_final(&fin(3)).unwrap();
+        sink.finish().unwrap();
+        let rows = crate::io::states_csv::read_states(&out.join("states.csv")).unwrap();
+        assert_eq!(
+            rows.iter().map(|r| r.frame).collect::<Vec<_>>(),
+            [0, 1, 2, 3]
+        );
+        let jsonl = std::fs::read_to_string(out.join("states.jsonl")).unwrap();
+        let frames: Vec<u64> = jsonl
+            .lines()
+            .map(|l| {
+                serde_json::from_str::<serde_json::Value>(l).unwrap()["frame"]
+                    .as_u64()
+                    .unwrap()
+            })
+            .collect();
+        assert_eq!(frames, [0, 1, 2, 3]);
+        std::fs::remove_dir_all(out).unwrap();
+    }
+
+    #[test]
     fn kinds_map_to_sfis() {
         assert_eq!(sfi_of_kind("pose-cca"), Some(0));
         assert_eq!(sfi_of_kind("upper-face-cca-fused"), Some(1));
