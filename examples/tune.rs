@@ -68,6 +68,18 @@ fn config() -> TrackerConfig {
     if let Some(v) = env("POSEY1") {
         c.sfis[0].spec.region[3] = v;
     }
+    if std::env::var("NOMASK").is_ok() {
+        c.mask_back_facing = false;
+    }
+    if let Some(v) = env("ECLO") {
+        c.anim_limits[6].0 = v;
+    }
+    if let Some(v) = env("ECHI") {
+        c.anim_limits[6].1 = v;
+    }
+    if let Some(v) = env("ECR") {
+        c.ranges[12] = v;
+    }
     if std::env::var("NOHOLD").is_ok() {
         c.gaze_hold_above = None;
     }

@@ -44,13 +44,14 @@ fn run(name: &str, frames: usize, config: TrackerConfig) -> EvalReport {
 /// Known gaps against the AU target (0.05), measured on these shortened
 /// scenarios and asserted so that they cannot grow unnoticed: blinks (the lids close to
 /// 0.8 in 4 frames) are where the upper-face SFI loses `eyes_closed` and, with the lids
-/// shut, the gaze. Every other parameter of every scenario meets the target. See the
-/// README's accuracy table for the full-length numbers.
+/// shut, the gaze. Every other parameter of every scenario meets the target (talk's
+/// `eyes_closed`, 0.060 here before it was clamped to [0, 1], now measures 0.032). See
+/// the README's accuracy table for the full-length numbers.
 const KNOWN_GAPS: &[(&str, &str, f64)] = &[
-    ("talk", "eyes_closed", 0.07),
     ("talk", "eyeball_yaw_left", 0.15),
     ("talk", "eyeball_yaw_right", 0.14),
-    ("long", "eyes_closed", 0.11),
+    // 0.101 before the [0, 1] clamp, 0.069 with it.
+    ("long", "eyes_closed", 0.075),
     ("long", "eyeball_yaw_left", 0.19),
     ("long", "eyeball_yaw_right", 0.15),
 ];

@@ -117,7 +117,8 @@ impl Default for TrackerConfig {
     /// nearly edge-on) masked out of the residual and of the reference update; nuisance
     /// training (0.3 of the animation ranges for the pose SFI, 0.1 of the other ranges for
     /// the animation SFIs), which decouples the sequential SFIs; gaze held while
-    /// `eyes_closed` > 0.3; animation parameters clamped to [−1, 1.5].
+    /// `eyes_closed` > 0.3; animation parameters clamped to [−1, 1.5], except
+    /// `eyes_closed`, clamped to its physical range [0, 1] (open to shut lids).
     fn default() -> Self {
         let d = 6f64.to_radians();
         Self {
@@ -153,7 +154,13 @@ impl Default for TrackerConfig {
             residual_clamp: None,
             mask_back_facing: true,
             grazing_cos: 0.2,
-            anim_limits: [(-1.0, 1.5); N_ANIM],
+            anim_limits: {
+                // eyes_closed (AUV6): 0 is the neutral open lid, 1 the shut lid (measured:
+                // without the lower bound the estimate drifts below 0 with open eyes).
+                let mut l = [(-1.0, 1.5); N_ANIM];
+                l[EYES_CLOSED - N_POSE] = (0.0, 1.0);
+                l
+            },
             gaze_hold_above: Some(0.3),
             passes: 1,
         }
