@@ -14,6 +14,7 @@
 #[cfg(feature = "video")]
 pub mod app;
 pub mod cca;
+mod dispatch;
 pub mod eval;
 pub mod fit;
 pub mod frame;

@@ -354,7 +354,7 @@ impl LinearMap {
         }
         #[cfg(target_arch = "x86_64")]
         if simd::available()
-            && !scalar_forced()
+            && !crate::dispatch::scalar_forced()
             && r.len() == n
             && out.len() == self.n_outputs
             && self.gt.len() == n * self.n_outputs
@@ -416,23 +416,6 @@ impl LinearMap {
         }
         Ok(())
     }
-}
-
-#[cfg(test)]
-thread_local! {
-    /// Tests set this to run the scalar dot products on an AVX2 machine.
-    static FORCE_SCALAR: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-
-#[cfg(all(test, target_arch = "x86_64"))]
-fn scalar_forced() -> bool {
-    FORCE_SCALAR.with(|f| f.get())
-}
-
-#[cfg(all(not(test), target_arch = "x86_64"))]
-#[inline]
-fn scalar_forced() -> bool {
-    false
 }
 
 /// `Σ a[i]·b[i]` over the common length: 16 independent `f32` lanes (vectorised by the
@@ -1691,9 +1674,7 @@ mod tests {
                 assert_eq!(checked[j], unchecked[j]);
                 // The AVX2 path (where the CPU has it) and the scalar one: identical bits.
                 let mut scalar = vec![0.0; p];
-                FORCE_SCALAR.with(|c| c.set(true));
-                map.apply_unchecked(&r, &mut scalar);
-                FORCE_SCALAR.with(|c| c.set(false));
+                crate::dispatch::with_scalar(|| map.apply_unchecked(&r, &mut scalar));
                 assert_eq!(scalar[j].to_bits(), unchecked[j].to_bits(), "n={n} j={j}");
                 let tol = 1e-6 * scale;
                 assert!(

@@ -496,29 +496,12 @@ struct Coords<'a> {
 fn simd_available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        simd::available() && !scalar_forced()
+        simd::available() && !crate::dispatch::scalar_forced()
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
         false
     }
-}
-
-#[cfg(test)]
-thread_local! {
-    /// Tests set this to run the scalar samplers on an AVX2 machine.
-    static FORCE_SCALAR: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-
-#[cfg(all(test, target_arch = "x86_64"))]
-fn scalar_forced() -> bool {
-    FORCE_SCALAR.with(|f| f.get())
-}
-
-#[cfg(all(not(test), target_arch = "x86_64"))]
-#[inline]
-fn scalar_forced() -> bool {
-    false
 }
 
 /// Bilinear sampling of a run whose samples are all inside `[0, w−1) x [0, h−1)`, in
@@ -865,9 +848,8 @@ mod tests {
                     let mut fast = vec![0.0f32; t.len()];
                     let mut slow = vec![0.0f32; t.len()];
                     let sf = t.warp_raw(f, &pts, &mut fast).unwrap();
-                    FORCE_SCALAR.with(|c| c.set(true));
-                    let ss = t.warp_raw(f, &pts, &mut slow).unwrap();
-                    FORCE_SCALAR.with(|c| c.set(false));
+                    let ss =
+                        crate::dispatch::with_scalar(|| t.warp_raw(f, &pts, &mut slow)).unwrap();
                     assert_eq!(sf, ss, "trial {trial}");
                     for (k, (a, b)) in fast.iter().zip(&slow).enumerate() {
                         assert_eq!(
@@ -930,9 +912,7 @@ mod tests {
                 (s.map(f64::to_bits), ss.map(f64::to_bits), rest.len())
             };
             let fast = bits(moment_lanes(&x));
-            FORCE_SCALAR.with(|c| c.set(true));
-            let slow = bits(moment_lanes(&x));
-            FORCE_SCALAR.with(|c| c.set(false));
+            let slow = bits(crate::dispatch::with_scalar(|| moment_lanes(&x)));
             assert_eq!(fast, slow, "n = {n}");
         }
     }
