@@ -333,7 +333,8 @@ impl Default for ServiceConfig {
 pub struct CleanupReport {
     /// Dead nodes whose resources were removed.
     pub removed: usize,
-    /// Their names (`facetrack/RUN/STAGE`; empty for a node without readable details).
+    /// Their names (`facetrack/RUN/STAGE`, or `node ID (killed while starting, no
+    /// details)` for a node killed before it had written its details).
     pub removed_names: Vec<String>,
     /// Dead nodes that could not be removed (permissions, or another process cleaning).
     pub failed: usize,
@@ -345,9 +346,16 @@ pub struct CleanupReport {
 
 /// Lists the iceoryx2 nodes of `config` and removes the stale resources of the dead ones
 /// (processes that died without cleaning up, e.g. after SIGKILL).
+///
+/// A node killed while it was starting (between creating a service or port tag file and
+/// finalising it) leaves a tag that iceoryx2 0.10 never lists, so its own clean-up fails
+/// with `InternalError` on that node forever. Such unfinished tags of a dead node are
+/// removed here first ([`remove_unfinished_tags`]).
 pub fn cleanup_dead_nodes(config: &Config) -> Result<CleanupReport, IpcError> {
     use iceoryx2::node::NodeView;
     let mut report = CleanupReport::default();
+    // A node's name is read once: a failed removal may already have deleted its details.
+    let mut names: HashMap<u128, String> = HashMap::new();
     // A node killed in the middle of an operation on a service can fail its first removal
     // (iceoryx2 reports an internal error while the service is being touched by the
     // living): dead nodes that fail are tried again, up to three passes.
@@ -375,19 +383,38 @@ pub fn cleanup_dead_nodes(config: &Config) -> Result<CleanupReport, IpcError> {
             std::thread::sleep(Duration::from_millis(100));
         }
         for view in dead {
-            let name = view
-                .details()
-                .as_ref()
-                .map(|d| d.name().as_str().to_string())
-                .unwrap_or_default();
+            let id = view.id().value();
+            let name = names
+                .entry(id)
+                .or_insert_with(|| {
+                    view.details()
+                        .as_ref()
+                        .map(|d| d.name().as_str().to_string())
+                        .unwrap_or_default()
+                })
+                .clone();
+            // Before iceoryx2's removal, which may delete the details (and with them
+            // the node's configuration) and then fail on such a tag.
+            let unfinished = remove_unfinished_tags(config, id);
+            if unfinished > 0 {
+                tracing::debug!(node = %format!("{id:x}"), unfinished, "removed unfinished tags");
+            }
             match view.blocking_remove_stale_resources(Duration::from_millis(500)) {
                 Ok(()) => {
                     report.removed += 1;
-                    report.removed_names.push(name);
+                    report.removed_names.push(if name.is_empty() {
+                        format!("node {id:x} (killed while starting, no details)")
+                    } else {
+                        name
+                    });
                 }
                 Err(e) => {
                     report.failed += 1;
-                    report.failed_names.push(format!("{name} ({e:?})"));
+                    report.failed_names.push(if name.is_empty() {
+                        format!("node {id:x} without details, killed while starting ({e:?})")
+                    } else {
+                        format!("{name} ({e:?})")
+                    });
                 }
             }
         }
@@ -397,6 +424,35 @@ pub fn cleanup_dead_nodes(config: &Config) -> Result<CleanupReport, IpcError> {
     }
     report.removed_names.sort();
     Ok(report)
+}
+
+/// Removes the service and port tags of the dead node `id` that iceoryx2 0.10 never
+/// lists because their creation was not finalised (the file still has its owner-write
+/// bit: a finalised tag is read-only); returns how many. Only tag files inside that
+/// node's own directory are touched, and only for a node iceoryx2 reported dead.
+fn remove_unfinished_tags(config: &Config, id: u128) -> usize {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = std::path::Path::new(&config.global.node_dir().to_string()).join(id.to_string());
+    let suffixes = [
+        config.global.node.service_tag_suffix.to_string(),
+        config.global.node.port_tag_suffix.to_string(),
+    ];
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return 0;
+    };
+    let mut removed = 0;
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Ok(meta) = e.metadata() else { continue };
+        let unfinished = meta.is_file() && meta.permissions().mode() & 0o200 != 0;
+        if unfinished
+            && suffixes.iter().any(|s| name.ends_with(s.as_str()))
+            && std::fs::remove_file(e.path()).is_ok()
+        {
+            removed += 1;
+        }
+    }
+    removed
 }
 
 /// The names of the iceoryx2 nodes (alive or dead) of run `run`: empty once every process
@@ -2275,10 +2331,9 @@ mod tests {
         std::thread::sleep(Duration::from_secs(60));
     }
 
-    #[test]
-    fn dead_nodes_are_cleaned_after_sigkill() {
-        let run = RunId::generate();
-        let prefix = format!("ftk{:08x}", run.0 as u32);
+    /// Starts `sigkill_child` for `run` under `prefix`, waits until it is ready and kills
+    /// it with SIGKILL.
+    fn killed_child(run: RunId, prefix: &str) {
         let mut child = Command::new(std::env::current_exe().unwrap())
             .args([
                 "--exact",
@@ -2297,6 +2352,62 @@ mod tests {
         assert!(ready, "child never became ready");
         child.kill().unwrap(); // SIGKILL
         child.wait().unwrap();
+    }
+
+    /// Removes the 16-byte global-management file iceoryx2 keeps per prefix.
+    fn remove_prefix_files(prefix: &str) {
+        if let Ok(dir) = std::fs::read_dir("/dev/shm") {
+            for entry in dir.flatten() {
+                if entry.file_name().to_string_lossy().starts_with(prefix) {
+                    let _ = std::fs::remove_file(entry.path());
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_node_killed_while_creating_a_tag_is_cleaned_too() {
+        use std::os::unix::fs::OpenOptionsExt;
+        let run = RunId::generate();
+        let prefix = format!("ftu{:08x}", run.0 as u32);
+        killed_child(run, &prefix);
+        let config = isolated_config(&prefix);
+        // What a SIGKILL between creating a tag and finalising it leaves: an empty tag
+        // file with its owner-write bit (iceoryx2 lists only finalised, read-only tags,
+        // so its own clean-up of this node fails with InternalError, every time).
+        let mut ids = Vec::new();
+        Node::<ipc::Service>::list(&config, |state| {
+            if let NodeState::Dead(v) = state {
+                ids.push(iceoryx2::node::NodeView::id(&v).value());
+            }
+            CallbackProgression::Continue
+        })
+        .unwrap();
+        assert_eq!(ids.len(), 1, "the killed child's node");
+        let dir =
+            std::path::Path::new(&config.global.node_dir().to_string()).join(ids[0].to_string());
+        let tag = dir.join(format!(
+            "{prefix}0123456789abcdef0123456789abcdef01234567.service_tag"
+        ));
+        std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .mode(0o600)
+            .open(&tag)
+            .unwrap();
+        let n = IpcNode::with_config(run, "capture", 4, &config).unwrap();
+        let report = n.startup_cleanup();
+        assert_eq!((report.removed, report.failed), (1, 0), "{report:?}");
+        assert!(!dir.exists(), "{} is gone", dir.display());
+        drop(n);
+        remove_prefix_files(&prefix);
+    }
+
+    #[test]
+    fn dead_nodes_are_cleaned_after_sigkill() {
+        let run = RunId::generate();
+        let prefix = format!("ftk{:08x}", run.0 as u32);
+        killed_child(run, &prefix);
 
         let config = isolated_config(&prefix);
         let n = IpcNode::with_config(run, "capture", 4, &config).unwrap();
@@ -2312,13 +2423,6 @@ mod tests {
             .expect("the restarted stage can publish again");
         assert_eq!(n.cleanup_dead_nodes().unwrap().removed, 0);
         drop(n);
-        // iceoryx2 keeps one 16-byte global-management file per prefix; remove ours.
-        if let Ok(dir) = std::fs::read_dir("/dev/shm") {
-            for entry in dir.flatten() {
-                if entry.file_name().to_string_lossy().starts_with(&prefix) {
-                    let _ = std::fs::remove_file(entry.path());
-                }
-            }
-        }
+        remove_prefix_files(&prefix);
     }
 }
