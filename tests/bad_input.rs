@@ -466,14 +466,17 @@ fn state_messages_of_another_run_are_rejected() {
 }
 
 /// Non-finite states arriving at the reference-update stage (the receiver that closes
-/// each frame) are refused: the frame keeps the previous state and references, is marked
-/// `Lost`; the lost frames are counted in the final states.
+/// each frame) are refused: the frame is `lost` (with no estimate: a non-finite state, as
+/// `facetrack track` writes it), no reference update is sent after it, and the track ends
+/// (here without re-acquisition: every later frame is `lost` too, closed without a seed).
+/// A state of another tracker epoch than the one seeded is a protocol error.
 #[test]
 fn non_finite_states_are_rejected_and_counted_as_lost() {
+    use facetrack::app::session::SessionOptions;
     use facetrack::io::states_csv::Status;
     use facetrack::model::{Camera, FaceModel, N_STATE};
     use facetrack::pipeline::messages::status_from_code;
-    use facetrack::pipeline::stages::{FrameRef, ReferenceUpdate};
+    use facetrack::pipeline::stages::{FrameRef, FrameStep, ReferenceUpdate};
     use facetrack::track::{Tracker, TrackerConfig};
     use facetrack::video::VideoReader;
 
@@ -483,52 +486,83 @@ fn non_finite_states_are_rejected_and_counted_as_lost() {
     };
     let model = FaceModel::load(&model_file).unwrap();
     let mut reader = VideoReader::open(&video()).unwrap();
-    let frames: Vec<_> = (0..4)
+    let frames: Vec<_> = (0..5)
         .map(|_| reader.read_gray().unwrap().unwrap())
         .collect();
     let mut b0 = [0.0; N_STATE];
     b0[5] = 4.5;
     let (w, h) = (frames[0].width, frames[0].height);
+    let camera = Camera::for_image(w, h);
     let tracker = Tracker::train(
         &model,
         &frames[0].view().unwrap(),
         &b0,
         &[],
-        Camera::for_image(w, h),
+        camera,
         TrackerConfig::default(),
     )
     .unwrap();
     let run = 0x5eed;
-    // The references before each frame: the trained ones, then each frame's update.
-    let mut previous: Vec<Vec<f32>> = tracker.sfis().iter().map(|s| s.x_ref.clone()).collect();
-    let mut stage = ReferenceUpdate::new(tracker, run);
-    let mut nan = b0;
-    nan[7] = f64::NAN;
-    let mut inf = b0;
-    inf[0] = f64::INFINITY;
-    let mut lost = 0;
-    for (seq, b) in [(1u64, nan), (2, b0), (3, inf)] {
-        let frame = FrameRef::new(run, seq, 0, frames[seq as usize].clone());
-        let out = stage.on_state(StateMsg::new(run, seq, b), &frame).unwrap();
-        let status = status_from_code(out.final_state.state.status).unwrap();
-        if b.iter().all(|v| v.is_finite()) {
-            assert_eq!(status, Status::Tracked, "frame {seq}");
-            assert!(out.references.iter().all(|r| r.header.len > 0));
-        } else {
-            assert_eq!(status, Status::Lost, "frame {seq}");
-            assert_eq!(
-                out.final_state.state.b, b0,
-                "frame {seq} keeps the previous state"
-            );
-            // A lost frame leaves the references as they were (and sends them whole, so
-            // that a restarted CCA stage can take them from any update).
-            for (r, p) in out.references.iter().zip(&previous) {
-                assert_eq!(r.header.len as usize, p.len(), "frame {seq}");
-                assert_eq!(&r.data[..], &p[..], "frame {seq} keeps the references");
+    let opts = SessionOptions {
+        reacquire: false,
+        ..SessionOptions::default()
+    };
+    let mut stage = ReferenceUpdate::new(&model, camera, TrackerConfig::default(), opts, run);
+    let frame = |seq: u64| FrameRef::new(run, seq, 0, frames[seq as usize].clone());
+    let f0 = stage.start(&frame(0), Some(tracker)).unwrap();
+    assert_eq!(
+        status_from_code(f0.final_state.state.status),
+        Some(Status::Init)
+    );
+    let seeded = |stage: &mut ReferenceUpdate, seq: u64| match stage.on_frame(&frame(seq)).unwrap()
+    {
+        FrameStep::Seed(s) => s,
+        FrameStep::Closed(_) => panic!("frame {seq}: a face is followed, it is seeded"),
+    };
+    // Frame 1 tracked at b0 (the seed), its references sent whole.
+    let seed = seeded(&mut stage, 1);
+    assert_eq!(seed.b, b0);
+    let out = stage.on_state(seed, &frame(1)).unwrap();
+    assert_eq!(
+        status_from_code(out.final_state.state.status),
+        Some(Status::Tracked)
+    );
+    assert_eq!(out.references.len(), 3);
+    assert!(out.references.iter().all(|r| r.header.len > 0));
+    // A state of another epoch than the seed's is refused.
+    let seed = seeded(&mut stage, 2);
+    let mut other = seed;
+    other.epoch = 7;
+    let err = stage.on_state(other, &frame(2)).unwrap_err().to_string();
+    assert!(
+        err.contains("state 2 of tracker 7, the frame was seeded with tracker 0"),
+        "{err}"
+    );
+    // Frame 2 comes back non-finite: lost, no estimate, no reference update.
+    let mut nan = seed;
+    nan.b[7] = f64::NAN;
+    let out = stage.on_state(nan, &frame(2)).unwrap();
+    assert_eq!(
+        status_from_code(out.final_state.state.status),
+        Some(Status::Lost)
+    );
+    assert!(out.final_state.state.b.iter().all(|v| v.is_nan()));
+    assert!(out.references.is_empty());
+    // The track ended: frames 3 and 4 are closed at once, lost, without a seed.
+    let mut lost = 1;
+    for seq in 3..5 {
+        match stage.on_frame(&frame(seq)).unwrap() {
+            FrameStep::Closed(out) => {
+                assert_eq!(
+                    status_from_code(out.final_state.state.status),
+                    Some(Status::Lost)
+                );
+                assert!(out.references.is_empty());
+                lost += 1;
             }
-            lost += 1;
+            FrameStep::Seed(_) => panic!("frame {seq} seeded after the track ended"),
         }
-        previous = out.references.iter().map(|r| r.data.to_vec()).collect();
     }
-    assert_eq!(lost, 2);
+    assert_eq!(lost, 3);
+    assert_eq!(stage.last_seq(), 4);
 }

@@ -17,9 +17,8 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-use common::{root, run_ok, start_run, tmp};
+use common::{root, rows_written, run_ok, stage_pid, start_run, tmp};
 use facetrack::io::states_csv::{read_states, StateRow};
-use facetrack::pipeline::ipc::RunId;
 
 /// Frames of the clip.
 const FRAMES: usize = 150;
@@ -55,36 +54,6 @@ fn run(graph: &Path, out: &Path, profile: Option<&Path>) -> std::process::Comman
     }
     c.current_dir(root());
     c
-}
-
-/// The pid of stage `stage`'s process in run `run` (from /proc: its command line has
-/// `--stage NAME` and `--run RUN`).
-fn stage_pid(run: RunId, stage: &str) -> Option<i32> {
-    let run = run.to_string();
-    for e in std::fs::read_dir("/proc").ok()?.flatten() {
-        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
-            continue;
-        };
-        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else {
-            continue;
-        };
-        let args: Vec<&[u8]> = cmd.split(|&b| b == 0).collect();
-        let has = |flag: &str, value: &str| {
-            args.windows(2)
-                .any(|w| w[0] == flag.as_bytes() && w[1] == value.as_bytes())
-        };
-        if has("--stage", stage) && has("--run", &run) {
-            return Some(pid);
-        }
-    }
-    None
-}
-
-/// Rows in `states.csv` so far (whole lines, header excluded).
-fn rows_written(states: &Path) -> usize {
-    std::fs::read(states)
-        .map(|b| b.iter().filter(|&&c| c == b'\n').count().saturating_sub(1))
-        .unwrap_or(0)
 }
 
 /// Starts `cmd`, waits until `out/states.csv` has [`KILL_AFTER`] rows, SIGKILLs stage

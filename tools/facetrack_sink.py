@@ -19,7 +19,7 @@ Payload layout (``#[repr(C)]``, 8-byte aligned, no implicit padding, 1144 bytes)
     StateMsg (240 bytes):
       u64 run_id; u64 seq;
       f64 b[15];            rx, ry, rz (radians), tx, ty, tz, 9 animation parameters
-      u32 status; u32 _pad0;
+      u32 status; u32 epoch;
       f64 residuals[3];     per-SFI RMS residuals
       u64 lineage[8];       CLOCK_MONOTONIC ns; slot 0 capture, 5 final, 6 sink
       u32 stage_iter; u32 _pad1;
@@ -99,7 +99,7 @@ class StateMsg(ctypes.Structure):
         ("seq", ctypes.c_uint64),
         ("b", ctypes.c_double * N_STATE),
         ("status", ctypes.c_uint32),
-        ("_pad0", ctypes.c_uint32),
+        ("epoch", ctypes.c_uint32),
         ("residuals", ctypes.c_double * N_SFI),
         ("lineage", ctypes.c_uint64 * N_LINEAGE),
         ("stage_iter", ctypes.c_uint32),
@@ -126,7 +126,7 @@ class FinalStateMsg(ctypes.Structure):
 def check_layout():
     """The ctypes layout must be the Rust one byte for byte."""
     expected = {
-        "run_id": 0, "seq": 8, "b": 16, "status": 136, "_pad0": 140,
+        "run_id": 0, "seq": 8, "b": 16, "status": 136, "epoch": 140,
         "residuals": 144, "lineage": 168, "stage_iter": 232, "_pad1": 236,
     }
     got = {name: getattr(StateMsg, name).offset for name in expected}

@@ -26,7 +26,7 @@ use crate::fit::auto::coarse_b0;
 use crate::frame::FrameView;
 use crate::io::states_csv::Status;
 use crate::model::{Camera, FaceModel, State, N_STATE, N_VERTICES};
-use crate::track::health::{judge, CutDetector, HealthConfig, LossReason};
+use crate::track::health::{judge, CutDetector, CutSnapshot, HealthConfig, LossReason};
 use crate::track::{PoseNoise, SplitMix, Tracker, TrackerConfig};
 use crate::video::detect::{DetectOptions, FaceDetector};
 use crate::warp::Normalisation;
@@ -119,6 +119,23 @@ pub struct Session {
     events: Vec<Event>,
     frames: u64,
     train_s: f64,
+    epoch: u32,
+}
+
+/// The part of a [`Session`] that a process taking it over needs besides its tracker
+/// (the pipeline's reference-update stage keeps it in its checkpoint).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionSnapshot {
+    /// Frames seen.
+    pub frames: u64,
+    /// [`Session::epoch`].
+    pub epoch: u32,
+    /// Whether a face was acquired once (the next acquisition is `reacquired`).
+    pub acquired: bool,
+    /// Whether a face is followed.
+    pub tracking: bool,
+    /// The cut detector's last frame.
+    pub cut: Option<CutSnapshot>,
 }
 
 impl std::fmt::Debug for Session {
@@ -155,6 +172,7 @@ impl Session {
             events: Vec::new(),
             frames: 0,
             train_s: 0.0,
+            epoch: 0,
         }
     }
 
@@ -205,6 +223,21 @@ impl Session {
         frame: &FrameView<'_>,
         pose_noise: Option<(&mut SplitMix, PoseNoise)>,
     ) -> Result<FrameOutcome, AppError> {
+        match self.begin(frame) {
+            Some(t) => {
+                let res = t.track_with(frame, pose_noise)?;
+                self.tracked(frame, res)
+            }
+            None => self.untracked(frame),
+        }
+    }
+
+    /// The first half of [`Session::step`] for a tracker that runs elsewhere (the
+    /// pipeline's stages): the frame is counted and compared with the previous one (a
+    /// shot cut ends the track). `Some`: the tracker that must track this frame, its
+    /// answer then goes to [`Session::tracked`]; `None`: no face is followed, the frame
+    /// goes to [`Session::untracked`].
+    pub fn begin(&mut self, frame: &FrameView<'_>) -> Option<&mut Tracker> {
         let seq = self.frames;
         self.frames += 1;
         if let Some(cut) = self.cuts.observe(frame) {
@@ -223,32 +256,93 @@ impl Session {
                 self.lose(seq, LossReason::Cut(cut));
             }
         }
-        if let Some(t) = self.tracker.as_mut() {
-            let res = t.track_with(frame, pose_noise)?;
-            let pts = t.project_vertices(&res.state);
-            let samples = t.sfis().iter().map(|s| s.x_ref.len()).sum();
-            match judge(
-                &self.opts.health,
-                &res,
-                &pts,
-                samples,
-                (frame.width(), frame.height()),
-            ) {
-                None => {
-                    return Ok(FrameOutcome {
-                        status: Status::Tracked,
-                        state: res.state,
-                        residuals: res.residuals,
-                        pts,
-                    })
-                }
-                Some(reason) => {
-                    self.tracker = None;
-                    self.lose(seq, reason);
-                }
+        self.tracker.as_mut()
+    }
+
+    /// The second half of [`Session::step`] on a tracked frame: `res` is the tracker's
+    /// answer ([`Tracker::track_with`], or [`Tracker::finish_frame`] after the
+    /// pipeline's stages). A trustworthy frame is `tracked`; otherwise the track ends and
+    /// the frame is searched ([`Session::untracked`]).
+    pub fn tracked(
+        &mut self,
+        frame: &FrameView<'_>,
+        res: crate::track::TrackResult,
+    ) -> Result<FrameOutcome, AppError> {
+        let seq = self.frames.saturating_sub(1);
+        let Some(t) = self.tracker.as_mut() else {
+            return Err(AppError::Other(format!(
+                "frame {seq}: a tracked answer while no face is followed"
+            )));
+        };
+        let pts = t.project_vertices(&res.state);
+        let samples = t.sfis().iter().map(|s| s.x_ref.len()).sum();
+        match judge(
+            &self.opts.health,
+            &res,
+            &pts,
+            samples,
+            (frame.width(), frame.height()),
+        ) {
+            None => Ok(FrameOutcome {
+                status: Status::Tracked,
+                state: res.state,
+                residuals: res.residuals,
+                pts,
+            }),
+            Some(reason) => {
+                self.tracker = None;
+                self.lose(seq, reason);
+                self.untracked(frame)
             }
         }
-        self.search(seq, frame)
+    }
+
+    /// The second half of [`Session::step`] on a frame without a tracker: the face
+    /// detector searches it (see the module documentation).
+    pub fn untracked(&mut self, frame: &FrameView<'_>) -> Result<FrameOutcome, AppError> {
+        self.search(self.frames.saturating_sub(1), frame)
+    }
+
+    /// How many trackers the session trained on a face it found (0 while it follows the
+    /// face of the initialisation, or none): a new number means a new tracker
+    /// ([`Session::tracker`]) to install where the tracking runs.
+    pub fn epoch(&self) -> u32 {
+        self.epoch
+    }
+
+    /// What a session that must be taken over by another process needs (with its
+    /// tracker): see [`Session::resume`].
+    pub fn snapshot(&self) -> SessionSnapshot {
+        SessionSnapshot {
+            frames: self.frames,
+            epoch: self.epoch,
+            acquired: self.acquired,
+            tracking: self.tracker.is_some(),
+            cut: self.cuts.snapshot(),
+        }
+    }
+
+    /// A session taken over from a [`Session::snapshot`], with the tracker it had
+    /// (required when the snapshot says it was tracking).
+    pub fn resume(
+        &mut self,
+        snap: SessionSnapshot,
+        tracker: Option<Tracker>,
+    ) -> Result<(), AppError> {
+        if snap.tracking != tracker.is_some() {
+            return Err(AppError::Other(format!(
+                "resuming after frame {}: the snapshot says tracking {}, a tracker was {}given",
+                snap.frames.saturating_sub(1),
+                snap.tracking,
+                if tracker.is_some() { "" } else { "not " }
+            )));
+        }
+        self.frames = snap.frames;
+        self.epoch = snap.epoch;
+        self.acquired = snap.acquired;
+        self.tracker = tracker;
+        self.cuts.restore(snap.cut);
+        Ok(())
     }
 
     /// The events so far, in frame order.
@@ -275,6 +369,12 @@ impl Session {
     /// The tracker of the face followed now, if any.
     pub fn tracker(&self) -> Option<&Tracker> {
         self.tracker.as_ref()
+    }
+
+    /// [`Session::tracker`], mutable (to close a frame tracked elsewhere with
+    /// [`Tracker::finish_frame`] before [`Session::tracked`]).
+    pub fn tracker_mut(&mut self) -> Option<&mut Tracker> {
+        self.tracker.as_mut()
     }
 
     fn lose(&mut self, frame: u64, reason: LossReason) {
@@ -335,6 +435,7 @@ impl Session {
             Status::Init
         };
         self.acquired = true;
+        self.epoch += 1;
         self.events.push(Event::Acquired {
             frame: seq,
             status: status.as_str(),

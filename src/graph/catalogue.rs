@@ -7,7 +7,7 @@
 //! | `patch-warp` | `frames: Frame`, `requests: State` (many) | `patches: Patch` | `model` Path |
 //! | `pose-cca`, `upper-face-cca`, `mouth-cca` | `state: State`, `patches: Patch`, `reference: RefUpdate` (optional) | `state: State`, `requests: State` | `model` Path, `init` Path (`auto`), `trained` Path, `iterations` Int (5) |
 //! | `pose-cca-fused`, `upper-face-cca-fused`, `mouth-cca-fused` | `state: State`, `frames: Frame`, `reference: RefUpdate` (optional) | `state: State` | as the unfused kinds |
-//! | `reference-update` | `state: State`, `frames: Frame` | `state: State`, `final: FinalState`, `reference: RefUpdate` | `model` Path, `alpha` Float (0.99) |
+//! | `reference-update` | `state: State`, `frames: Frame` | `state: State`, `final: FinalState`, `reference: RefUpdate` | `model` Path, `alpha` Float (0.99), `reacquire` Bool (true) |
 //! | `sink` | `final: FinalState`, `frames: Frame` (optional, for the overlay) | `final: FinalState` | `out` Path (required), `jsonl` Bool (false), `overlay` Bool (false) |
 
 use serde::{Deserialize, Serialize};
@@ -483,7 +483,8 @@ pub static KINDS: &[KindSpec] = &[
     KindSpec {
         name: "reference-update",
         doc: "updates every reference patch x_ref <- a*x_ref + (1-a)*W(b_t, Y_t) and \
-              closes the frame",
+              closes the frame; judges it (loss of track, shot cuts) and, with no face \
+              followed, searches the frame and trains a new tracker on a face it finds",
         ports: &[
             input("state", MessageType::State, "the state after the last SFI"),
             input(
@@ -513,6 +514,13 @@ pub static KINDS: &[KindSpec] = &[
                 },
                 ParamDefault::Float(0.99),
                 "reference forgetting factor a (1: never update)",
+            ),
+            param(
+                "reacquire",
+                ParamType::Bool,
+                ParamDefault::Bool(true),
+                "after a loss or a shot cut (and from frame 0 when it has no face), search \
+                 every frame for a face and track it (false: the first loss ends tracking)",
             ),
         ],
     },

@@ -3,7 +3,9 @@
 //! receives only.
 //!
 //! Start-up: the runner opens the capture, reads frame 0, and each CCA stage trains its
-//! own SFI on it ([`CcaStage::train`], the three in parallel). The capture keeps at most
+//! own SFI on it ([`CcaStage::train`], the three in parallel); with `init: auto` and no
+//! face on frame 0 none does, and the stages take the first tracker reference-update
+//! trains on a face it finds ([`MemAcquisitions`]). The capture keeps at most
 //! `max_in_flight` frames ahead of the final states coming back on its `done` input, as
 //! between processes. Then every stage runs until its primary input closes: the capture
 //! closes once the input has ended and every frame came back, the
@@ -17,6 +19,7 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use crossbeam_channel::{bounded, Receiver, Sender};
@@ -24,10 +27,11 @@ use thiserror::Error;
 
 use super::messages::{FinalStateMsg, StateMsg, LINEAGE_CAPTURE, LINEAGE_FINAL, LINEAGE_SINK};
 use super::stages::{
-    sfi_of_kind, Capture, CcaStage, FrameRef, Pacing, Patch, PatchWarp, Person, RefUpdate,
-    ReferenceUpdate, Sink, StageError,
+    sfi_of_kind, Capture, CcaStage, FrameRef, FrameStep, MemAcquisitions, Pacing, Patch, PatchWarp,
+    Person, RefUpdate, ReferenceUpdate, Sink, StageError,
 };
 use crate::app::initialise::{initialise, InitSource, InitialiseError};
+use crate::app::session::SessionOptions;
 use crate::graph::{StageSource, ValidGraph, Value};
 use crate::io::init::{Init, InitError};
 use crate::model::{FaceModel, ModelError};
@@ -232,7 +236,9 @@ impl Ports {
             stage: self.stage.clone(),
             port: port.to_string(),
             rx,
-            held: None,
+            held: std::collections::VecDeque::new(),
+            keep: 1,
+            ended: false,
         })
     }
 
@@ -253,12 +259,15 @@ impl Ports {
     }
 }
 
-/// A receiving end; for frames it keeps the last one received.
+/// A receiving end; for frames it keeps the last `keep` received.
 struct Inbox {
     stage: String,
     port: String,
     rx: Receiver<Msg>,
-    held: Option<FrameRef>,
+    held: std::collections::VecDeque<FrameRef>,
+    keep: usize,
+    /// Every sender is gone (frames taken by [`recv_keeping_frames`]).
+    ended: bool,
 }
 
 impl Inbox {
@@ -281,37 +290,73 @@ impl Inbox {
         self.rx.recv().ok()
     }
 
+    /// Keeps frame `f`, dropping the oldest beyond `keep`.
+    fn hold(&mut self, f: FrameRef) {
+        self.held.push_back(f);
+        while self.held.len() > self.keep.max(1) {
+            self.held.pop_front();
+        }
+    }
+
     /// Frame `seq`, skipping older frames; `None` when the input ended first.
     fn frame(&mut self, seq: u64) -> Result<Option<FrameRef>, PipelineError> {
         loop {
-            if let Some(f) = &self.held {
-                if f.header.seq == seq {
-                    return Ok(Some(f.clone()));
-                }
-                if f.header.seq > seq {
-                    return Err(self.protocol(format!(
-                        "frame {seq} wanted, frame {} already received",
-                        f.header.seq
-                    )));
-                }
+            if let Some(f) = self.held.iter().find(|f| f.header.seq == seq) {
+                return Ok(Some(f.clone()));
+            }
+            if let Some(f) = self.held.back().filter(|f| f.header.seq > seq) {
+                return Err(self.protocol(format!(
+                    "frame {seq} wanted, frame {} already received",
+                    f.header.seq
+                )));
             }
             match self.recv() {
-                Some(Msg::Frame(f)) => self.held = Some(f),
+                Some(Msg::Frame(f)) => self.hold(f),
                 Some(other) => return Err(self.protocol(format!("unexpected {other:?}"))),
                 None => return Ok(None),
             }
         }
     }
 
-    /// The next frame after the held one; `None` at the end of the input.
+    /// The next frame after the held ones; `None` at the end of the input.
     fn next_frame(&mut self) -> Result<Option<FrameRef>, PipelineError> {
         match self.recv() {
             Some(Msg::Frame(f)) => {
-                self.held = Some(f.clone());
+                self.hold(f.clone());
                 Ok(Some(f))
             }
             Some(other) => Err(self.protocol(format!("unexpected {other:?}"))),
             None => Ok(None),
+        }
+    }
+}
+
+/// The next message of `primary` (`None` once it is closed). Meanwhile the frames that
+/// arrive on `frames` are taken and held (the newest `keep`): a stage that needs only
+/// some frames (patch-warp and the fused CCA stages skip those reference-update
+/// searches without tracking) never leaves the capture blocked on a full channel.
+fn recv_keeping_frames(
+    primary: &Inbox,
+    frames: Option<&mut Inbox>,
+) -> Result<Option<Msg>, PipelineError> {
+    let Some(frames) = frames else {
+        return Ok(primary.recv());
+    };
+    loop {
+        if frames.ended {
+            return Ok(primary.recv());
+        }
+        let mut sel = crossbeam_channel::Select::new();
+        let a = sel.recv(&primary.rx);
+        let _b = sel.recv(&frames.rx);
+        let op = sel.select();
+        if op.index() == a {
+            return Ok(op.recv(&primary.rx).ok());
+        }
+        match op.recv(&frames.rx) {
+            Ok(Msg::Frame(f)) => frames.hold(f),
+            Ok(other) => return Err(frames.protocol(format!("unexpected {other:?}"))),
+            Err(_) => frames.ended = true,
         }
     }
 }
@@ -423,7 +468,19 @@ fn capture_body(mut cap: Capture, window: u64) -> Body {
     })
 }
 
-fn cca_body(mut stage: CcaStage, fused: bool) -> Body {
+/// What a CCA stage thread needs to follow the epochs of its states: the trackers
+/// reference-update publishes, and what to build its stage from.
+struct Follow {
+    k: usize,
+    acquisitions: Arc<MemAcquisitions>,
+    model: FaceModel,
+    config: TrackerConfig,
+    run_id: u64,
+}
+
+/// `stage` is `None` when frame 0 had no face: the stage comes with the first state, of
+/// the first tracker reference-update trained.
+fn cca_body(mut stage: Option<CcaStage>, fused: bool, follow: Follow, window: u64) -> Body {
     Box::new(move |mut ports: Ports| {
         let mut st = Stats::default();
         let states = required_input(&mut ports, "state")?;
@@ -438,14 +495,30 @@ fn cca_body(mut stage: CcaStage, fused: bool) -> Body {
         } else {
             Some(required_input(&mut ports, "patches")?)
         };
-        let sfi = stage.sfi();
-        while let Some(msg) = states.recv() {
+        if let Some(f) = frames.as_mut() {
+            f.keep = window as usize + 1;
+        }
+        let sfi = follow.k;
+        while let Some(msg) = recv_keeping_frames(&states, frames.as_mut())? {
             let Msg::State(state) = msg else {
                 return Err(states.protocol(format!("unexpected {msg:?}")));
             };
+            let stage = CcaStage::follow(
+                &mut stage,
+                follow.k,
+                &state,
+                Some(follow.acquisitions.as_ref()),
+                &follow.model,
+                &follow.config,
+                follow.run_id,
+                false,
+            )
+            .map_err(stage_err(&ports.stage))?;
             if let Some(refs) = references.as_mut() {
                 while stage.reference_needed(state.seq).is_some() {
                     match refs.recv() {
+                        // Updates of the tracker before a re-acquisition are skipped.
+                        Some(Msg::Ref(r)) if stage.has_reference(r.header.seq) => {}
                         Some(Msg::Ref(r)) => {
                             stage.on_reference(&r).map_err(stage_err(&ports.stage))?
                         }
@@ -454,7 +527,7 @@ fn cca_body(mut stage: CcaStage, fused: bool) -> Body {
                     }
                 }
             } else {
-                // Without a reference link the frame-0 reference is kept.
+                // Without a reference link the trained reference is kept.
                 while let Some(seq) = stage.reference_needed(state.seq) {
                     stage
                         .on_reference(&RefUpdate {
@@ -510,12 +583,13 @@ fn cca_body(mut stage: CcaStage, fused: bool) -> Body {
     })
 }
 
-fn patch_warp_body(mut pw: PatchWarp) -> Body {
+fn patch_warp_body(mut pw: PatchWarp, window: u64) -> Body {
     Box::new(move |mut ports: Ports| {
         let mut st = Stats::default();
         let requests = required_input(&mut ports, "requests")?;
         let mut frames = required_input(&mut ports, "frames")?;
-        while let Some(msg) = requests.recv() {
+        frames.keep = window as usize + 1;
+        while let Some(msg) = recv_keeping_frames(&requests, Some(&mut frames))? {
             let Msg::Request { sfi, state } = msg else {
                 return Err(requests.protocol(format!("unexpected {msg:?}")));
             };
@@ -531,27 +605,21 @@ fn patch_warp_body(mut pw: PatchWarp) -> Body {
     })
 }
 
-fn reference_update_body(mut ru: ReferenceUpdate, frame0: FrameRef) -> Body {
+/// `tracker0`: the initialisation's tracker (with the frame-0 references), `None` when
+/// frame 0 had no face.
+fn reference_update_body(
+    mut ru: ReferenceUpdate,
+    frame0: FrameRef,
+    tracker0: Option<crate::track::Tracker>,
+) -> Body {
     Box::new(move |mut ports: Ports| {
         let mut st = Stats::default();
         let states = required_input(&mut ports, "state")?;
         let mut frames = required_input(&mut ports, "frames")?;
-        let init = ru.init_final(&frame0.header);
-        ports.send("final", Msg::Final(Box::new(init)))?;
-        let mut current = frames.next_frame()?;
-        while let Some(frame) = current {
-            let seed = ru.seed(&frame.header).map_err(stage_err(&ports.stage))?;
-            ports.send("state", Msg::State(seed))?;
-            let state = match states.recv() {
-                Some(Msg::State(s)) => s,
-                Some(other) => return Err(states.protocol(format!("unexpected {other:?}"))),
-                None => return Err(states.closed()),
-            };
-            let frame = frames.frame(state.seq)?.ok_or_else(|| frames.closed())?;
-            let t = Instant::now();
-            let out = ru
-                .on_state(state, &frame)
-                .map_err(stage_err(&ports.stage))?;
+        let close = |out: super::stages::FrameOutputs,
+                     st: &mut Stats,
+                     ports: &Ports|
+         -> Result<(), PipelineError> {
             for r in out.references {
                 ports.send("reference", Msg::Ref(r))?;
             }
@@ -564,7 +632,33 @@ fn reference_update_body(mut ru: ReferenceUpdate, frame0: FrameRef) -> Body {
             if f.state.status == super::messages::status_code(crate::io::states_csv::Status::Lost) {
                 st.lost += 1;
             }
-            ports.send("final", Msg::Final(Box::new(f)))?;
+            ports.send("final", Msg::Final(Box::new(f)))
+        };
+        let out = ru
+            .start(&frame0, tracker0)
+            .map_err(stage_err(&ports.stage))?;
+        close(out, &mut st, &ports)?;
+        let mut current = frames.next_frame()?;
+        while let Some(frame) = current {
+            let t0 = Instant::now();
+            let (out, t) = match ru.on_frame(&frame).map_err(stage_err(&ports.stage))? {
+                FrameStep::Seed(seed) => {
+                    ports.send("state", Msg::State(seed))?;
+                    let state = match states.recv() {
+                        Some(Msg::State(s)) => s,
+                        Some(other) => return Err(states.protocol(format!("unexpected {other:?}"))),
+                        None => return Err(states.closed()),
+                    };
+                    let t = Instant::now();
+                    let out = ru
+                        .on_state(state, &frame)
+                        .map_err(stage_err(&ports.stage))?;
+                    (out, t)
+                }
+                // A frame without a face: searched (and maybe acquired) here.
+                FrameStep::Closed(out) => (out, t0),
+            };
+            close(out, &mut st, &ports)?;
             st.record(t);
             current = frames.next_frame()?;
         }
@@ -691,6 +785,34 @@ pub(crate) fn resolve_init(
         })
 }
 
+/// Whether reference-update looks for a face again after a loss or a cut, and on the
+/// next frames when frame 0 has none (`reacquire`, default true).
+pub(crate) fn reacquire_param(stage: &crate::graph::ValidStage) -> bool {
+    stage
+        .params
+        .get("reacquire")
+        .and_then(Value::as_bool)
+        .unwrap_or(true)
+}
+
+/// The tracker configuration of a CCA stage (its `iterations`).
+pub(crate) fn cca_config(stage: &crate::graph::ValidStage) -> TrackerConfig {
+    let mut c = TrackerConfig::default();
+    if let Some(n) = stage.params.get("iterations").and_then(Value::as_int) {
+        c.iterations = n.max(1) as usize;
+    }
+    c
+}
+
+/// The tracker configuration of reference-update (its `alpha`).
+pub(crate) fn reference_config(stage: &crate::graph::ValidStage) -> TrackerConfig {
+    let mut c = TrackerConfig::default();
+    if let Some(a) = stage.params.get("alpha").and_then(Value::as_f64) {
+        c.alpha = a;
+    }
+    c
+}
+
 fn run_id() -> u64 {
     super::messages::monotonic_ns() ^ ((std::process::id() as u64) << 40)
 }
@@ -805,91 +927,119 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
             source: StageError::Protocol(format!("{}: the video has no frames", input.display())),
         })?;
 
-    // The state of frame 0, once for every stage.
+    // The state of frame 0, once for every stage. With `auto` and no face on frame 0,
+    // reference-update searches the next frames and trains on the first face it finds.
     let view0 = frame0.view().map_err(|e| PipelineError::Stage {
         stage: cap_stage.name.clone(),
         source: e.into(),
     })?;
     let first = &graph.stages[cca[0].0];
-    let init = resolve_init(
+    let ref_stage = &graph.stages[ref_i];
+    let reacquire = reacquire_param(ref_stage);
+    let loads = cca
+        .iter()
+        .any(|(i, _)| str_param(&graph.stages[*i].params, "trained").is_some());
+    let init = match resolve_init(
         &first.name,
         &cca[0].1,
         &stage_model(&first.name, &first.params, &mut models)?,
         &view0,
         &input.display().to_string(),
-    )?;
+    ) {
+        Ok(init) => Some(init),
+        Err(PipelineError::Initialise { source, .. })
+            if matches!(*source, InitialiseError::NoFace { .. }) && reacquire && !loads =>
+        {
+            None
+        }
+        Err(e) => return Err(e),
+    };
+    let (width, height) = (frame0.header.width as usize, frame0.header.height as usize);
 
     // Train every SFI on frame 0, in parallel.
     let t_train = Instant::now();
-    let mut people = Vec::new();
+    let mut cca_models = Vec::new();
     let mut configs = Vec::new();
     for (i, _) in &cca {
         let s = &graph.stages[*i];
-        let model = stage_model(&s.name, &s.params, &mut models)?;
-        people.push(Person::new(
-            model,
-            init.clone(),
-            frame0.header.width as usize,
-            frame0.header.height as usize,
-        ));
-        let mut c = TrackerConfig::default();
-        if let Some(n) = s.params.get("iterations").and_then(Value::as_int) {
-            c.iterations = n.max(1) as usize;
-        }
-        configs.push(c);
+        cca_models.push(stage_model(&s.name, &s.params, &mut models)?);
+        configs.push(cca_config(s));
     }
-    let trained: Vec<Result<CcaStage, PipelineError>> = std::thread::scope(|scope| {
-        let handles: Vec<_> = (0..3)
-            .map(|k| {
-                let (person, config, view0) = (&people[k], configs[k].clone(), &view0);
-                let stage = &graph.stages[cca[k].0];
-                let name = stage.name.clone();
-                let trained = str_param(&stage.params, "trained").map(PathBuf::from);
-                scope.spawn(move || {
-                    match trained {
-                        // A saved model instead of training (its frame-0 references too).
-                        Some(path) => CcaStage::load(k, person, config, &path, run_id),
-                        None => CcaStage::train(k, person, view0, config, run_id),
-                    }
-                    .map_err(stage_err(&name))
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .zip(&cca)
-            .map(|(h, (i, _))| {
-                h.join().unwrap_or_else(|_| {
-                    Err(PipelineError::Panicked {
-                        stage: graph.stages[*i].name.clone(),
-                    })
-                })
-            })
+    let people: Option<Vec<Person>> = init.as_ref().map(|init| {
+        cca_models
+            .iter()
+            .map(|m| Person::new(m.clone(), init.clone(), width, height))
             .collect()
     });
-    let cca_stages: Vec<CcaStage> = trained.into_iter().collect::<Result<_, _>>()?;
+    let cca_stages: Vec<Option<CcaStage>> = match &people {
+        None => vec![None, None, None],
+        Some(people) => {
+            let trained: Vec<Result<CcaStage, PipelineError>> = std::thread::scope(|scope| {
+                let handles: Vec<_> = (0..3)
+                    .map(|k| {
+                        let (person, config, view0) = (&people[k], configs[k].clone(), &view0);
+                        let stage = &graph.stages[cca[k].0];
+                        let name = stage.name.clone();
+                        let trained = str_param(&stage.params, "trained").map(PathBuf::from);
+                        scope.spawn(move || {
+                            match trained {
+                                // A saved model instead of training (its frame-0 references too).
+                                Some(path) => CcaStage::load(k, person, config, &path, run_id),
+                                None => CcaStage::train(k, person, view0, config, run_id),
+                            }
+                            .map_err(stage_err(&name))
+                        })
+                    })
+                    .collect();
+                handles
+                    .into_iter()
+                    .zip(&cca)
+                    .map(|(h, (i, _))| {
+                        h.join().unwrap_or_else(|_| {
+                            Err(PipelineError::Panicked {
+                                stage: graph.stages[*i].name.clone(),
+                            })
+                        })
+                    })
+                    .collect()
+            });
+            trained
+                .into_iter()
+                .map(|r| r.map(Some))
+                .collect::<Result<_, _>>()?
+        }
+    };
     let train_s = t_train.elapsed().as_secs_f64();
-    let person = &people[0];
+    let person = people.as_ref().map(|p| &p[0]);
+    let camera = person
+        .map(|p| p.camera)
+        .unwrap_or_else(|| crate::model::Camera::for_image(width, height));
+    let acquisitions = Arc::new(MemAcquisitions::default());
 
     // Reference update, patch-warp and sink over the same person.
-    let ref_stage = &graph.stages[ref_i];
-    let mut ref_config = TrackerConfig::default();
-    if let Some(a) = ref_stage.params.get("alpha").and_then(Value::as_f64) {
-        ref_config.alpha = a;
-    }
-    let ref_person = Person {
-        model: stage_model(&ref_stage.name, &ref_stage.params, &mut models)?,
-        ..person.clone()
+    let ref_config = reference_config(ref_stage);
+    let ref_model = stage_model(&ref_stage.name, &ref_stage.params, &mut models)?;
+    let ru_tracker = match person {
+        Some(person) => Some(
+            Person {
+                model: ref_model.clone(),
+                ..person.clone()
+            }
+            .tracker(
+                ref_config.clone(),
+                cca_stages
+                    .iter()
+                    .flatten()
+                    .map(|c| c.trained().clone())
+                    .collect(),
+            )
+            .map_err(|e| PipelineError::Stage {
+                stage: ref_stage.name.clone(),
+                source: e.into(),
+            })?,
+        ),
+        None => None,
     };
-    let ru_tracker = ref_person
-        .tracker(
-            ref_config,
-            cca_stages.iter().map(|c| c.trained().clone()).collect(),
-        )
-        .map_err(|e| PipelineError::Stage {
-            stage: ref_stage.name.clone(),
-            source: e.into(),
-        })?;
     let sink_stage = &graph.stages[sink_i];
     let out = PathBuf::from(str_param(&sink_stage.params, "out").unwrap_or_default());
     let jsonl = sink_stage
@@ -897,12 +1047,23 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
         .get("jsonl")
         .and_then(Value::as_bool)
         .unwrap_or(false);
-    let mut sink =
-        Sink::create(&out, jsonl, Some(ru_tracker.clone())).map_err(stage_err(&sink_stage.name))?;
+    let mut sink = Sink::create(&out, jsonl, ru_tracker.clone())
+        .map_err(stage_err(&sink_stage.name))?
+        .with_acquisitions(acquisitions.clone(), ref_model.clone());
     if sink_overlay(graph, sink_stage).map_err(stage_err(&sink_stage.name))? {
-        sink = sink.with_overlay(capture_fps(graph), ref_person.model.faces());
+        sink = sink.with_overlay(capture_fps(graph), ref_model.faces());
     }
-    let ru = ReferenceUpdate::new(ru_tracker, run_id);
+    let ru = ReferenceUpdate::new(
+        &ref_model,
+        camera,
+        ref_config,
+        SessionOptions {
+            reacquire,
+            ..SessionOptions::default()
+        },
+        run_id,
+    )
+    .with_acquisitions(acquisitions.clone());
 
     let mut bodies: Vec<Option<Body>> = (0..graph.stages.len()).map(|_| None).collect();
     let window = cap_stage
@@ -912,26 +1073,35 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
         .unwrap_or(1)
         .max(1) as u64;
     bodies[capture_i] = Some(capture_body(capture, window));
-    bodies[ref_i] = Some(reference_update_body(ru, frame0.clone()));
+    bodies[ref_i] = Some(reference_update_body(ru, frame0.clone(), ru_tracker));
     bodies[sink_i] = Some(sink_body(
         sink,
         opts.final_subscriber.clone(),
         frame0.clone(),
     ));
-    for ((i, _), stage) in cca.iter().zip(cca_stages) {
+    for (k, ((i, _), stage)) in cca.iter().zip(cca_stages).enumerate() {
         let fused = graph.stages[*i].kind_name().ends_with("-fused");
-        bodies[*i] = Some(cca_body(stage, fused));
+        let follow = Follow {
+            k,
+            acquisitions: acquisitions.clone(),
+            model: cca_models[k].clone(),
+            config: configs[k].clone(),
+            run_id,
+        };
+        bodies[*i] = Some(cca_body(stage, fused, follow, window));
     }
     if let Some(pws) = by_kind.get("patch-warp") {
         for &i in pws {
             let s = &graph.stages[i];
-            let p = Person {
-                model: stage_model(&s.name, &s.params, &mut models)?,
-                ..person.clone()
-            };
-            let pw =
-                PatchWarp::new(&p, TrackerConfig::default(), run_id).map_err(stage_err(&s.name))?;
-            bodies[i] = Some(patch_warp_body(pw));
+            let model = stage_model(&s.name, &s.params, &mut models)?;
+            let p = person.map(|p| Person {
+                model: model.clone(),
+                ..p.clone()
+            });
+            let pw = PatchWarp::new(&model, p.as_ref(), TrackerConfig::default(), run_id)
+                .map_err(stage_err(&s.name))?
+                .with_acquisitions(acquisitions.clone());
+            bodies[i] = Some(patch_warp_body(pw, window));
         }
     }
 

@@ -452,23 +452,15 @@ pub fn launch(graph_path: &Path, opts: &LaunchOptions) -> Result<LaunchReport, L
                 .join(", ")
         );
     }
-    // A run with restartable stages keeps what a restarted process needs here, and
-    // every stage its heartbeat for the stall check.
-    let run_dir = if graph
-        .stages
-        .iter()
-        .any(|s| s.restart.restarts() || s.restart.stall_ms > 0)
-    {
-        let dir = recovery::run_dir_for(run);
-        std::fs::create_dir_all(&dir).map_err(|source| LaunchError::Spawn {
-            stage: "launcher".into(),
-            path: dir.clone(),
-            source,
-        })?;
-        Some(dir)
-    } else {
-        None
-    };
+    // The run folder: what a restarted process needs, every stage's heartbeat for the
+    // stall check, and the trackers reference-update trains on faces it finds again.
+    let dir = recovery::run_dir_for(run);
+    std::fs::create_dir_all(&dir).map_err(|source| LaunchError::Spawn {
+        stage: "launcher".into(),
+        path: dir.clone(),
+        source,
+    })?;
+    let run_dir = Some(dir);
     let result = supervise(
         graph_path, &graph, opts, &stage_dir, run, &node, capture, sink, &run_dir,
     );

@@ -43,8 +43,25 @@
 //! CCA stage of that SFI, which replaces its reference with it before it corrects frame
 //! `t + 1` (a stage about to process state `seq = n` first waits for the update of
 //! `seq = n − 1`, for `n ≥ 2`). Sending the result rather than `x̂` keeps the visibility
-//! mask in one place and the references bit-identical to the library's. A lost frame
-//! has no reference update: its message has `len = 0` and only keeps that order.
+//! mask in one place and the references bit-identical to the library's. A `lost` frame
+//! has no reference update (no face is followed after it).
+//!
+//! # Re-acquisition
+//!
+//! Reference-update runs the clip's [`crate::app::session::Session`], as `facetrack
+//! track` does: it compares each frame with the previous one (a shot cut ends the
+//! track), judges each tracked frame (a loss ends it), and while no face is followed it
+//! does not seed the frame but searches it for a face and closes it itself (`lost`, or,
+//! with a face, trained on at the detected b0: `init` or `reacquired`). Each tracker it
+//! trains is an *epoch* ([`StateMsg::epoch`], 1, 2, …; 0 is the tracker the CCA stages
+//! trained on frame 0 from the initialisation): it is published before the first state
+//! of the epoch is sent ([`crate::pipeline::stages::Acquisitions`]: a trained-model file
+//! in the run folder between processes), and every stage that meets a state of a new
+//! epoch (a CCA stage, patch-warp for a request, the sink in process) fetches it first. A
+//! CCA stage then takes its SFI's G and x_ref from it and needs the reference update of
+//! the acquisition frame next (reference-update sends one after it, the trained x_ref).
+//! When frame 0 has no face, the CCA stages and patch-warp start without a person and
+//! wait for the first epoch.
 
 use iceoryx2::prelude::ZeroCopySend;
 use thiserror::Error;
@@ -241,8 +258,10 @@ pub struct StateMsg {
     pub b: [f64; N_STATE],
     /// Status code ([`status_code`]).
     pub status: u32,
-    /// Explicit padding, zero.
-    pub _pad0: u32,
+    /// The tracker the state belongs to: 0 for the one trained on frame 0 from the
+    /// initialisation, `n` for the n-th one reference-update trained on a face it found
+    /// (see "Re-acquisition" in the module documentation).
+    pub epoch: u32,
     /// Per-SFI RMS residuals at the final state (0 until reference-update).
     pub residuals: [f64; N_SFI],
     /// `CLOCK_MONOTONIC` ns stamps, see the module documentation.
@@ -262,7 +281,7 @@ impl StateMsg {
             seq,
             b,
             status: status_code(Status::Tracked),
-            _pad0: 0,
+            epoch: 0,
             residuals: [0.0; N_SFI],
             lineage: [0; N_LINEAGE],
             stage_iter: 0,

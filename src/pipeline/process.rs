@@ -47,7 +47,8 @@ use std::str::FromStr;
 use thiserror::Error;
 
 use super::inprocess::{
-    capture_fps, init_source, resolve_init, sink_overlay, stage_model, str_param, PipelineError,
+    capture_fps, init_source, reacquire_param, resolve_init, sink_overlay, stage_model, str_param,
+    PipelineError,
 };
 use super::ipc::{
     FrameMeta, FrameSubscriber, IpcError, IpcNode, Message, PixelFormat as WirePixelFormat,
@@ -60,10 +61,11 @@ use super::messages::{
 use super::profile::{ProfileError, Recorder, StageProfile};
 use super::recovery::{self, Checkpoint, PersonFile, RecoveryError};
 use super::stages::{
-    sfi_of_kind, Capture, CcaStage, FrameInput, Pacing, PatchWarp, Person, ReferenceUpdate, Sink,
-    StageError,
+    sfi_of_kind, Acquisitions, Capture, CcaStage, DirAcquisitions, FrameInput, FrameStep, Pacing,
+    PatchWarp, Person, ReferenceUpdate, Sink, StageError,
 };
-use crate::app::initialise::InitSource;
+use crate::app::initialise::{InitSource, InitialiseError};
+use crate::app::session::SessionOptions;
 use crate::graph::{GraphError, StageSource, ValidGraph, ValidStage, Value};
 use crate::model::FaceModel;
 use crate::track::{Tracker, TrackerConfig};
@@ -353,6 +355,26 @@ impl CustomStage {
     }
 }
 
+/// What frame 0 gave a model-side stage: the person, or none when frame 0 had no face
+/// (the first face then comes from reference-update, [`Acquisitions`]), with this stage's
+/// model and the frame size.
+struct Frame0Person {
+    person: Option<Person>,
+    model: FaceModel,
+    width: usize,
+    height: usize,
+}
+
+impl Frame0Person {
+    /// The camera: the person's, or the default for the frame size.
+    fn camera(&self) -> crate::model::Camera {
+        self.person
+            .as_ref()
+            .map(|p| p.camera)
+            .unwrap_or_else(|| crate::model::Camera::for_image(self.width, self.height))
+    }
+}
+
 /// What every stage body needs.
 struct Ctx<'a> {
     graph: &'a ValidGraph,
@@ -476,7 +498,7 @@ impl Ctx<'_> {
     }
 
     /// The person kept in the run folder by this stage's earlier process, if any.
-    fn kept_person(&self) -> Result<Option<Person>, ProcessError> {
+    fn kept_person(&self) -> Result<Option<Frame0Person>, ProcessError> {
         let Some(dir) = self.run_dir.as_ref().filter(|_| self.restart > 0) else {
             return Ok(None);
         };
@@ -485,7 +507,31 @@ impl Ctx<'_> {
         };
         let mut models = std::collections::HashMap::new();
         let model = stage_model(&self.stage.name, &self.stage.params, &mut models)?;
-        Ok(Some(Person::new(model, p.init, p.width, p.height)))
+        Ok(Some(Frame0Person {
+            person: p
+                .init
+                .map(|init| Person::new(model.clone(), init, p.width, p.height)),
+            model,
+            width: p.width,
+            height: p.height,
+        }))
+    }
+
+    /// The acquisitions of the run (the trackers reference-update trains on faces it
+    /// finds), in the run folder.
+    fn acquisitions(&self) -> Option<std::sync::Arc<dyn Acquisitions>> {
+        self.run_dir.as_ref().map(|d| {
+            std::sync::Arc::new(DirAcquisitions::new(d)) as std::sync::Arc<dyn Acquisitions>
+        })
+    }
+
+    /// Whether reference-update looks for a face again (its `reacquire`).
+    fn reacquires(&self) -> bool {
+        self.graph
+            .stages
+            .iter()
+            .filter(|s| s.kind_name() == "reference-update")
+            .all(reacquire_param)
     }
 
     fn publisher<T: Message>(&self, port: &str) -> Result<Publisher<T>, ProcessError> {
@@ -563,34 +609,47 @@ impl Ctx<'_> {
     }
 
     /// The person the graph tracks: the init file of its CCA stages (all the same) and
-    /// the model of this stage, with the camera for frames of `width`×`height`.
-    fn person(&self, frame0: &super::ipc::Frame) -> Result<Person, ProcessError> {
+    /// the model of this stage, with the camera for frames of `width`×`height`. No
+    /// person when the initialisation is `auto`, frame 0 has no face and reference-update
+    /// looks for one on the next frames (as `facetrack track` does).
+    fn person(&self, frame0: &super::ipc::Frame) -> Result<Frame0Person, ProcessError> {
         let mut models = std::collections::HashMap::new();
         let model = stage_model(&self.stage.name, &self.stage.params, &mut models)?;
         let view0 = frame0.checked_view().map_err(StageError::from)?;
         let source = self.graph_init()?;
         // Every stage process finds the same state: the same frame, the same code.
-        let init = resolve_init(
+        let init = match resolve_init(
             &self.stage.name,
             &source,
             &model,
             &view0,
             &self.input_name(),
-        )?;
+        ) {
+            Ok(init) => Some(init),
+            Err(PipelineError::Initialise { source, .. })
+                if matches!(*source, InitialiseError::NoFace { .. })
+                    && self.reacquires()
+                    && self.trained_file().is_none() =>
+            {
+                None
+            }
+            Err(e) => return Err(e.into()),
+        };
+        let (width, height) = (frame0.width() as usize, frame0.height() as usize);
         if let Some(dir) = self.run_dir.as_ref().filter(|_| self.restartable()) {
             let kept = PersonFile {
                 init: init.clone(),
-                width: frame0.width() as usize,
-                height: frame0.height() as usize,
+                width,
+                height,
             };
             recovery::save_person(dir, self.name(), &kept)?;
         }
-        Ok(Person::new(
+        Ok(Frame0Person {
+            person: init.map(|init| Person::new(model.clone(), init, width, height)),
             model,
-            init,
-            frame0.width() as usize,
-            frame0.height() as usize,
-        ))
+            width,
+            height,
+        })
     }
 
     /// The capture's input, for messages.
@@ -1038,7 +1097,7 @@ fn patch_warp(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError
         return Ok(rec);
     };
     rec.count_received(1);
-    let person = match kept {
+    let f0 = match kept {
         Some(p) => p,
         None => {
             // A restarted process that did not keep the person yet: frame 0 is still in
@@ -1051,7 +1110,15 @@ fn patch_warp(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError
             ctx.person(&held)?
         }
     };
-    let mut pw = PatchWarp::new(&person, TrackerConfig::default(), ctx.run.0)?;
+    let mut pw = PatchWarp::new(
+        &f0.model,
+        f0.person.as_ref(),
+        TrackerConfig::default(),
+        ctx.run.0,
+    )?;
+    if let Some(a) = ctx.acquisitions() {
+        pw = pw.with_acquisitions(a);
+    }
     let mut out = PatchMsg::zeroed();
     let mut stale = 0u64;
     'serve: loop {
@@ -1154,13 +1221,14 @@ fn cca(ctx: &Ctx<'_>, mut rec: Recorder, fused: bool) -> Result<Recorder, Proces
     } else {
         None
     };
-    // A restarted stage that kept its training needs no frame 0.
+    // A restarted stage that kept its training (or that frame 0 had no face) needs no
+    // frame 0.
     let trained_file = ctx
         .run_dir
         .as_ref()
         .map(|d| recovery::trained_path(d, ctx.name()));
     let kept = match (&trained_file, ctx.kept_person()?) {
-        (Some(path), Some(person)) if path.is_file() => Some((path.clone(), person)),
+        (Some(path), Some(f0)) if path.is_file() || f0.person.is_none() => Some((path.clone(), f0)),
         _ => None,
     };
     let training = if fused || kept.is_some() {
@@ -1202,11 +1270,20 @@ fn cca(ctx: &Ctx<'_>, mut rec: Recorder, fused: bool) -> Result<Recorder, Proces
     ctx.ready();
 
     let mut held = None;
-    let mut stage = match kept {
-        Some((path, person)) => {
-            println!("rejoining with the SFI trained by the earlier process");
-            CcaStage::rejoin(k, &person, ctx.config(), &path, ctx.run.0)?
-        }
+    let config = ctx.config();
+    let acquisitions = ctx.acquisitions();
+    let (mut stage, model) = match kept {
+        Some((path, f0)) => match &f0.person {
+            Some(person) => {
+                println!("rejoining with the SFI trained by the earlier process");
+                let s = CcaStage::rejoin(k, person, config.clone(), &path, ctx.run.0)?;
+                (Some(s), f0.model)
+            }
+            None => {
+                println!("rejoining: frame 0 had no face, the tracker comes with the states");
+                (None, f0.model)
+            }
+        },
         None => {
             // Frame 0 (a restarted process waits for it: the capture keeps it in flight
             // until frame 1 is finished).
@@ -1221,23 +1298,31 @@ fn cca(ctx: &Ctx<'_>, mut rec: Recorder, fused: bool) -> Result<Recorder, Proces
             let Some(frame0) = ctx.frame0(input, waiter, &mut rec)? else {
                 return Ok(rec);
             };
-            let person = ctx.person(&frame0)?;
-            let view0 = frame0.checked_view().map_err(StageError::from)?;
-            let mut stage = match str_of(&ctx.stage.params, "trained") {
-                Some(path) => CcaStage::load(k, &person, ctx.config(), Path::new(path), ctx.run.0)?,
-                None => CcaStage::train(k, &person, &view0, ctx.config(), ctx.run.0)?,
+            let f0 = ctx.person(&frame0)?;
+            let stage = match &f0.person {
+                Some(person) => {
+                    let view0 = frame0.checked_view().map_err(StageError::from)?;
+                    let mut stage = match str_of(&ctx.stage.params, "trained") {
+                        Some(path) => {
+                            CcaStage::load(k, person, config.clone(), Path::new(path), ctx.run.0)?
+                        }
+                        None => CcaStage::train(k, person, &view0, config.clone(), ctx.run.0)?,
+                    };
+                    if let Some(path) = trained_file.as_ref().filter(|_| ctx.restartable()) {
+                        stage.save(path)?;
+                    }
+                    if ctx.restart > 0 {
+                        stage.set_rejoining();
+                    }
+                    Some(stage)
+                }
+                None => None,
             };
-            if let Some(path) = trained_file.as_ref().filter(|_| ctx.restartable()) {
-                stage.save(path)?;
-            }
-            if ctx.restart > 0 {
-                stage.set_rejoining();
-            }
             // An unfused stage needed frame 0 only: stop reading frames.
             if fused {
                 held = Some(frame0);
             }
-            stage
+            (stage, f0.model)
         }
     };
     drop((t1, t2, t3));
@@ -1245,8 +1330,28 @@ fn cca(ctx: &Ctx<'_>, mut rec: Recorder, fused: bool) -> Result<Recorder, Proces
     while let Some((state, wait_ns)) = ctx.next(&states, &w_state, "a state")? {
         rec.count_received(1);
         // A state sent again after a restart, already handled.
-        if stage.is_stale(state.seq) {
+        if stage.as_ref().is_some_and(|s| s.is_stale(state.seq)) {
             continue;
+        }
+        // The state's tracker: a face reference-update found again, or the first face.
+        let was = stage.as_ref().map(CcaStage::epoch);
+        let stage = CcaStage::follow(
+            &mut stage,
+            k,
+            &state,
+            acquisitions.as_deref(),
+            &model,
+            &config,
+            ctx.run.0,
+            ctx.restart > 0,
+        )?;
+        if was != Some(state.epoch) {
+            println!(
+                "frame {}: tracking with tracker {} (trained by reference-update on frame {})",
+                state.seq,
+                state.epoch,
+                state.seq.saturating_sub(1)
+            );
         }
         if let Some(h) = hop_ns(&state.lineage) {
             rec.record_hop(&state_link, h);
@@ -1375,120 +1480,175 @@ fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, Proces
         .map(|d| recovery::checkpoint_path(d, ctx.name()));
     let kept = match (&ckpt_path, ctx.restart > 0) {
         (Some(path), true) => match (Checkpoint::read(path)?, ctx.kept_person()?) {
-            (Some((_, bytes)), Some(person)) => {
-                Some((recovery::ReferenceCheckpoint::decode(&bytes, path)?, person))
+            (Some((_, bytes)), Some(f0)) => {
+                Some((recovery::ReferenceCheckpoint::decode(&bytes, path)?, f0))
             }
             _ => None,
         },
         _ => None,
     };
-    // Opened once the references' sizes are known: room for them and `keep` finals.
-    let open_ckpt = |ru: &ReferenceUpdate| -> Result<Option<Checkpoint>, ProcessError> {
+    let acquisitions = ctx.acquisitions();
+    let opts = SessionOptions {
+        reacquire: reacquire_param(ctx.stage),
+        ..SessionOptions::default()
+    };
+    let new_ru = |f0: &Frame0Person| {
+        let mut ru = ReferenceUpdate::new(
+            &f0.model,
+            f0.camera(),
+            config.clone(),
+            opts.clone(),
+            ctx.run.0,
+        );
+        if let Some(a) = &acquisitions {
+            ru = ru.with_acquisitions(a.clone());
+        }
+        ru
+    };
+    // Opened once the frame size is known: room for the references, `keep` finals and
+    // the cut detector's frame.
+    let open_ckpt = |f0: &Frame0Person| -> Result<Option<Checkpoint>, ProcessError> {
         ckpt_path
             .as_deref()
             .map(|path| {
-                let lens: Vec<usize> = ru
-                    .checkpoint(Vec::new())
-                    .references
-                    .iter()
-                    .map(Vec::len)
-                    .collect();
-                Checkpoint::create(path, recovery::ReferenceCheckpoint::max_len(&lens, keep))
+                let lens = ReferenceUpdate::reference_lens(&f0.model, &config)?;
+                let thumb =
+                    crate::track::health::CutDetector::new(SessionOptions::default().health.cut)
+                        .thumb_len(f0.width, f0.height);
+                Ok(Checkpoint::create(
+                    path,
+                    recovery::ReferenceCheckpoint::max_len(&lens, keep, thumb),
+                )?)
             })
             .transpose()
-            .map_err(ProcessError::from)
     };
     let mut ckpt: Option<Checkpoint>;
     let mut recent: VecDeque<FinalStateMsg> = VecDeque::with_capacity(keep + 1);
     let mut msg = RefUpdateMsg::zeroed();
-    let send_refs =
-        |ru: &ReferenceUpdate, seq: u64, msg: &mut RefUpdateMsg| -> Result<(), ProcessError> {
-            let c = ru.checkpoint(Vec::new());
-            for (k, r) in c.references.iter().enumerate() {
-                msg.header = super::messages::RefUpdateHeader {
-                    run_id: ctx.run.0,
-                    seq,
-                    sfi: k as u32,
-                    len: r.len() as u32,
-                    alpha: config.alpha as f32,
-                    _pad: 0,
-                };
-                let n = r.len().min(msg.values.len());
-                msg.values[..n].copy_from_slice(&r[..n]);
-                refs.send(*msg)?;
-            }
-            Ok(())
-        };
+    let send_refs = |refs_out: &[super::stages::RefUpdate],
+                     msg: &mut RefUpdateMsg|
+     -> Result<(), ProcessError> {
+        for r in refs_out {
+            msg.header = r.header;
+            let n = r.data.len().min(msg.values.len());
+            msg.values[..n].copy_from_slice(&r.data[..n]);
+            refs.send(*msg)?;
+        }
+        Ok(())
+    };
+    let mut events = 0;
     let mut ru = match kept {
-        Some((c, person)) => {
-            let sfis = c
-                .references
-                .iter()
-                .enumerate()
-                .map(|(k, r)| Tracker::reference_sfi_from(&person.model, &config, k, r.clone()))
-                .collect::<Result<Vec<_>, _>>()
-                .map_err(StageError::from)?;
-            let ru = ReferenceUpdate::rejoin(
-                person
-                    .tracker(config.clone(), sfis)
-                    .map_err(StageError::from)?,
-                ctx.run.0,
-                &c,
-            )?;
+        Some((c, f0)) => {
+            let mut ru = new_ru(&f0);
+            // The tracker it followed: the initialisation's (the checkpoint's references
+            // replace the frame-0 ones) or the one of the checkpoint's epoch.
+            let tracker = match (c.session.tracking, c.session.epoch, &f0.person) {
+                (false, _, _) => None,
+                (true, 0, Some(person)) => {
+                    let sfis = c
+                        .references
+                        .iter()
+                        .enumerate()
+                        .map(|(k, r)| {
+                            Tracker::reference_sfi_from(&person.model, &config, k, r.clone())
+                        })
+                        .collect::<Result<Vec<_>, _>>()
+                        .map_err(StageError::from)?;
+                    Some(
+                        person
+                            .tracker(config.clone(), sfis)
+                            .map_err(StageError::from)?,
+                    )
+                }
+                (true, epoch, _) => {
+                    let a = acquisitions.as_deref().ok_or_else(|| {
+                        StageError::Protocol("no run folder to take the tracker from".into())
+                    })?;
+                    Some(a.fetch(&f0.model, epoch)?)
+                }
+            };
+            ru.rejoin(&c, tracker)?;
             println!("rejoining after frame {} (checkpoint)", c.seq);
-            ckpt = open_ckpt(&ru)?;
+            ckpt = open_ckpt(&f0)?;
             // What the earlier process sent last may have died with it: send it again.
-            if c.seq > 0 {
-                send_refs(&ru, c.seq, &mut msg)?;
+            if c.seq > 0 && c.session.tracking {
+                let t = ru.session().tracker().expect("tracking");
+                let again: Vec<_> = t
+                    .sfis()
+                    .iter()
+                    .enumerate()
+                    .map(|(k, sfi)| super::stages::RefUpdate {
+                        header: super::messages::RefUpdateHeader {
+                            run_id: ctx.run.0,
+                            seq: c.seq,
+                            sfi: k as u32,
+                            len: sfi.x_ref.len() as u32,
+                            alpha: config.alpha as f32,
+                            _pad: 0,
+                        },
+                        data: sfi.x_ref.as_slice().into(),
+                    })
+                    .collect();
+                send_refs(&again, &mut msg)?;
             }
             for f in &c.finals {
                 finals.send(*f)?;
                 recent.push_back(*f);
             }
+            events = ru.session().events().len();
             ru
         }
         None => {
             let Some(frame0) = ctx.frame0(&frames, &w_frames, &mut rec)? else {
                 return Ok(rec);
             };
-            let person = ctx.person(&frame0)?;
+            let f0 = ctx.person(&frame0)?;
             let view0 = frame0.checked_view().map_err(StageError::from)?;
             // The frame-0 references: those of the trained-model file the CCA stages
             // load, or computed from frame 0 as their training does.
-            let sfis = match ctx.trained_file() {
-                Some(path) => crate::track::store::load(&person.model, &path)
-                    .map_err(StageError::from)?
-                    .sfis()
-                    .to_vec(),
-                None => (0..config.sfis.len())
-                    .map(|k| {
-                        Tracker::reference_sfi(
-                            &person.model,
-                            &view0,
-                            &person.b0(),
-                            &person.init.shape_units,
-                            person.camera,
-                            config.clone(),
-                            k,
-                        )
-                    })
-                    .collect::<Result<Vec<_>, _>>()
-                    .map_err(StageError::from)?,
+            let tracker = match &f0.person {
+                None => None,
+                Some(person) => {
+                    let sfis = match ctx.trained_file() {
+                        Some(path) => crate::track::store::load(&person.model, &path)
+                            .map_err(StageError::from)?
+                            .sfis()
+                            .to_vec(),
+                        None => (0..config.sfis.len())
+                            .map(|k| {
+                                Tracker::reference_sfi(
+                                    &person.model,
+                                    &view0,
+                                    &person.b0(),
+                                    &person.init.shape_units,
+                                    person.camera,
+                                    config.clone(),
+                                    k,
+                                )
+                            })
+                            .collect::<Result<Vec<_>, _>>()
+                            .map_err(StageError::from)?,
+                    };
+                    Some(
+                        person
+                            .tracker(config.clone(), sfis)
+                            .map_err(StageError::from)?,
+                    )
+                }
             };
-            let mut ru = ReferenceUpdate::new(
-                person
-                    .tracker(config.clone(), sfis)
-                    .map_err(StageError::from)?,
-                ctx.run.0,
-            );
-            let f0 = ru.init_final(frame0.header());
-            recent.push_back(f0);
-            ckpt = open_ckpt(&ru)?;
+            let mut ru = new_ru(&f0);
+            let out = ru.start(&frame0, tracker)?;
+            events = log_events(&ru, events, &mut rec);
+            health(&mut rec, &out.final_state);
+            let f = out.final_state;
+            recent.push_back(f);
+            ckpt = open_ckpt(&f0)?;
             // Kept before it is sent: whatever was sent, a restart can send again.
             if let Some(c) = ckpt.as_mut() {
                 c.write(0, &ru.checkpoint(recent.iter().copied().collect()).encode())?;
             }
-            finals.send(f0)?;
+            send_refs(&out.references, &mut msg)?;
+            finals.send(f)?;
             ru
         }
     };
@@ -1501,29 +1661,37 @@ fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, Proces
             // Sent again after a restart: closed already.
             continue;
         }
-        seeds.send(ru.seed(frame.header())?)?;
-        let (state, state_wait_ns) = loop {
-            let (s, w) = must(
-                ctx.next(
-                    &states,
-                    &w_state,
-                    &format!("the state of frame {}", frame.seq()),
-                )?,
-                "a state",
-            )?;
-            rec.count_received(1);
-            // A state of an earlier frame, sent again after a restart.
-            if s.seq >= frame.seq() {
-                break (s, w);
+        let step_start = monotonic_ns();
+        let (out, start, wait_ns) = match ru.on_frame(&frame)? {
+            FrameStep::Seed(seed) => {
+                seeds.send(seed)?;
+                let (state, state_wait_ns) = loop {
+                    let (s, w) = must(
+                        ctx.next(
+                            &states,
+                            &w_state,
+                            &format!("the state of frame {}", frame.seq()),
+                        )?,
+                        "a state",
+                    )?;
+                    rec.count_received(1);
+                    // A state of an earlier frame, sent again after a restart.
+                    if s.seq >= frame.seq() {
+                        break (s, w);
+                    }
+                };
+                // Service time: closing the frame (the CCA stages' work before is waited
+                // for).
+                let start = monotonic_ns();
+                if let Some(h) = hop_ns(&state.lineage) {
+                    rec.record_hop(&state_link, h);
+                }
+                (ru.on_state(state, &frame)?, start, wait_ns + state_wait_ns)
             }
+            // No face followed: the frame was searched here.
+            FrameStep::Closed(out) => (out, step_start, wait_ns),
         };
-        // Service time: closing the frame (the CCA stages' work before is waited for).
-        let start = monotonic_ns();
-        let wait_ns = wait_ns + state_wait_ns;
-        if let Some(h) = hop_ns(&state.lineage) {
-            rec.record_hop(&state_link, h);
-        }
-        let out = ru.on_state(state, &frame)?;
+        events = log_events(&ru, events, &mut rec);
         health(&mut rec, &out.final_state);
         if let Some(c) = ckpt.as_mut() {
             if recent.len() == keep {
@@ -1535,39 +1703,65 @@ fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, Proces
                 &ru.checkpoint(recent.iter().copied().collect()).encode(),
             )?;
         }
-        for r in &out.references {
-            msg.header = r.header;
-            let n = r.data.len().min(msg.values.len());
-            msg.values[..n].copy_from_slice(&r.data[..n]);
-            refs.send(*msg)?;
-        }
+        send_refs(&out.references, &mut msg)?;
         finals.send(out.final_state)?;
         rec.record("frame", frame.seq(), wait_ns, start, monotonic_ns());
     }
     Ok(rec)
 }
 
-/// Counts (and logs the first of) the health events of a closed frame: lost on a
-/// non-finite state, or a pose residual past the loss threshold of `facetrack track`.
-fn health(rec: &mut Recorder, f: &FinalStateMsg) {
-    let s = &f.state;
-    let limit = crate::track::health::HealthConfig::default().max_pose_residual;
-    if s.status().ok() == Some(crate::io::states_csv::Status::Lost) {
-        if rec.count_health("lost (non-finite state)") == 1 {
-            eprintln!(
-                "frame {}: the state is not finite: frame lost, the next starts from frame {}'s",
-                s.seq,
-                s.seq.saturating_sub(1)
-            );
+/// Prints the session's events after the first `seen` (shot cuts, losses,
+/// acquisitions) and counts them as health events; returns how many there are now.
+fn log_events(ru: &ReferenceUpdate, seen: usize, rec: &mut Recorder) -> usize {
+    use crate::app::session::Event;
+    let all = ru.session().events();
+    for e in all.iter().skip(seen) {
+        match e {
+            Event::Cut {
+                frame,
+                mean_abs_diff,
+                hist_distance,
+            } => {
+                rec.count_health("shot cut");
+                println!(
+                    "frame {frame}: shot cut (mean abs diff {mean_abs_diff:.1}, histogram \
+                     distance {hist_distance:.2})"
+                );
+            }
+            Event::Lost { frame, reason } => {
+                rec.count_health("track lost");
+                println!("frame {frame}: track lost: {reason}");
+            }
+            Event::Acquired {
+                frame,
+                status,
+                face,
+            } => {
+                if *status != "init" || face.is_some() {
+                    rec.count_health("face acquired by search");
+                }
+                match face {
+                    Some(f) => println!(
+                        "frame {frame}: face found at ({:.0}, {:.0}) {:.0}x{:.0}, tracker {} \
+                         trained ({status})",
+                        f[0],
+                        f[1],
+                        f[2],
+                        f[3],
+                        ru.session().epoch()
+                    ),
+                    None => println!("frame {frame}: tracking the initialisation's face"),
+                }
+            }
         }
-    } else if s.residuals[0] > limit
-        && rec.count_health("pose residual over the loss threshold") == 1
-    {
-        eprintln!(
-            "frame {}: pose residual {:.2} over {} (`facetrack track` would call the face lost \
-             and search for it again; the graph goes on tracking)",
-            s.seq, s.residuals[0], limit
-        );
+    }
+    all.len()
+}
+
+/// Counts the frames closed without a face (`lost`) as a health event.
+fn health(rec: &mut Recorder, f: &FinalStateMsg) {
+    if f.state.status().ok() == Some(crate::io::states_csv::Status::Lost) {
+        rec.count_health("frame lost");
     }
 }
 

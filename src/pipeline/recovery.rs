@@ -2,7 +2,7 @@
 //! ([`super::launcher`] restarts stages whose graph entry says `restart: (policy:
 //! OnFailure, ..)`).
 //!
-//! A run with restartable stages has a run folder (`/dev/shm/facetrack-<run>`, or the
+//! Every run of `facetrack run` has a run folder (`/dev/shm/facetrack-<run>`, or the
 //! temporary folder when there is no `/dev/shm`; mode 0700 under the run's umask) named
 //! by `FACETRACK_RUN_DIR` in every stage's environment. In it:
 //!
@@ -10,7 +10,8 @@
 //! |---|---|---|
 //! | `<stage>.person.ron` | every model-side stage, once it resolved the person on frame 0 | the init and the frame size: no frame 0 needed again |
 //! | `<stage>.trained` | a CCA stage, after training ([`crate::track::store`] format) | G and the frame-0 reference: no training again |
-//! | `<stage>.ckpt` | reference-update, after each frame and before sending its outputs ([`Checkpoint`]) | the last frame closed, b, the three references and the last final states |
+//! | `<stage>.ckpt` | reference-update, after each frame and before sending its outputs ([`Checkpoint`]) | the last frame closed, b, the three references, the last final states and the session (epoch, whether a face is followed, the cut detector's last frame) |
+//! | `acquired-<epoch>.trained` | reference-update, for each tracker it trains on a face it found ([`super::stages::DirAcquisitions`]) | (also read by the running stages) the tracker of that epoch |
 //!
 //! The capture needs nothing: the launcher tells a restarted capture the first frame
 //! the sink has not written (`FACETRACK_RESUME_FRAME`), and the sink finds its rows in
@@ -31,8 +32,10 @@ use thiserror::Error;
 
 use super::ipc::RunId;
 use super::messages::{FinalStateMsg, StateMsg, N_LINEAGE, N_SFI};
+use crate::app::session::SessionSnapshot;
 use crate::io::init::Init;
 use crate::model::{N_STATE, N_VERTICES};
+use crate::track::health::CutSnapshot;
 
 /// The run folder of a run with restartable stages (set by the launcher).
 pub const RUN_DIR_ENV: &str = "FACETRACK_RUN_DIR";
@@ -134,8 +137,9 @@ pub fn resume_from_env() -> u64 {
 /// The person a stage resolved on frame 0, as kept for its restart.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PersonFile {
-    /// The init (as resolved: its values round-trip exactly).
-    pub init: Init,
+    /// The init (as resolved: its values round-trip exactly); `None` when frame 0 had
+    /// no face (the first face then comes from reference-update).
+    pub init: Option<Init>,
     /// Frame width, pixels.
     pub width: usize,
     /// Frame height, pixels.
@@ -383,6 +387,9 @@ pub struct ReferenceCheckpoint {
     pub references: Vec<Vec<f32>>,
     /// The last final states sent, oldest first (sent again after a restart).
     pub finals: Vec<FinalStateMsg>,
+    /// The session's state: frames seen, the tracker's epoch, whether a face was ever
+    /// acquired or is followed, the cut detector's last frame.
+    pub session: SessionSnapshot,
 }
 
 struct Enc(Vec<u8>);
@@ -400,11 +407,15 @@ impl Enc {
     fn f32(&mut self, v: f32) {
         self.0.extend_from_slice(&v.to_le_bytes());
     }
+    fn u8(&mut self, v: u8) {
+        self.0.push(v);
+    }
     fn state(&mut self, s: &StateMsg) {
         self.u64(s.run_id);
         self.u64(s.seq);
         s.b.iter().for_each(|v| self.f64(*v));
         self.u32(s.status);
+        self.u32(s.epoch);
         s.residuals.iter().for_each(|v| self.f64(*v));
         s.lineage.iter().for_each(|v| self.u64(*v));
         self.u32(s.stage_iter);
@@ -434,6 +445,9 @@ impl Dec<'_> {
     fn f32(&mut self) -> Option<f32> {
         self.take::<4>().map(f32::from_le_bytes)
     }
+    fn u8(&mut self) -> Option<u8> {
+        self.take::<1>().map(|b| b[0])
+    }
     fn state(&mut self) -> Option<StateMsg> {
         let run_id = self.u64()?;
         let seq = self.u64()?;
@@ -443,6 +457,7 @@ impl Dec<'_> {
         }
         let mut s = StateMsg::new(run_id, seq, b);
         s.status = self.u32()?;
+        s.epoch = self.u32()?;
         for v in &mut s.residuals {
             *v = self.f64()?;
         }
@@ -457,15 +472,17 @@ impl Dec<'_> {
 }
 
 impl ReferenceCheckpoint {
-    /// The largest payload of a checkpoint with references of `lens` values and at most
-    /// `finals` final states.
-    pub fn max_len(lens: &[usize], finals: usize) -> usize {
-        let state = 8 + 8 + 8 * N_STATE + 4 + 8 * N_SFI + 8 * N_LINEAGE + 4;
+    /// The largest payload of a checkpoint with references of `lens` values, at most
+    /// `finals` final states and a cut-detector frame of `thumb` samples.
+    pub fn max_len(lens: &[usize], finals: usize, thumb: usize) -> usize {
+        let state = 8 + 8 + 8 * N_STATE + 4 + 4 + 8 * N_SFI + 8 * N_LINEAGE + 4;
         8 + 8 * N_STATE
             + 4
             + lens.iter().map(|n| 4 + 4 * n).sum::<usize>()
             + 4
             + finals * (state + 8 * N_VERTICES)
+            + (8 + 4 + 3)
+            + (4 + 4 + 4 + thumb + 8 * 32)
     }
 
     /// The payload bytes.
@@ -485,6 +502,19 @@ impl ReferenceCheckpoint {
                 e.f32(v[0]);
                 e.f32(v[1]);
             }
+        }
+        let s = &self.session;
+        e.u64(s.frames);
+        e.u32(s.epoch);
+        e.u8(s.acquired as u8);
+        e.u8(s.tracking as u8);
+        e.u8(s.cut.is_some() as u8);
+        if let Some(c) = &s.cut {
+            e.u32(c.size.0 as u32);
+            e.u32(c.size.1 as u32);
+            e.u32(c.thumb.len() as u32);
+            e.0.extend_from_slice(&c.thumb);
+            c.hist.iter().for_each(|v| e.f64(*v));
         }
         e.0
     }
@@ -532,6 +562,39 @@ impl ReferenceCheckpoint {
             }
             finals.push(FinalStateMsg { state, vertices });
         }
+        let frames = d.u64().ok_or_else(short)?;
+        let epoch = d.u32().ok_or_else(short)?;
+        let flag = |v: Option<u8>| match v {
+            Some(0) => Ok(false),
+            Some(1) => Ok(true),
+            Some(v) => Err(corrupt(&format!("a flag of value {v}"))),
+            None => Err(short()),
+        };
+        let acquired = flag(d.u8())?;
+        let tracking = flag(d.u8())?;
+        let cut = if flag(d.u8())? {
+            let w = d.u32().ok_or_else(short)? as usize;
+            let h = d.u32().ok_or_else(short)? as usize;
+            let n = d.u32().ok_or_else(short)? as usize;
+            if n > w.saturating_mul(h) || n > 1 << 26 {
+                return Err(corrupt(&format!(
+                    "a cut-detector frame of {n} samples for {w}x{h}"
+                )));
+            }
+            let thumb = d.bytes.get(d.at..d.at + n).ok_or_else(short)?.to_vec();
+            d.at += n;
+            let mut hist = [0.0; 32];
+            for v in &mut hist {
+                *v = d.f64().ok_or_else(short)?;
+            }
+            Some(CutSnapshot {
+                size: (w, h),
+                thumb,
+                hist,
+            })
+        } else {
+            None
+        };
         if d.at != bytes.len() {
             return Err(corrupt("trailing bytes after the checkpoint"));
         }
@@ -540,6 +603,13 @@ impl ReferenceCheckpoint {
             b,
             references,
             finals,
+            session: SessionSnapshot {
+                frames,
+                epoch,
+                acquired,
+                tracking,
+                cut,
+            },
         })
     }
 }
@@ -593,14 +663,26 @@ mod tests {
         };
         f.state.residuals = [0.1, 0.2, f64::NAN];
         f.state.lineage[3] = 99;
+        f.state.epoch = 2;
         let c = ReferenceCheckpoint {
             seq: 41,
             b: [0.5; N_STATE],
             references: vec![vec![1.0, 2.0], vec![3.0], vec![]],
             finals: vec![f],
+            session: SessionSnapshot {
+                frames: 42,
+                epoch: 3,
+                acquired: true,
+                tracking: true,
+                cut: Some(CutSnapshot {
+                    size: (4, 2),
+                    thumb: vec![1, 2, 3, 4, 5, 6, 7, 8],
+                    hist: [1.0 / 32.0; 32],
+                }),
+            },
         };
         let bytes = c.encode();
-        assert_eq!(bytes.len(), ReferenceCheckpoint::max_len(&[2, 1, 0], 1));
+        assert_eq!(bytes.len(), ReferenceCheckpoint::max_len(&[2, 1, 0], 1, 8));
         let back = ReferenceCheckpoint::decode(&bytes, Path::new("x")).unwrap();
         assert_eq!(back.seq, 41);
         assert_eq!(back.references, c.references);
@@ -647,7 +729,7 @@ mod tests {
             camera: None,
         };
         let p = PersonFile {
-            init,
+            init: Some(init),
             width: 640,
             height: 480,
         };
@@ -655,7 +737,14 @@ mod tests {
         save_person(&dir, "pose-cca", &p).unwrap();
         let back = load_person(&dir, "pose-cca").unwrap().unwrap();
         assert_eq!(back, p);
-        assert_eq!(back.init.state(), p.init.state());
+        assert_eq!(
+            back.init.as_ref().map(Init::state),
+            p.init.as_ref().map(Init::state)
+        );
+        // No face on frame 0: kept as such.
+        let none = PersonFile { init: None, ..p };
+        save_person(&dir, "mouth-cca", &none).unwrap();
+        assert_eq!(load_person(&dir, "mouth-cca").unwrap(), Some(none));
         std::fs::remove_dir_all(dir).unwrap();
     }
 }

@@ -24,9 +24,10 @@ use thiserror::Error;
 use super::messages::{
     format_code, frame_view, status_code, validate_patch, validate_ref_update, FinalStateMsg,
     FrameHeader, MessageError, PatchHeader, PatchMsg, RefUpdateHeader, StateMsg, LINEAGE_CAPTURE,
-    LINEAGE_FINAL, LINEAGE_SEED, LINEAGE_SFI, N_SFI,
+    LINEAGE_FINAL, LINEAGE_SEED, LINEAGE_SFI, N_LINEAGE, N_SFI,
 };
 use crate::app::row;
+use crate::app::session::{FrameOutcome, Session, SessionOptions};
 use crate::frame::{Frame, FrameView};
 use crate::io::init::Init;
 use crate::io::states_csv::{CsvError, StatesWriter, Status};
@@ -71,6 +72,9 @@ pub enum StageError {
     /// Messages arrived out of the protocol's order.
     #[error("protocol: {0}")]
     Protocol(String),
+    /// The session (loss judgement, face search, training on a found face) failed.
+    #[error(transparent)]
+    Session(Box<crate::app::AppError>),
 }
 
 impl From<crate::track::store::StoreError> for StageError {
@@ -272,6 +276,16 @@ impl Person {
         }
     }
 
+    /// The person of a tracker (its model, b0, shape units and camera), e.g. one
+    /// fetched from [`Acquisitions`].
+    pub fn of_tracker(t: &Tracker) -> Self {
+        Self {
+            model: t.model().clone(),
+            init: Init::from_state(t.b0(), t.shape_units(), Some(*t.camera())),
+            camera: *t.camera(),
+        }
+    }
+
     /// The init state b0.
     pub fn b0(&self) -> State {
         self.init.state()
@@ -292,6 +306,106 @@ impl Person {
             sfis,
         )
     }
+}
+
+/// Where reference-update leaves each tracker it trains on a face it found (a
+/// re-acquisition), for the stages that track, warp and project with it: the CCA stages,
+/// patch-warp and the sink. A state names its tracker by [`StateMsg::epoch`]; a stage
+/// that meets a new epoch fetches that tracker before it handles the state. The tracker
+/// is published before the first state of its epoch is sent, and never changes.
+pub trait Acquisitions: Send + Sync {
+    /// Publishes `tracker`, the tracker of `epoch`.
+    fn publish(&self, epoch: u32, tracker: &Tracker) -> Result<(), StageError>;
+    /// The tracker of `epoch`, for `model` (the fetching stage's model).
+    fn fetch(&self, model: &FaceModel, epoch: u32) -> Result<Tracker, StageError>;
+}
+
+/// [`Acquisitions`] between processes: trained-model files ([`crate::track::store`],
+/// written to a temporary name and renamed) `acquired-<epoch>.trained` in the run folder
+/// (`/dev/shm`, memory). The file format's checks (version, model hash, sizes) apply to
+/// what a stage reads.
+#[derive(Debug, Clone)]
+pub struct DirAcquisitions {
+    dir: PathBuf,
+}
+
+impl DirAcquisitions {
+    /// Acquisitions kept in folder `dir` (the run folder).
+    pub fn new(dir: &Path) -> Self {
+        Self {
+            dir: dir.to_path_buf(),
+        }
+    }
+
+    /// The file of `epoch`.
+    pub fn path(&self, epoch: u32) -> PathBuf {
+        self.dir.join(format!("acquired-{epoch}.trained"))
+    }
+}
+
+impl Acquisitions for DirAcquisitions {
+    fn publish(&self, epoch: u32, tracker: &Tracker) -> Result<(), StageError> {
+        Ok(crate::track::store::save(tracker, &self.path(epoch))?)
+    }
+
+    fn fetch(&self, model: &FaceModel, epoch: u32) -> Result<Tracker, StageError> {
+        let path = self.path(epoch);
+        if !path.is_file() {
+            return Err(StageError::Protocol(format!(
+                "a state of tracker {epoch}, but reference-update has not published it ({} \
+                 is missing)",
+                path.display()
+            )));
+        }
+        Ok(crate::track::store::load(model, &path)?)
+    }
+}
+
+/// [`Acquisitions`] between the threads of one process (the in-process runner).
+#[derive(Debug, Default)]
+pub struct MemAcquisitions {
+    trackers: std::sync::Mutex<std::collections::HashMap<u32, Tracker>>,
+}
+
+impl Acquisitions for MemAcquisitions {
+    fn publish(&self, epoch: u32, tracker: &Tracker) -> Result<(), StageError> {
+        self.trackers
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(epoch, tracker.clone());
+        Ok(())
+    }
+
+    fn fetch(&self, _model: &FaceModel, epoch: u32) -> Result<Tracker, StageError> {
+        self.trackers
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(&epoch)
+            .cloned()
+            .ok_or_else(|| {
+                StageError::Protocol(format!(
+                    "a state of tracker {epoch}, which reference-update has not published"
+                ))
+            })
+    }
+}
+
+/// The tracker of the epoch a stage is at (a CCA stage's own SFI, or a projector),
+/// following the states' epochs through `acquisitions`.
+fn fetch_epoch(
+    acquisitions: Option<&dyn Acquisitions>,
+    model: &FaceModel,
+    epoch: u32,
+) -> Result<Tracker, StageError> {
+    acquisitions
+        .ok_or_else(|| {
+            StageError::Protocol(format!(
+                "a state of tracker {epoch} (a re-acquired face), but this stage has no way \
+                 to fetch it: run the graph with `facetrack run`, which gives every stage the \
+                 run folder"
+            ))
+        })?
+        .fetch(model, epoch)
 }
 
 /// How the capture stage paces frames.
@@ -442,6 +556,8 @@ pub struct CcaStage {
     rejoining: bool,
     /// The last state processed (duplicates sent again after a restart are dropped).
     last_state: Option<u64>,
+    /// The tracker this stage's SFI belongs to ([`StateMsg::epoch`]).
+    epoch: u32,
 }
 
 impl CcaStage {
@@ -512,7 +628,85 @@ impl CcaStage {
             applied_through: 0,
             rejoining: false,
             last_state: None,
+            epoch: 0,
         })
+    }
+
+    /// A stage over SFI `k` of `acquired`, the tracker of `epoch` (reference-update
+    /// trained it on a face it found), about to process state `seq`, the first of the
+    /// epoch it sees: a stage that started without a face (none on frame 0).
+    pub fn acquired(
+        k: usize,
+        acquired: &Tracker,
+        config: TrackerConfig,
+        run_id: u64,
+        epoch: u32,
+        seq: u64,
+    ) -> Result<Self, StageError> {
+        let sfi = Self::sfi_of(acquired, k)?;
+        let mut s = Self::from_trained(k, &Person::of_tracker(acquired), config, sfi, run_id)?;
+        s.epoch = epoch;
+        s.applied_through = seq.saturating_sub(2);
+        Ok(s)
+    }
+
+    /// Replaces this stage's SFI with SFI `k` of `acquired`, the tracker of `epoch`,
+    /// before state `seq`, the first of that epoch it sees. The reference update of the
+    /// frame before (the acquisition frame, or for a restarted stage any later frame) is
+    /// needed next; older ones, of the tracker before, are skipped.
+    pub fn install(&mut self, acquired: &Tracker, epoch: u32, seq: u64) -> Result<(), StageError> {
+        let sfi = Self::sfi_of(acquired, self.sfi)?;
+        let config = self.tracker.config().clone();
+        self.tracker = Person::of_tracker(acquired).tracker(config, vec![sfi])?;
+        self.epoch = epoch;
+        self.applied_through = seq.saturating_sub(2);
+        Ok(())
+    }
+
+    /// The stage that must process `state`: `stage` itself when it is at the state's
+    /// epoch, else (a face found again by reference-update, or the first face of a clip
+    /// that began without one) SFI `k` of the state's tracker, fetched from
+    /// `acquisitions` with `model` and installed ([`CcaStage::install`],
+    /// [`CcaStage::acquired`]; a stage created here is `rejoining` when `rejoining`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn follow<'a>(
+        stage: &'a mut Option<CcaStage>,
+        k: usize,
+        state: &StateMsg,
+        acquisitions: Option<&dyn Acquisitions>,
+        model: &FaceModel,
+        config: &TrackerConfig,
+        run_id: u64,
+        rejoining: bool,
+    ) -> Result<&'a mut CcaStage, StageError> {
+        let current = stage.as_ref().map(CcaStage::epoch);
+        if current != Some(state.epoch) {
+            let t = fetch_epoch(acquisitions, model, state.epoch)?;
+            match stage.as_mut() {
+                Some(s) => s.install(&t, state.epoch, state.seq)?,
+                None => {
+                    let mut s =
+                        Self::acquired(k, &t, config.clone(), run_id, state.epoch, state.seq)?;
+                    s.rejoining = rejoining;
+                    *stage = Some(s);
+                }
+            }
+        }
+        Ok(stage.as_mut().expect("set above"))
+    }
+
+    fn sfi_of(acquired: &Tracker, k: usize) -> Result<TrainedSfi, StageError> {
+        acquired.sfis().get(k).cloned().ok_or_else(|| {
+            StageError::Protocol(format!(
+                "the acquired tracker has {} SFIs, SFI {k} wanted",
+                acquired.sfis().len()
+            ))
+        })
+    }
+
+    /// The tracker this stage's SFI belongs to ([`StateMsg::epoch`]).
+    pub fn epoch(&self) -> u32 {
+        self.epoch
     }
 
     /// A restarted stage: the SFI kept in the run folder (`path`, written by
@@ -626,6 +820,12 @@ impl CcaStage {
 
     fn check_state(&self, state: &StateMsg) -> Result<(), StageError> {
         state.validate(self.run_id)?;
+        if state.epoch != self.epoch {
+            return Err(StageError::Protocol(format!(
+                "state {} of tracker {} reached a stage at tracker {} (install it first)",
+                state.seq, state.epoch, self.epoch
+            )));
+        }
         if let Some(s) = self.reference_needed(state.seq) {
             return Err(StageError::Protocol(format!(
                 "state {} arrived before the reference update of frame {s}",
@@ -702,26 +902,67 @@ impl CcaStage {
 
 /// The patch-warp stage: warps the patch a CCA stage asks for, at the state of its
 /// request, from the frame of that request.
-#[derive(Debug, Clone)]
 pub struct PatchWarp {
-    projector: Tracker,
+    /// The geometry of the person of `epoch` (none before the first face).
+    projector: Option<Tracker>,
+    epoch: u32,
+    model: FaceModel,
+    config: TrackerConfig,
     templates: Vec<Template>,
     run_id: u64,
+    acquisitions: Option<std::sync::Arc<dyn Acquisitions>>,
+}
+
+impl std::fmt::Debug for PatchWarp {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PatchWarp")
+            .field("epoch", &self.epoch)
+            .field("templates", &self.templates.len())
+            .finish_non_exhaustive()
+    }
 }
 
 impl PatchWarp {
-    /// A warper for the SFIs of `config`, projecting with the person's geometry.
-    pub fn new(person: &Person, config: TrackerConfig, run_id: u64) -> Result<Self, StageError> {
+    /// A warper for the SFIs of `config`, projecting with the person's geometry (`None`:
+    /// no face on frame 0; the geometry comes with the first acquired tracker).
+    pub fn new(
+        model: &FaceModel,
+        person: Option<&Person>,
+        config: TrackerConfig,
+        run_id: u64,
+    ) -> Result<Self, StageError> {
         let templates = config
             .sfis
             .iter()
-            .map(|s| Template::new(&person.model, &s.spec))
+            .map(|s| Template::new(model, &s.spec))
             .collect::<Result<Vec<_>, _>>()?;
         Ok(Self {
-            projector: person.tracker(config, Vec::new())?,
+            projector: person
+                .map(|p| p.tracker(config.clone(), Vec::new()))
+                .transpose()?,
+            epoch: 0,
+            model: model.clone(),
+            config,
             templates,
             run_id,
+            acquisitions: None,
         })
+    }
+
+    /// Fetches the trackers of later epochs (re-acquired faces) from `acquisitions`.
+    pub fn with_acquisitions(mut self, acquisitions: std::sync::Arc<dyn Acquisitions>) -> Self {
+        self.acquisitions = Some(acquisitions);
+        self
+    }
+
+    /// The projector for a request of `epoch`.
+    fn projector_for(&mut self, epoch: u32) -> Result<&mut Tracker, StageError> {
+        if epoch != self.epoch || self.projector.is_none() {
+            let t = fetch_epoch(self.acquisitions.as_deref(), &self.model, epoch)?;
+            self.projector = Some(Person::of_tracker(&t).tracker(self.config.clone(), Vec::new())?);
+            self.epoch = epoch;
+        }
+        Ok(self.projector.as_mut().expect("set above"))
     }
 
     /// The patch of SFI `sfi` at `req.b` from `frame`.
@@ -763,9 +1004,9 @@ impl PatchWarp {
         let out = out.get_mut(..len).ok_or_else(|| {
             StageError::Protocol(format!("SFI {sfi} has {len} values, the buffer is shorter"))
         })?;
-        let template = &self.templates[sfi];
-        let pts = self.projector.project_vertices(&req.b);
-        let stats = template.warp(&view, &pts, self.projector.config().normalisation, out)?;
+        let norm = self.config.normalisation;
+        let pts = self.projector_for(req.epoch)?.project_vertices(&req.b);
+        let stats = self.templates[sfi].warp(&view, &pts, norm, out)?;
         Ok(PatchHeader {
             run_id: self.run_id,
             seq: req.seq,
@@ -780,111 +1021,131 @@ impl PatchWarp {
 /// What the reference-update stage sends after a frame.
 #[derive(Debug, Clone)]
 pub struct FrameOutputs {
-    /// One update per SFI, in SFI order (empty `data` for a lost frame).
+    /// One update per SFI, in SFI order, each the whole new `x_ref`: after a frame
+    /// that leaves a face followed (`tracked`, or the acquisition frame of a new
+    /// tracker), except frame 0; none after a `lost` frame.
     pub references: Vec<RefUpdate>,
     /// The frame's final state.
     pub final_state: FinalStateMsg,
 }
 
-/// The reference-update stage: owns b(t−1), closes each frame (lost check, residuals,
-/// `x̂` per SFI) and seeds the next.
+/// What reference-update does with a new frame ([`ReferenceUpdate::on_frame`]).
+// Returned once per frame and matched at once: boxing either variant would only add an
+// allocation per frame.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone)]
+pub enum FrameStep {
+    /// A face is followed: this seed (the state of the frame before) goes to the first
+    /// CCA stage, and the frame closes with [`ReferenceUpdate::on_state`].
+    Seed(StateMsg),
+    /// No face is followed: the frame was searched for one, and is closed.
+    Closed(FrameOutputs),
+}
+
+/// The reference-update stage: the [`Session`] of the clip (shot cuts, the loss
+/// judgement, the face search and the training of a re-acquired tracker, as in
+/// `facetrack track`), over the tracker whose references it updates. It closes each
+/// frame (lost check, residuals, `x̂` per SFI), seeds the next, and publishes each tracker
+/// it trains to the other stages ([`Acquisitions`]).
 pub struct ReferenceUpdate {
-    tracker: Tracker,
+    session: Session,
     run_id: u64,
     last_seq: u64,
+    /// The newest epoch published (0: the initialisation's tracker, which the CCA stages
+    /// trained themselves).
+    published: u32,
+    alpha: f32,
+    acquisitions: Option<Arc<dyn Acquisitions>>,
+}
+
+impl std::fmt::Debug for ReferenceUpdate {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ReferenceUpdate")
+            .field("last_seq", &self.last_seq)
+            .field("session", &self.session)
+            .finish_non_exhaustive()
+    }
 }
 
 impl ReferenceUpdate {
-    /// A stage over `tracker`, whose SFIs hold the frame-0 references (their G are not
-    /// used) and whose config's α is the one to send.
-    pub fn new(tracker: Tracker, run_id: u64) -> Self {
+    /// A stage for frames of `camera` tracked with `config` (its α is the one sent),
+    /// judged and re-acquired by `opts`.
+    pub fn new(
+        model: &FaceModel,
+        camera: Camera,
+        config: TrackerConfig,
+        opts: SessionOptions,
+        run_id: u64,
+    ) -> Self {
         Self {
-            tracker,
+            alpha: config.alpha as f32,
+            session: Session::new(model, camera, config, opts),
             run_id,
             last_seq: 0,
+            published: 0,
+            acquisitions: None,
         }
     }
 
-    /// A restarted stage: `tracker` (built over [`Tracker::reference_sfi_from`] SFIs)
-    /// set to the state and references of checkpoint `ckpt`.
-    pub fn rejoin(
-        mut tracker: Tracker,
-        run_id: u64,
-        ckpt: &super::recovery::ReferenceCheckpoint,
-    ) -> Result<Self, StageError> {
-        if ckpt.references.len() != tracker.sfis().len() {
+    /// Publishes re-acquired trackers to `acquisitions` (without, a re-acquisition
+    /// fails: the other stages could not follow).
+    pub fn with_acquisitions(mut self, acquisitions: Arc<dyn Acquisitions>) -> Self {
+        self.acquisitions = Some(acquisitions);
+        self
+    }
+
+    /// Frame 0 with the tracker of the initialisation (its SFIs hold the frame-0
+    /// references; their G are not used), or `None` when the initialisation found no
+    /// face: then frame 0 is searched like any frame without a face.
+    pub fn start(
+        &mut self,
+        frame0: &impl FrameInput,
+        tracker: Option<Tracker>,
+    ) -> Result<FrameOutputs, StageError> {
+        let h = frame0.frame_header();
+        if h.seq != 0 {
             return Err(StageError::Protocol(format!(
-                "the checkpoint has {} references, the tracker {} SFIs",
-                ckpt.references.len(),
-                tracker.sfis().len()
+                "started on frame {}, not frame 0",
+                h.seq
             )));
         }
-        for (k, r) in ckpt.references.iter().enumerate() {
-            tracker.set_reference(k, r)?;
-        }
-        tracker.set_state(ckpt.b);
-        Ok(Self {
-            tracker,
-            run_id,
-            last_seq: ckpt.seq,
-        })
+        let view = frame0.checked_view()?;
+        let outcome = self.session.start(&view, tracker).map_err(session_err)?;
+        let mut lineage = [0; N_LINEAGE];
+        lineage[LINEAGE_CAPTURE] = h.t_capture_ns;
+        self.close(0, outcome, lineage)
     }
 
-    /// The last frame closed.
-    pub fn last_seq(&self) -> u64 {
-        self.last_seq
-    }
-
-    /// What a restarted stage needs to take over after the last frame closed, with the
-    /// last final states sent.
-    pub fn checkpoint(&self, finals: Vec<FinalStateMsg>) -> super::recovery::ReferenceCheckpoint {
-        super::recovery::ReferenceCheckpoint {
-            seq: self.last_seq,
-            b: *self.tracker.state(),
-            references: self
-                .tracker
-                .sfis()
-                .iter()
-                .map(|s| s.x_ref.clone())
-                .collect(),
-            finals,
-        }
-    }
-
-    fn final_msg(&mut self, state: StateMsg) -> FinalStateMsg {
-        let pts = self.tracker.project_vertices(&state.b);
-        let mut vertices = [[0f32; 2]; N_VERTICES];
-        for (o, p) in vertices.iter_mut().zip(&pts) {
-            *o = [p[0] as f32, p[1] as f32];
-        }
-        FinalStateMsg { state, vertices }
-    }
-
-    /// The final state of frame 0: b0, status `Init`, residuals 0.
-    pub fn init_final(&mut self, frame0: &FrameHeader) -> FinalStateMsg {
-        let mut s = StateMsg::new(self.run_id, 0, *self.tracker.b0());
-        s.status = status_code(Status::Init);
-        s.lineage[LINEAGE_CAPTURE] = frame0.t_capture_ns;
-        s.lineage[LINEAGE_FINAL] = super::messages::monotonic_ns();
-        self.final_msg(s)
-    }
-
-    /// The seed of `frame` (the state of the previous frame).
-    pub fn seed(&self, frame: &FrameHeader) -> Result<StateMsg, StageError> {
-        if frame.seq != self.last_seq + 1 {
+    /// A new frame (the one after the last closed): its seed, or, with no face followed,
+    /// the frame searched and closed.
+    pub fn on_frame(&mut self, frame: &impl FrameInput) -> Result<FrameStep, StageError> {
+        let h = *frame.frame_header();
+        if h.seq != self.last_seq + 1 {
             return Err(StageError::Protocol(format!(
-                "seed for frame {} after frame {}",
-                frame.seq, self.last_seq
+                "frame {} after frame {}",
+                h.seq, self.last_seq
             )));
         }
-        let mut s = StateMsg::new(self.run_id, frame.seq, *self.tracker.state());
-        s.lineage[LINEAGE_CAPTURE] = frame.t_capture_ns;
-        s.lineage[LINEAGE_SEED] = super::messages::monotonic_ns();
-        Ok(s)
+        let view = frame.checked_view()?;
+        let epoch = self.session.epoch();
+        let mut lineage = [0; N_LINEAGE];
+        lineage[LINEAGE_CAPTURE] = h.t_capture_ns;
+        match self.session.begin(&view) {
+            Some(t) => {
+                let mut s = StateMsg::new(self.run_id, h.seq, *t.state());
+                s.epoch = epoch;
+                s.lineage = lineage;
+                s.lineage[LINEAGE_SEED] = super::messages::monotonic_ns();
+                Ok(FrameStep::Seed(s))
+            }
+            None => {
+                let outcome = self.session.untracked(&view).map_err(session_err)?;
+                Ok(FrameStep::Closed(self.close(h.seq, outcome, lineage)?))
+            }
+        }
     }
 
-    /// Closes the frame: `state` (after the last SFI) on `frame`.
+    /// Closes the seeded frame: `state` (after the last SFI) on `frame`.
     pub fn on_state(
         &mut self,
         state: StateMsg,
@@ -898,41 +1159,162 @@ impl ReferenceUpdate {
                 state.seq, self.last_seq
             )));
         }
-        let view = frame.checked_view()?;
-        let prev = *self.tracker.state();
-        let res = self.tracker.finish_frame(&view, &prev, state.b)?;
-        let alpha = self.tracker.config().alpha as f32;
-        let mut references = Vec::with_capacity(self.tracker.sfis().len());
-        for k in 0..self.tracker.sfis().len() {
-            // Always the whole x_ref (unchanged on a lost frame): a restarted CCA stage
-            // takes its reference from the first update it gets.
-            let data: Arc<[f32]> = self.tracker.sfis()[k].x_ref.as_slice().into();
-            references.push(RefUpdate {
-                header: RefUpdateHeader {
-                    run_id: self.run_id,
-                    seq: state.seq,
-                    sfi: k as u32,
-                    len: data.len() as u32,
-                    alpha,
-                    _pad: 0,
-                },
-                data,
-            });
+        if state.epoch != self.session.epoch() {
+            return Err(StageError::Protocol(format!(
+                "state {} of tracker {}, the frame was seeded with tracker {}",
+                state.seq,
+                state.epoch,
+                self.session.epoch()
+            )));
         }
-        let mut out = state;
-        out.b = res.state;
-        out.status = status_code(res.status);
-        out.residuals = [0.0; N_SFI];
-        for (o, r) in out.residuals.iter_mut().zip(&res.residuals) {
+        let view = frame.checked_view()?;
+        let t = self.session.tracker_mut().ok_or_else(|| {
+            StageError::Protocol(format!("state {}: no face is followed", state.seq))
+        })?;
+        let prev = *t.state();
+        let res = t.finish_frame(&view, &prev, state.b)?;
+        let outcome = self.session.tracked(&view, res).map_err(session_err)?;
+        self.close(state.seq, outcome, state.lineage)
+    }
+
+    /// The outputs of frame `seq` once the session decided it.
+    fn close(
+        &mut self,
+        seq: u64,
+        outcome: FrameOutcome,
+        lineage: [u64; N_LINEAGE],
+    ) -> Result<FrameOutputs, StageError> {
+        let epoch = self.session.epoch();
+        if epoch != self.published {
+            let t = self.session.tracker().ok_or_else(|| {
+                StageError::Protocol(format!("frame {seq}: tracker {epoch} is gone"))
+            })?;
+            self.acquisitions
+                .as_deref()
+                .ok_or_else(|| {
+                    StageError::Protocol(format!(
+                        "frame {seq}: a face was found again, but the other stages cannot \
+                         follow it (no run folder to publish its tracker in): run the graph \
+                         with `facetrack run`, or set `reacquire: false` on reference-update"
+                    ))
+                })?
+                .publish(epoch, t)?;
+            self.published = epoch;
+        }
+        let mut references = Vec::new();
+        if let (true, Some(t)) = (
+            seq > 0 && outcome.status != Status::Lost,
+            self.session.tracker(),
+        ) {
+            for (k, sfi) in t.sfis().iter().enumerate() {
+                let data: Arc<[f32]> = sfi.x_ref.as_slice().into();
+                references.push(RefUpdate {
+                    header: RefUpdateHeader {
+                        run_id: self.run_id,
+                        seq,
+                        sfi: k as u32,
+                        len: data.len() as u32,
+                        alpha: self.alpha,
+                        _pad: 0,
+                    },
+                    data,
+                });
+            }
+        }
+        let mut state = StateMsg::new(self.run_id, seq, outcome.state);
+        state.status = status_code(outcome.status);
+        state.epoch = epoch;
+        for (o, r) in state.residuals.iter_mut().zip(&outcome.residuals) {
             *o = *r;
         }
-        out.lineage[LINEAGE_FINAL] = super::messages::monotonic_ns();
-        self.last_seq = state.seq;
+        state.lineage = lineage;
+        state.lineage[LINEAGE_FINAL] = super::messages::monotonic_ns();
+        let mut vertices = [[f32::NAN; 2]; N_VERTICES];
+        for (o, p) in vertices.iter_mut().zip(&outcome.pts) {
+            *o = [p[0] as f32, p[1] as f32];
+        }
+        self.last_seq = seq;
         Ok(FrameOutputs {
             references,
-            final_state: self.final_msg(out),
+            final_state: FinalStateMsg { state, vertices },
         })
     }
+
+    /// The last frame closed.
+    pub fn last_seq(&self) -> u64 {
+        self.last_seq
+    }
+
+    /// The session (its events: cuts, losses, acquisitions).
+    pub fn session(&self) -> &Session {
+        &self.session
+    }
+
+    /// What a restarted stage needs to take over after the last frame closed, with the
+    /// last final states sent.
+    pub fn checkpoint(&self, finals: Vec<FinalStateMsg>) -> super::recovery::ReferenceCheckpoint {
+        let t = self.session.tracker();
+        super::recovery::ReferenceCheckpoint {
+            seq: self.last_seq,
+            b: t.map(|t| *t.state())
+                .unwrap_or([f64::NAN; crate::model::N_STATE]),
+            references: t
+                .map(|t| t.sfis().iter().map(|s| s.x_ref.clone()).collect())
+                .unwrap_or_default(),
+            finals,
+            session: self.session.snapshot(),
+        }
+    }
+
+    /// The lengths of the references of the SFIs of `config` on `model` (for the
+    /// checkpoint's size, also while no face is followed).
+    pub fn reference_lens(
+        model: &FaceModel,
+        config: &TrackerConfig,
+    ) -> Result<Vec<usize>, StageError> {
+        config
+            .sfis
+            .iter()
+            .map(|s| Ok(Template::new(model, &s.spec)?.len()))
+            .collect()
+    }
+
+    /// A restarted stage: takes over from checkpoint `ckpt`, with the tracker it was
+    /// following (`tracker`: the initialisation's, or the acquired one of the
+    /// checkpoint's epoch, built over any references: the checkpoint's replace them).
+    pub fn rejoin(
+        &mut self,
+        ckpt: &super::recovery::ReferenceCheckpoint,
+        tracker: Option<Tracker>,
+    ) -> Result<(), StageError> {
+        let tracker = match tracker {
+            Some(mut t) if ckpt.session.tracking => {
+                if ckpt.references.len() != t.sfis().len() {
+                    return Err(StageError::Protocol(format!(
+                        "the checkpoint has {} references, the tracker {} SFIs",
+                        ckpt.references.len(),
+                        t.sfis().len()
+                    )));
+                }
+                for (k, r) in ckpt.references.iter().enumerate() {
+                    t.set_reference(k, r)?;
+                }
+                t.set_state(ckpt.b);
+                Some(t)
+            }
+            _ => None,
+        };
+        self.session
+            .resume(ckpt.session.clone(), tracker)
+            .map_err(session_err)?;
+        self.last_seq = ckpt.seq;
+        self.published = ckpt.session.epoch;
+        Ok(())
+    }
+}
+
+fn session_err(e: crate::app::AppError) -> StageError {
+    StageError::Session(Box::new(e))
 }
 
 /// Where and how the sink writes its overlay: path, fps, the mesh's triangles, and the
@@ -993,6 +1375,10 @@ pub struct Sink {
     durable: bool,
     /// Rows found in states.csv by [`Sink::resume`], to draw again into a new overlay.
     resumed: Vec<crate::io::states_csv::StateRow>,
+    /// Where the projectors of later epochs come from, and the model to fetch them with.
+    follow: Option<(Arc<dyn Acquisitions>, FaceModel)>,
+    /// The epoch of `projector`.
+    epoch: u32,
 }
 
 impl std::fmt::Debug for Sink {
@@ -1036,6 +1422,8 @@ impl Sink {
             next_seq: 0,
             durable: false,
             resumed: Vec::new(),
+            follow: None,
+            epoch: 0,
         })
     }
 
@@ -1081,7 +1469,33 @@ impl Sink {
             next_seq: n,
             durable: true,
             resumed: rows,
+            follow: None,
+            epoch: 0,
         })
+    }
+
+    /// Projects the states of later epochs (re-acquired faces) with their trackers,
+    /// fetched from `acquisitions` with `model`, so that the vertex columns stay those of
+    /// `facetrack track`.
+    pub fn with_acquisitions(
+        mut self,
+        acquisitions: Arc<dyn Acquisitions>,
+        model: FaceModel,
+    ) -> Self {
+        self.follow = Some((acquisitions, model));
+        self
+    }
+
+    /// The vertices of `m` ([`vertices_of`]), with the projector of its epoch.
+    fn vertices(&mut self, m: &FinalStateMsg) -> Result<Vec<[f64; 2]>, StageError> {
+        let epoch = m.state.epoch;
+        if let Some((acq, model)) = &self.follow {
+            if epoch != self.epoch || (self.projector.is_none() && epoch > 0) {
+                self.projector = Some(acq.fetch(model, epoch)?);
+                self.epoch = epoch;
+            }
+        }
+        Ok(vertices_of(&mut self.projector, m))
     }
 
     /// Writes every row through at once (for a sink that may be restarted).
@@ -1152,12 +1566,13 @@ impl Sink {
 
     /// Draws final state `m` on its `frame` into the overlay (a no-op without one).
     pub fn draw(&mut self, m: &FinalStateMsg, frame: &impl FrameInput) -> Result<(), StageError> {
-        let Some(plan) = self.overlay.as_mut() else {
+        if self.overlay.is_none() {
             return Ok(());
-        };
+        }
         let s = &m.state;
         let view = frame.view_for(s.seq, || format!("overlay: final state {}", s.seq))?;
-        let pts = vertices_of(&mut self.projector, m);
+        let pts = self.vertices(m)?;
+        let plan = self.overlay.as_mut().expect("checked above");
         plan.writer_for(&view)?
             .write(&view, &pts, s.status()?, s.seq)?;
         Ok(())
@@ -1173,7 +1588,7 @@ impl Sink {
                 s.seq, self.next_seq
             )));
         }
-        let pts = vertices_of(&mut self.projector, m);
+        let pts = self.vertices(m)?;
         // The JSON line first: a resumed sink keeps as many JSON lines as CSV rows.
         if let Some((p, w)) = self.jsonl.as_mut() {
             let line = serde_json::json!({

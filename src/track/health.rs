@@ -221,6 +221,18 @@ struct Signature {
     hist: [f64; 32],
 }
 
+/// A [`CutDetector`]'s memory of the last frame it saw, to continue in another process
+/// ([`CutDetector::snapshot`], [`CutDetector::restore`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct CutSnapshot {
+    /// The frame's width and height.
+    pub size: (usize, usize),
+    /// Its luminance on the detector's grid, row by row.
+    pub thumb: Vec<u8>,
+    /// Its 32-bin luminance histogram (fractions).
+    pub hist: [f64; 32],
+}
+
 /// Detects shot cuts frame by frame (see the module documentation).
 #[derive(Debug, Clone)]
 pub struct CutDetector {
@@ -270,6 +282,32 @@ impl CutDetector {
         score.filter(|s| {
             s.mean_abs_diff > self.cfg.mean_abs_diff && s.hist_distance > self.cfg.hist_distance
         })
+    }
+
+    /// The last frame seen (`None` before the first).
+    pub fn snapshot(&self) -> Option<CutSnapshot> {
+        self.prev.as_ref().map(|p| CutSnapshot {
+            size: p.size,
+            thumb: p.thumb.clone(),
+            hist: p.hist,
+        })
+    }
+
+    /// Continues from a [`CutDetector::snapshot`]: the next frame is compared with it.
+    pub fn restore(&mut self, snap: Option<CutSnapshot>) {
+        self.prev = snap.map(|s| Signature {
+            size: s.size,
+            thumb: s.thumb,
+            hist: s.hist,
+        });
+        self.last = None;
+    }
+
+    /// How many grid samples a frame of `width`×`height` has (the length of
+    /// [`CutSnapshot::thumb`]).
+    pub fn thumb_len(&self, width: usize, height: usize) -> usize {
+        let step = self.cfg.step.max(1);
+        width.div_ceil(step) * height.div_ceil(step)
     }
 
     /// The score of the last observed frame against its predecessor (`None` for the
@@ -455,5 +493,25 @@ mod tests {
         assert_eq!(d.observe(&b.view().unwrap()), None);
         let s = d.last_score().unwrap();
         assert!(s.mean_abs_diff <= 4.0 && s.hist_distance < 0.12, "{s:?}");
+    }
+
+    #[test]
+    fn a_restored_detector_compares_the_next_frame_with_the_snapshot() {
+        let mut d = CutDetector::new(CutConfig::default());
+        assert_eq!(d.snapshot(), None);
+        d.observe(&filled(12).view().unwrap());
+        let snap = d.snapshot().expect("a frame was seen");
+        assert_eq!(snap.size, (64, 48));
+        assert_eq!(snap.thumb.len(), d.thumb_len(64, 48));
+        // Another detector (another process) taking over finds the same cut, 12 → 200.
+        let mut taken = CutDetector::new(CutConfig::default());
+        taken.restore(Some(snap));
+        let cut = taken.observe(&filled(200).view().unwrap()).expect("a cut");
+        assert_eq!(cut, d.observe(&filled(200).view().unwrap()).unwrap());
+        assert_eq!(cut.mean_abs_diff, 188.0);
+        // Restored from nothing, the next frame is a first frame.
+        taken.restore(None);
+        assert_eq!(taken.observe(&filled(10).view().unwrap()), None);
+        assert_eq!(taken.last_score(), None);
     }
 }

@@ -184,3 +184,33 @@ pub fn start_run(cmd: &mut Command) -> LiveRun {
     assert_eq!(alive.len(), 8, "seven stages and the launcher: {alive:?}");
     LiveRun { child, run, stderr }
 }
+
+/// The pid of stage `stage`'s process in run `run` (from /proc: its command line has
+/// `--stage NAME` and `--run RUN`).
+pub fn stage_pid(run: facetrack::pipeline::ipc::RunId, stage: &str) -> Option<i32> {
+    let run = run.to_string();
+    for e in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else {
+            continue;
+        };
+        let args: Vec<&[u8]> = cmd.split(|&b| b == 0).collect();
+        let has = |flag: &str, value: &str| {
+            args.windows(2)
+                .any(|w| w[0] == flag.as_bytes() && w[1] == value.as_bytes())
+        };
+        if has("--stage", stage) && has("--run", &run) {
+            return Some(pid);
+        }
+    }
+    None
+}
+
+/// Rows in `states.csv` so far (whole lines, header excluded).
+pub fn rows_written(states: &Path) -> usize {
+    std::fs::read(states)
+        .map(|b| b.iter().filter(|&&c| c == b'\n').count().saturating_sub(1))
+        .unwrap_or(0)
+}
