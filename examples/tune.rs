@@ -1,7 +1,9 @@
 //! Parameter study of the tracker on the synthetic scenarios: one summary line per
 //! scenario. Settings come from environment variables (see `config()`), so the defaults
 //! in `TrackerConfig::default()` can be chosen on measurements:
-//! `cargo run --release --example tune` (FRAMES=160 NORM=raw|z RT=1e-4 ROT=12 ...).
+//! `cargo run --release --example tune` (FRAMES=160 NORM=raw|z RT=1e-4 ROT=12 ...;
+//! LIDS=0,1 the SFIs with the lid mask, LIDS=none none; SEED= the training seed; AUS=1
+//! every animation parameter's MAE; DUMP=file per-frame truth/estimate).
 use facetrack::app::{rendered_sequence, row};
 use facetrack::eval::{evaluate, EvalOptions};
 use facetrack::io::states_csv::Status;
@@ -99,6 +101,18 @@ fn config() -> TrackerConfig {
     if let Some(v) = env("PASSES") {
         c.passes = v as usize;
     }
+    // LIDS=0,1: SFIs whose lid-covered eye pixels are left out (LIDS=none: no SFI).
+    if let Ok(v) = std::env::var("LIDS") {
+        for s in &mut c.sfis {
+            s.mask_lids = false;
+        }
+        for k in v.split(',').filter_map(|k| k.parse::<usize>().ok()) {
+            c.sfis[k].mask_lids = true;
+        }
+    }
+    if let Some(v) = env("SEED") {
+        c.seed = v as u64;
+    }
     if let Some(v) = env("SCALE") {
         for s in &mut c.sfis {
             s.samples = (s.samples as f64 * v) as usize;
@@ -131,6 +145,7 @@ fn main() {
         let train = t0.elapsed().as_secs_f64();
         let mut pts = vec![[0.0; 2]; N_VERTICES];
         let (mut g, mut e) = (Vec::new(), Vec::new());
+        let mut track_s = 0.0f64;
         for (i, (f, b)) in video.iter().zip(truth).enumerate() {
             model.project(&gs, b, &camera, &mut pts);
             g.push(row(i as u64, Status::Gt, b, &[0.0; 3], &pts));
@@ -154,7 +169,10 @@ fn main() {
                 tracker.set_state(st);
                 st
             } else {
-                tracker.track(&f.view().unwrap()).unwrap().state
+                let t = std::time::Instant::now();
+                let st = tracker.track(&f.view().unwrap()).unwrap().state;
+                track_s += t.elapsed().as_secs_f64();
+                st
             };
             if let Ok(d) = std::env::var("DUMP") {
                 use std::io::Write;
@@ -198,10 +216,11 @@ fn main() {
             ))
         });
         println!(
-            "{name:10} rot {:.2} {:.2} {:.2} (max {:.1} {:.1} {:.1}) t% {:.2} {:.2} {:.2} AU mean {:.3} worst {wn} {wv:.3} pts {:.2}px div {} train {:.0}ms",
+            "{name:10} rot {:.2} {:.2} {:.2} (max {:.1} {:.1} {:.1}) t% {:.2} {:.2} {:.2} AU mean {:.3} worst {wn} {wv:.3} pts {:.2}px div {} train {:.0}ms track {:.0}us/frame",
             r.rot_mae_deg[0], r.rot_mae_deg[1], r.rot_mae_deg[2], r.rot_max_deg[0], r.rot_max_deg[1], r.rot_max_deg[2],
             r.trans_mae_pct_face_width[0], r.trans_mae_pct_face_width[1], r.trans_mae_pct_face_width[2],
-            r.au_mae_mean, r.point_std_px, r.diverged_frames, train * 1e3
+            r.au_mae_mean, r.point_std_px, r.diverged_frames, train * 1e3,
+            track_s * 1e6 / (video.len().max(2) - 1) as f64
         );
     }
     println!("worst AU MAE {au_worst:.3}");

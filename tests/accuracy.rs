@@ -42,18 +42,18 @@ fn run(name: &str, frames: usize, config: TrackerConfig) -> EvalReport {
 }
 
 /// Known gaps against the AU target (0.05), measured on these shortened
-/// scenarios and asserted so that they cannot grow unnoticed: blinks (the lids close to
-/// 0.8 in 4 frames) are where the upper-face SFI loses `eyes_closed` and, with the lids
-/// shut, the gaze. Every other parameter of every scenario meets the target (talk's
-/// `eyes_closed`, 0.060 here before it was clamped to [0, 1], now measures 0.032). See
-/// the README's accuracy table for the full-length numbers.
+/// scenarios and asserted so that they cannot grow unnoticed. Blinks (the lids close to
+/// 0.8 in 4 frames) were where the upper-face SFI lost `eyes_closed` and the gaze; since
+/// the eye-opening pixels that the lids cover are left out of training, residual and
+/// reference update (`src/track/lids.rs`), only the left eyeball yaw misses the target,
+/// narrowly (before: talk yaw L/R 0.15/0.14 bounds, long eyes_closed 0.069 and yaw L/R
+/// 0.19/0.15; now long eyes_closed 0.048 and yaw R 0.049 meet it). See the README's
+/// accuracy table for the full-length numbers.
 const KNOWN_GAPS: &[(&str, &str, f64)] = &[
-    ("talk", "eyeball_yaw_left", 0.15),
-    ("talk", "eyeball_yaw_right", 0.14),
-    // 0.101 before the [0, 1] clamp, 0.069 with it.
-    ("long", "eyes_closed", 0.075),
-    ("long", "eyeball_yaw_left", 0.19),
-    ("long", "eyeball_yaw_right", 0.15),
+    // Measured 0.056.
+    ("talk", "eyeball_yaw_left", 0.06),
+    // Measured 0.058.
+    ("long", "eyeball_yaw_left", 0.06),
 ];
 
 fn bound(scenario: &str, name: &str, target: f64) -> f64 {

@@ -11,6 +11,7 @@
 //! final, every reference is updated `x_ref ← α·x_ref + (1 − α)·W(g(b_t), Y_t)` (α = 0.99).
 
 pub mod health;
+pub mod lids;
 pub mod store;
 
 use nalgebra::{DMatrix, Vector3};
@@ -66,6 +67,10 @@ pub struct SfiConfig {
     /// this SFI does *not* correct, uniformly within ±`nuisance`·range, so that G learns
     /// to ignore their errors (0 = the paper's training).
     pub nuisance: f64,
+    /// Leave out the pixels of the eye openings that the lids cover at the state being
+    /// evaluated (see [`lids`]), in training, tracking and the reference update.
+    #[serde(default)]
+    pub mask_lids: bool,
 }
 
 /// Tracker configuration. Defaults are the paper's (see [`TrackerConfig::default`]).
@@ -113,12 +118,15 @@ impl Default for TrackerConfig {
     ///
     /// Chosen on the synthetic scenarios (`examples/tune.rs`, numbers in the README):
     /// training ranges ±6° rotations, ±0.12 tx/ty, ±4 % of tz, ±0.8 for the AUV parameters
-    /// and ±0.5 for eyeball yaw; triangles seen at a cosine below 0.2 (back-facing or
-    /// nearly edge-on) masked out of the residual and of the reference update; nuisance
-    /// training (0.3 of the animation ranges for the pose SFI, 0.1 of the other ranges for
-    /// the animation SFIs), which decouples the sequential SFIs; gaze held while
-    /// `eyes_closed` > 0.3; animation parameters clamped to [−1, 1.5], except
-    /// `eyes_closed`, clamped to its physical range [0, 1] (open to shut lids).
+    /// except ±0.4 for eyes closed, and ±0.4 for eyeball yaw; triangles seen at a cosine
+    /// below 0.2 (back-facing or nearly edge-on) masked out of the residual and of the
+    /// reference update; in the pose and upper-face SFIs, the eye-opening pixels that the
+    /// lids cover at the state being evaluated left out of training, residual and
+    /// reference update ([`lids`]); nuisance training (0.3 of the animation ranges for the
+    /// pose SFI, 0.1 of the other ranges for the animation SFIs), which decouples the
+    /// sequential SFIs; gaze held while `eyes_closed` > 0.4; animation parameters clamped
+    /// to [−1, 1.5], except `eyes_closed`, clamped to its physical range [0, 1] (open to
+    /// shut lids).
     fn default() -> Self {
         let d = 6f64.to_radians();
         Self {
@@ -128,25 +136,28 @@ impl Default for TrackerConfig {
                     params: (0..N_POSE).collect(),
                     samples: 317,
                     nuisance: 0.3,
+                    mask_lids: true,
                 },
                 SfiConfig {
                     spec: SfiSpec::upper(),
                     params: vec![10, 11, 12, 13, 14],
                     samples: 240,
                     nuisance: 0.1,
+                    mask_lids: true,
                 },
                 SfiConfig {
                     spec: SfiSpec::mouth(),
                     params: vec![6, 7, 8, 9],
                     samples: 200,
                     nuisance: 0.1,
+                    mask_lids: false,
                 },
             ],
             iterations: 5,
             alpha: 0.99,
             normalisation: Normalisation::ZeroMeanUnitVar,
             ranges: [
-                d, d, d, 0.12, 0.12, 0.04, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.5, 0.5,
+                d, d, d, 0.12, 0.12, 0.04, 0.8, 0.8, 0.8, 0.8, 0.8, 0.8, 0.4, 0.4, 0.4,
             ],
             levels: vec![0.05, 0.12, 0.25, 0.45, 0.7, 1.0],
             seed: 0x5eed_f00d,
@@ -161,7 +172,7 @@ impl Default for TrackerConfig {
                 l[EYES_CLOSED - N_POSE] = (0.0, 1.0);
                 l
             },
-            gaze_hold_above: Some(0.3),
+            gaze_hold_above: Some(0.4),
             passes: 1,
         }
     }
@@ -324,6 +335,10 @@ struct Scratch {
     pts: Vec<[f64; 2]>,
     patch: Vec<Vec<f32>>,
     delta: Vec<f64>,
+    /// Per SFI: the eyeball pixels of its template (empty unless `mask_lids`).
+    eyes: Vec<lids::EyePixels>,
+    /// Per SFI: pixels covered by the lids at the reference update's state.
+    occluded: Vec<Vec<bool>>,
 }
 
 /// The tracker: a person's geometry, the camera, the trained SFIs and the current state.
@@ -489,6 +504,11 @@ impl Tracker {
         let mut q2 = DMatrix::<f64>::zeros(m, p);
         let mut x = vec![0.0f32; n];
         let mut rng = SplitMix(self.config.seed.wrapping_add(1000 + k as u64));
+        let eyes = if sc.mask_lids {
+            lids::EyePixels::new(&self.model, &self.gs, &template)
+        } else {
+            lids::EyePixels::default()
+        };
         for (row, d) in deltas.iter().enumerate() {
             let mut b = *b0;
             if sc.nuisance > 0.0 && row > 0 {
@@ -508,6 +528,9 @@ impl Tracker {
             self.warp_into(&template, frame0, &b, &mut x)?;
             for c in 0..n {
                 q1[(row, c)] = (x[c] - x_ref[c]) as f64;
+            }
+            if !eyes.is_empty() {
+                eyes.for_covered(&b[N_POSE..], |c| q1[(row, c)] = 0.0);
             }
         }
         let opts = CcaOptions {
@@ -547,6 +570,8 @@ impl Tracker {
                 pts: vec![[0.0; 2]; N_VERTICES],
                 patch: Vec::new(),
                 delta: Vec::new(),
+                eyes: Vec::new(),
+                occluded: Vec::new(),
             },
         })
     }
@@ -554,6 +579,18 @@ impl Tracker {
     fn install(&mut self, sfis: Vec<TrainedSfi>) {
         self.scratch.patch = sfis.iter().map(|s| vec![0.0; s.template.len()]).collect();
         self.scratch.delta = vec![0.0; sfis.iter().map(|s| s.params.len()).max().unwrap_or(0)];
+        self.scratch.eyes = sfis
+            .iter()
+            .zip(&self.config.sfis)
+            .map(|(s, c)| {
+                if c.mask_lids {
+                    lids::EyePixels::new(&self.model, &self.gs, &s.template)
+                } else {
+                    lids::EyePixels::default()
+                }
+            })
+            .collect();
+        self.scratch.occluded = sfis.iter().map(|s| vec![false; s.template.len()]).collect();
         self.sfis = sfis;
     }
 
@@ -722,7 +759,39 @@ impl Tracker {
             // Only the parts of the face that are seen update the reference (and count in
             // the residual): a hidden triangle's samples are background or occluder.
             let (mut ss, mut n) = (0.0f64, 0usize);
-            for (face, range) in sfi.template.runs() {
+            let eyes = &self.scratch.eyes[k];
+            let occluded = &mut self.scratch.occluded[k];
+            if !eyes.is_empty() {
+                eyes.for_covered(&b[N_POSE..], |c| occluded[c] = true);
+            }
+            for (run, (face, range)) in sfi.template.runs().enumerate() {
+                if eyes.run_has_eyes(run) && occluded[range.clone()].iter().any(|o| *o) {
+                    // Some pixels of this run are behind the lids: leave them out.
+                    if mask
+                        && Self::hidden(
+                            &self.model,
+                            &self.config,
+                            face,
+                            &self.scratch.verts,
+                            &self.scratch.pts,
+                            b[5],
+                        )
+                    {
+                        occluded[range].fill(false);
+                        continue;
+                    }
+                    for c in range {
+                        if std::mem::take(&mut occluded[c]) {
+                            continue;
+                        }
+                        let (r, x) = (&mut sfi.x_ref[c], patch[c]);
+                        let d = (x - *r) as f64;
+                        ss += d * d;
+                        n += 1;
+                        *r = alpha * *r + (1.0 - alpha) * x;
+                    }
+                    continue;
+                }
                 if mask
                     && Self::hidden(
                         &self.model,
@@ -871,6 +940,10 @@ impl Tracker {
                         patch[range].fill(0.0);
                     }
                 }
+            }
+            let eyes = &self.scratch.eyes[k];
+            if !eyes.is_empty() {
+                eyes.for_covered(&b[N_POSE..], |c| patch[c] = 0.0);
             }
             let delta = &mut self.scratch.delta[..sfi.params.len()];
             sfi.g.apply_unchecked(patch, delta);
