@@ -9,7 +9,8 @@
 //! - noface_face.mov (169 frames): the same cartoon title in frames 0–95, the cut to the
 //!   man at frame 96, who talks to frame 167; frame 168 cuts to the title again.
 //! - Megamind.avi (270 frames): frame 0 black, then four shots starting at frames 1, 98,
-//!   154 and 200 (a woman, a man, the woman, the man close up).
+//!   154 and 200 (a woman, a man, the woman, the man close up). The nose tip, marked by
+//!   eye on frames of each shot ([`MEGAMIND_NOSE`]), is where the acquired face must be.
 
 use std::path::Path;
 
@@ -127,6 +128,22 @@ fn the_face_that_appears_is_acquired_within_three_frames() {
     assert_eq!(events[0]["reason"], "no face on the first frame");
 }
 
+/// Megamind.avi: the nose tip (pixels) marked by eye on frames of each shot; the faces
+/// are 150–330 px wide.
+const MEGAMIND_NOSE: [(u64, [f64; 2]); 8] = [
+    (50, [300.0, 285.0]),
+    (98, [470.0, 225.0]),
+    (120, [460.0, 280.0]),
+    (140, [480.0, 270.0]),
+    (160, [285.0, 245.0]),
+    (190, [345.0, 272.0]),
+    (230, [378.0, 295.0]),
+    (260, [410.0, 265.0]),
+];
+
+/// Candide-3's nose tip (iBUG landmark 30).
+const NOSE_TIP: usize = 5;
+
 #[test]
 fn each_shot_cut_is_found_and_its_face_acquired_within_three_frames() {
     let (s, rows, events) = track("Megamind.avi", "mm");
@@ -155,4 +172,16 @@ fn each_shot_cut_is_found_and_its_face_acquired_within_three_frames() {
     assert_eq!(status(&rows, 1), Status::Init);
     // Most of the clip is followed: at most 5 % of the frames lost.
     assert!(s.lost * 20 <= 270, "{} frames lost", s.lost);
+    // What is followed is the face: the model's nose tip within 35 px of the marked one
+    // (a track of the hair above the man's face in shot 2 was 130 px off).
+    for (f, [x, y]) in MEGAMIND_NOSE {
+        let r = &rows[f as usize];
+        assert!(is_face(r.status), "frame {f}: {:?}", r.status);
+        let [vx, vy] = r.vertices[NOSE_TIP];
+        let d = (vx - x).hypot(vy - y);
+        assert!(
+            d <= 35.0,
+            "frame {f}: the nose tip is at ({vx:.0}, {vy:.0}), {d:.0} px from the marked ({x}, {y})"
+        );
+    }
 }

@@ -16,8 +16,11 @@ use thiserror::Error;
 use crate::fit::auto::Detection;
 use crate::frame::FrameView;
 
-/// The face cascade file.
-pub const FACE_CASCADE: &str = "haarcascade_frontalface_default.xml";
+/// The face cascade file: `alt2` rather than `default`, which on Megamind.avi's second
+/// shot finds a box on the hair above the face (with two "eyes" in the hair) and not the
+/// face itself; `alt2` finds the face there and matches `default` on the other clips and
+/// stills (`tests/reacquire.rs` checks where the acquired face is).
+pub const FACE_CASCADE: &str = "haarcascade_frontalface_alt2.xml";
 /// The eye cascade file.
 pub const EYE_CASCADE: &str = "haarcascade_eye.xml";
 
