@@ -516,8 +516,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if in_process || g.graph.transport == facetrack::graph::Transport::InProcess {
                 let r = facetrack::pipeline::run_in_process(&g, Default::default())?;
                 print!("{}", r.format_table());
-                println!("wrote {}", r.states_csv.display());
-                print_plots(&r.states_csv, None)?;
+                print_sink_outputs(&g.graph)?;
             } else {
                 let opts = facetrack::pipeline::launcher::LaunchOptions {
                     sets: overrides,
@@ -545,20 +544,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         dir.join("trace.json").display()
                     );
                 }
-                for s in g
-                    .graph
-                    .stages
-                    .iter()
-                    .filter(|s| s.kind.as_deref() == Some("sink"))
-                {
-                    if let Some(out) = s.params.get("out").and_then(|v| v.as_str()) {
-                        let states = std::path::Path::new(out).join("states.csv");
-                        if states.is_file() {
-                            println!("wrote {}", states.display());
-                            print_plots(&states, None)?;
-                        }
-                    }
-                }
+                print_sink_outputs(&g.graph)?;
             }
         }
         Cmd::BenchPipeline {
@@ -622,6 +608,35 @@ impl std::fmt::Display for Interrupted {
 impl std::error::Error for Interrupted {}
 
 /// Writes the pose and animation plots beside `states` and says where.
+/// Prints what each built-in sink of the graph wrote (states.csv, states.jsonl and the
+/// overlay video when its params ask for them), and plots its states.
+fn print_sink_outputs(graph: &facetrack::graph::Graph) -> anyhow::Result<()> {
+    for s in graph
+        .stages
+        .iter()
+        .filter(|s| s.kind.as_deref() == Some("sink"))
+    {
+        let Some(out) = s.params.get("out").and_then(|v| v.as_str()) else {
+            continue;
+        };
+        let out = std::path::Path::new(out);
+        let states = out.join("states.csv");
+        if !states.is_file() {
+            continue;
+        }
+        println!("wrote {}", states.display());
+        let asked = |name: &str| s.params.get(name).and_then(|v| v.as_bool()) == Some(true);
+        for (param, file) in [("jsonl", "states.jsonl"), ("overlay", "overlay.mp4")] {
+            let p = out.join(file);
+            if asked(param) && p.is_file() {
+                println!("wrote {}", p.display());
+            }
+        }
+        print_plots(&states, None)?;
+    }
+    Ok(())
+}
+
 fn print_plots(states: &std::path::Path, gt: Option<&std::path::Path>) -> anyhow::Result<()> {
     let (files, text) = app::plots::plot_states(states, gt)?;
     for f in &files {

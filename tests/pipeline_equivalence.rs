@@ -73,7 +73,18 @@ fn cli_run_in_process_matches_the_library() {
             .args(["--set", "sink.jsonl=true"]),
     );
     assert!(text.contains("pose-cca"), "{text}");
-    assert!(text.contains("wrote"), "{text}");
+    // It says where it wrote each output (the graph's sink has `overlay: true`).
+    for f in [
+        "states.csv",
+        "states.jsonl",
+        "overlay.mp4",
+        "pose.png",
+        "animation.png",
+    ] {
+        let line = format!("wrote {}", out.join(f).display());
+        assert!(text.lines().any(|l| l == line), "no `{line}` in:\n{text}");
+        assert!(out.join(f).is_file(), "{f}");
+    }
     let states = read_states(&out.join("states.csv")).unwrap();
     max_delta(&r.states, &states);
     let jsonl = std::fs::read_to_string(out.join("states.jsonl")).unwrap();
