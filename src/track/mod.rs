@@ -108,6 +108,23 @@ pub struct TrackerConfig {
     pub gaze_hold_above: Option<f64>,
     /// Passes over the whole SFI sequence per frame (each with `iterations` per SFI).
     pub passes: usize,
+    /// Anchored reference update: after `x_ref ← α·x_ref + (1 − α)·x̂`, each updated pixel
+    /// is also pulled toward the reference trained on frame 0, `x_ref ← x_ref +
+    /// γ·(x_ref0 − x_ref)` (0 = the paper's update). `x_ref0` is the reference the tracker
+    /// was built with: trained on frame 0, or loaded from a trained-model file (written
+    /// right after training, so the same). A pipeline reference-update stage restarted
+    /// from a checkpoint of its first epoch takes the checkpoint's references as `x_ref0`.
+    #[serde(default)]
+    pub ref_anchor: f64,
+    /// Robust reference update: pixels whose `|x̂ − x_ref|` exceeds this many robust
+    /// standard deviations (1.4826·median of `|x̂ − x_ref|` over the SFI's updated
+    /// pixels) keep their reference (`None` = every visible pixel is updated).
+    #[serde(default)]
+    pub ref_outlier_k: Option<f64>,
+    /// Gated reference update: an SFI whose RMS residual at the final state is above this
+    /// keeps its whole reference for the frame (`None` = always updated).
+    #[serde(default)]
+    pub ref_max_residual: Option<f64>,
 }
 
 impl Default for TrackerConfig {
@@ -174,6 +191,9 @@ impl Default for TrackerConfig {
             },
             gaze_hold_above: Some(0.4),
             passes: 1,
+            ref_anchor: 0.0,
+            ref_outlier_k: None,
+            ref_max_residual: None,
         }
     }
 }
@@ -204,6 +224,12 @@ impl TrackerConfig {
         }
         if !(0.0..=1.0).contains(&self.alpha) {
             return bad(format!("alpha must be in [0, 1], got {}", self.alpha));
+        }
+        if !(0.0..=1.0).contains(&self.ref_anchor) {
+            return bad(format!(
+                "ref_anchor must be in [0, 1], got {}",
+                self.ref_anchor
+            ));
         }
         if self.levels.is_empty() || self.levels.iter().any(|l| !(*l > 0.0 && *l <= 1.0)) {
             return bad("levels must be fractions in (0, 1]".into());
@@ -339,6 +365,12 @@ struct Scratch {
     eyes: Vec<lids::EyePixels>,
     /// Per SFI: pixels covered by the lids at the reference update's state.
     occluded: Vec<Vec<bool>>,
+    /// Per SFI: the reference as installed (trained on frame 0, or loaded).
+    ref0: Vec<Vec<f32>>,
+    /// The pixels the reference update uses (indices into the SFI's patch).
+    sel: Vec<usize>,
+    /// `|x̂ − x_ref|` of those pixels (robust update).
+    absd: Vec<f32>,
 }
 
 /// The tracker: a person's geometry, the camera, the trained SFIs and the current state.
@@ -572,6 +604,9 @@ impl Tracker {
                 delta: Vec::new(),
                 eyes: Vec::new(),
                 occluded: Vec::new(),
+                ref0: Vec::new(),
+                sel: Vec::new(),
+                absd: Vec::new(),
             },
         })
     }
@@ -591,6 +626,7 @@ impl Tracker {
             })
             .collect();
         self.scratch.occluded = sfis.iter().map(|s| vec![false; s.template.len()]).collect();
+        self.scratch.ref0 = sfis.iter().map(|s| s.x_ref.clone()).collect();
         self.sfis = sfis;
     }
 
@@ -736,8 +772,9 @@ impl Tracker {
 
     /// The reference update at the final state `b` (the end of [`Tracker::track_with`]):
     /// warps every SFI's patch at `b`, measures the RMS residual against the current
-    /// reference and updates `x_ref ← α·x_ref + (1 − α)·x̂` on the visible triangles.
-    /// Returns the residuals and the number of samples that fell outside the frame.
+    /// reference and updates `x_ref ← α·x_ref + (1 − α)·x̂` on the visible triangles
+    /// (with the optional `ref_anchor`, `ref_outlier_k` and `ref_max_residual` variants of
+    /// [`TrackerConfig`]). Returns the residuals and the number of samples that fell outside the frame.
     pub fn reference_update(
         &mut self,
         frame: &FrameView<'_>,
@@ -758,40 +795,15 @@ impl Tracker {
                 .outside;
             // Only the parts of the face that are seen update the reference (and count in
             // the residual): a hidden triangle's samples are background or occluder.
-            let (mut ss, mut n) = (0.0f64, 0usize);
             let eyes = &self.scratch.eyes[k];
             let occluded = &mut self.scratch.occluded[k];
+            let sel = &mut self.scratch.sel;
+            sel.clear();
             if !eyes.is_empty() {
                 eyes.for_covered(&b[N_POSE..], |c| occluded[c] = true);
             }
             for (run, (face, range)) in sfi.template.runs().enumerate() {
-                if eyes.run_has_eyes(run) && occluded[range.clone()].iter().any(|o| *o) {
-                    // Some pixels of this run are behind the lids: leave them out.
-                    if mask
-                        && Self::hidden(
-                            &self.model,
-                            &self.config,
-                            face,
-                            &self.scratch.verts,
-                            &self.scratch.pts,
-                            b[5],
-                        )
-                    {
-                        occluded[range].fill(false);
-                        continue;
-                    }
-                    for c in range {
-                        if std::mem::take(&mut occluded[c]) {
-                            continue;
-                        }
-                        let (r, x) = (&mut sfi.x_ref[c], patch[c]);
-                        let d = (x - *r) as f64;
-                        ss += d * d;
-                        n += 1;
-                        *r = alpha * *r + (1.0 - alpha) * x;
-                    }
-                    continue;
-                }
+                let has_lids = eyes.run_has_eyes(run) && occluded[range.clone()].iter().any(|o| *o);
                 if mask
                     && Self::hidden(
                         &self.model,
@@ -802,16 +814,56 @@ impl Tracker {
                         b[5],
                     )
                 {
+                    if has_lids {
+                        occluded[range].fill(false);
+                    }
                     continue;
                 }
-                n += range.len();
-                for (r, x) in sfi.x_ref[range.clone()].iter_mut().zip(&patch[range]) {
-                    let d = (x - *r) as f64;
-                    ss += d * d;
-                    *r = alpha * *r + (1.0 - alpha) * x;
+                if has_lids {
+                    // Some pixels of this run are behind the lids: leave them out.
+                    for c in range {
+                        if !std::mem::take(&mut occluded[c]) {
+                            sel.push(c);
+                        }
+                    }
+                } else {
+                    sel.extend(range);
                 }
             }
-            residuals.push((ss / n.max(1) as f64).sqrt());
+            let mut ss = 0.0f64;
+            for &c in sel.iter() {
+                let d = (patch[c] - sfi.x_ref[c]) as f64;
+                ss += d * d;
+            }
+            let n = sel.len();
+            let rms = (ss / n.max(1) as f64).sqrt();
+            residuals.push(rms);
+            if self.config.ref_max_residual.is_some_and(|t| rms > t) {
+                continue;
+            }
+            let limit = match self.config.ref_outlier_k {
+                Some(kk) if n > 0 => {
+                    let absd = &mut self.scratch.absd;
+                    absd.clear();
+                    absd.extend(sel.iter().map(|&c| (patch[c] - sfi.x_ref[c]).abs()));
+                    let mid = n / 2;
+                    let (_, med, _) = absd.select_nth_unstable_by(mid, f32::total_cmp);
+                    (kk as f32) * 1.4826 * *med
+                }
+                _ => f32::INFINITY,
+            };
+            let gamma = self.config.ref_anchor as f32;
+            let ref0 = &self.scratch.ref0[k];
+            for &c in sel.iter() {
+                let (r, x) = (&mut sfi.x_ref[c], patch[c]);
+                if (x - *r).abs() > limit {
+                    continue;
+                }
+                *r = alpha * *r + (1.0 - alpha) * x;
+                if gamma > 0.0 {
+                    *r += gamma * (ref0[c] - *r);
+                }
+            }
         }
         Ok((residuals, outside))
     }
@@ -1007,5 +1059,23 @@ mod tests {
             rows,
             "deterministic"
         );
+    }
+
+    #[test]
+    fn configs_without_the_reference_update_variants_load_with_them_off() {
+        let mut v = serde_json::to_value(TrackerConfig::default()).unwrap();
+        let o = v.as_object_mut().unwrap();
+        for k in ["ref_anchor", "ref_outlier_k", "ref_max_residual"] {
+            assert!(o.remove(k).is_some(), "{k}");
+        }
+        let c: TrackerConfig = serde_json::from_value(v).unwrap();
+        assert_eq!(c, TrackerConfig::default());
+        assert_eq!(c.ref_anchor, 0.0);
+        assert!(c.ref_outlier_k.is_none() && c.ref_max_residual.is_none());
+        let bad = TrackerConfig {
+            ref_anchor: 1.5,
+            ..TrackerConfig::default()
+        };
+        assert!(bad.validate().is_err());
     }
 }
