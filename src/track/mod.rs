@@ -365,7 +365,8 @@ struct Scratch {
     eyes: Vec<lids::EyePixels>,
     /// Per SFI: pixels covered by the lids at the reference update's state.
     occluded: Vec<Vec<bool>>,
-    /// Per SFI: the reference as installed (trained on frame 0, or loaded).
+    /// Per SFI: the reference as installed (trained on frame 0, or loaded); empty unless
+    /// `ref_anchor` > 0.
     ref0: Vec<Vec<f32>>,
     /// The pixels the reference update uses (indices into the SFI's patch).
     sel: Vec<usize>,
@@ -626,7 +627,12 @@ impl Tracker {
             })
             .collect();
         self.scratch.occluded = sfis.iter().map(|s| vec![false; s.template.len()]).collect();
-        self.scratch.ref0 = sfis.iter().map(|s| s.x_ref.clone()).collect();
+        // Kept only for the anchored update (it is a copy of every reference).
+        self.scratch.ref0 = if self.config.ref_anchor > 0.0 {
+            sfis.iter().map(|s| s.x_ref.clone()).collect()
+        } else {
+            Vec::new()
+        };
         self.sfis = sfis;
     }
 
@@ -802,6 +808,36 @@ impl Tracker {
             if !eyes.is_empty() {
                 eyes.for_covered(&b[N_POSE..], |c| occluded[c] = true);
             }
+            let gamma = self.config.ref_anchor as f32;
+            let ref0 = self.scratch.ref0.get(k).map_or(&[][..], Vec::as_slice);
+            // The paper's update and the anchored one run in the same pass as the
+            // residual; the robust and gated ones need the residuals first (`sel`).
+            let fused =
+                self.config.ref_outlier_k.is_none() && self.config.ref_max_residual.is_none();
+            let (mut ss, mut n) = (0.0f64, 0usize);
+            let x_ref = &mut sfi.x_ref;
+            let mut visit = |range: std::ops::Range<usize>| {
+                if !fused {
+                    sel.extend(range);
+                    return;
+                }
+                n += range.len();
+                let pixels = x_ref[range.clone()].iter_mut().zip(&patch[range.clone()]);
+                if gamma > 0.0 {
+                    for ((r, x), r0) in pixels.zip(&ref0[range]) {
+                        let d = (x - *r) as f64;
+                        ss += d * d;
+                        *r = alpha * *r + (1.0 - alpha) * x;
+                        *r += gamma * (r0 - *r);
+                    }
+                } else {
+                    for (r, x) in pixels {
+                        let d = (x - *r) as f64;
+                        ss += d * d;
+                        *r = alpha * *r + (1.0 - alpha) * x;
+                    }
+                }
+            };
             for (run, (face, range)) in sfi.template.runs().enumerate() {
                 let has_lids = eyes.run_has_eyes(run) && occluded[range.clone()].iter().any(|o| *o);
                 if mask
@@ -823,14 +859,17 @@ impl Tracker {
                     // Some pixels of this run are behind the lids: leave them out.
                     for c in range {
                         if !std::mem::take(&mut occluded[c]) {
-                            sel.push(c);
+                            visit(c..c + 1);
                         }
                     }
                 } else {
-                    sel.extend(range);
+                    visit(range);
                 }
             }
-            let mut ss = 0.0f64;
+            if fused {
+                residuals.push((ss / n.max(1) as f64).sqrt());
+                continue;
+            }
             for &c in sel.iter() {
                 let d = (patch[c] - sfi.x_ref[c]) as f64;
                 ss += d * d;
@@ -852,8 +891,6 @@ impl Tracker {
                 }
                 _ => f32::INFINITY,
             };
-            let gamma = self.config.ref_anchor as f32;
-            let ref0 = &self.scratch.ref0[k];
             for &c in sel.iter() {
                 let (r, x) = (&mut sfi.x_ref[c], patch[c]);
                 if (x - *r).abs() > limit {
