@@ -3,9 +3,8 @@
 //! in `TrackerConfig::default()` can be chosen on measurements:
 //! `cargo run --release --example tune` (FRAMES=160 NORM=raw|z RT=1e-4 ROT=12 ...;
 //! LIDS=0,1 the SFIs with the lid mask, LIDS=none none; SEED= the training seed; AUS=1
-//! every animation parameter's MAE; DUMP=file per-frame truth/estimate; reference update:
-//! ANCHOR=γ pull toward the frame-0 reference, ROBK=k skip outlier pixels, RESMAX=r skip
-//! an SFI whose residual is above r).
+//! every animation parameter's MAE; DUMP=file per-frame truth/estimate; ANCHOR=γ the
+//! reference update's pull toward the frame-0 reference, 0 the paper's update).
 use facetrack::app::{rendered_sequence, row};
 use facetrack::eval::{evaluate, EvalOptions};
 use facetrack::io::states_csv::Status;
@@ -117,12 +116,6 @@ fn config() -> TrackerConfig {
     }
     if let Some(v) = env("ANCHOR") {
         c.ref_anchor = v;
-    }
-    if let Some(v) = env("ROBK") {
-        c.ref_outlier_k = Some(v);
-    }
-    if let Some(v) = env("RESMAX") {
-        c.ref_max_residual = Some(v);
     }
     if let Some(v) = env("SCALE") {
         for s in &mut c.sfis {

@@ -43,18 +43,13 @@ fn run(name: &str, frames: usize, config: TrackerConfig) -> EvalReport {
 
 /// Known gaps against the AU target (0.05), measured on these shortened
 /// scenarios and asserted so that they cannot grow unnoticed. Blinks (the lids close to
-/// 0.8 in 4 frames) were where the upper-face SFI lost `eyes_closed` and the gaze; since
-/// the eye-opening pixels that the lids cover are left out of training, residual and
-/// reference update (`src/track/lids.rs`), only the left eyeball yaw misses the target,
-/// narrowly (before: talk yaw L/R 0.15/0.14 bounds, long eyes_closed 0.069 and yaw L/R
-/// 0.19/0.15; now long eyes_closed 0.048 and yaw R 0.049 meet it). See the README's
-/// accuracy table for the full-length numbers.
-const KNOWN_GAPS: &[(&str, &str, f64)] = &[
-    // Measured 0.056.
-    ("talk", "eyeball_yaw_left", 0.06),
-    // Measured 0.058.
-    ("long", "eyeball_yaw_left", 0.06),
-];
+/// 0.8 in 4 frames) were where the upper-face SFI lost `eyes_closed` and the gaze; the
+/// lid mask (`src/track/lids.rs`) and the anchored reference update
+/// (`TrackerConfig::ref_anchor`) closed them except on the first 300 frames of `long`,
+/// where the left eyeball yaw measures 0.0516 (the full 1000 frames meet the target:
+/// 0.047 at worst, the README's accuracy table). Before the anchor: talk and long yaw L
+/// 0.056 / 0.058.
+const KNOWN_GAPS: &[(&str, &str, f64)] = &[("long", "eyeball_yaw_left", 0.055)];
 
 fn bound(scenario: &str, name: &str, target: f64) -> f64 {
     KNOWN_GAPS

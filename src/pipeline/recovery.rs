@@ -385,6 +385,9 @@ pub struct ReferenceCheckpoint {
     pub b: [f64; N_STATE],
     /// The references x_ref of the SFIs after it.
     pub references: Vec<Vec<f32>>,
+    /// The references the anchored update pulls toward (`Tracker::anchors`; empty when
+    /// the update is not anchored).
+    pub anchors: Vec<Vec<f32>>,
     /// The last final states sent, oldest first (sent again after a restart).
     pub finals: Vec<FinalStateMsg>,
     /// The session's state: frames seen, the tracker's epoch, whether a face was ever
@@ -409,6 +412,13 @@ impl Enc {
     }
     fn u8(&mut self, v: u8) {
         self.0.push(v);
+    }
+    fn patches(&mut self, list: &[Vec<f32>]) {
+        self.u32(list.len() as u32);
+        for r in list {
+            self.u32(r.len() as u32);
+            r.iter().for_each(|v| self.f32(*v));
+        }
     }
     fn state(&mut self, s: &StateMsg) {
         self.u64(s.run_id);
@@ -472,13 +482,13 @@ impl Dec<'_> {
 }
 
 impl ReferenceCheckpoint {
-    /// The largest payload of a checkpoint with references of `lens` values, at most
-    /// `finals` final states and a cut-detector frame of `thumb` samples.
+    /// The largest payload of a checkpoint with references (and anchors) of `lens`
+    /// values, at most `finals` final states and a cut-detector frame of `thumb` samples.
     pub fn max_len(lens: &[usize], finals: usize, thumb: usize) -> usize {
         let state = 8 + 8 + 8 * N_STATE + 4 + 4 + 8 * N_SFI + 8 * N_LINEAGE + 4;
+        let patches = 4 + lens.iter().map(|n| 4 + 4 * n).sum::<usize>();
         8 + 8 * N_STATE
-            + 4
-            + lens.iter().map(|n| 4 + 4 * n).sum::<usize>()
+            + 2 * patches
             + 4
             + finals * (state + 8 * N_VERTICES)
             + (8 + 4 + 3)
@@ -490,11 +500,8 @@ impl ReferenceCheckpoint {
         let mut e = Enc(Vec::new());
         e.u64(self.seq);
         self.b.iter().for_each(|v| e.f64(*v));
-        e.u32(self.references.len() as u32);
-        for r in &self.references {
-            e.u32(r.len() as u32);
-            r.iter().for_each(|v| e.f32(*v));
-        }
+        e.patches(&self.references);
+        e.patches(&self.anchors);
         e.u32(self.finals.len() as u32);
         for f in &self.finals {
             e.state(&f.state);
@@ -533,22 +540,27 @@ impl ReferenceCheckpoint {
         for v in &mut b {
             *v = d.f64().ok_or_else(short)?;
         }
-        let n = d.u32().ok_or_else(short)? as usize;
-        if n > N_SFI {
-            return Err(corrupt(&format!("{n} references, at most {N_SFI}")));
-        }
-        let mut references = Vec::with_capacity(n);
-        for _ in 0..n {
-            let len = d.u32().ok_or_else(short)? as usize;
-            if len > super::messages::MAX_SFI_VALUES {
-                return Err(corrupt(&format!("a reference of {len} values")));
+        let mut patches = |what: &str| -> Result<Vec<Vec<f32>>, RecoveryError> {
+            let n = d.u32().ok_or_else(short)? as usize;
+            if n > N_SFI {
+                return Err(corrupt(&format!("{n} {what}, at most {N_SFI}")));
             }
-            let mut r = Vec::with_capacity(len);
-            for _ in 0..len {
-                r.push(d.f32().ok_or_else(short)?);
+            let mut list = Vec::with_capacity(n);
+            for _ in 0..n {
+                let len = d.u32().ok_or_else(short)? as usize;
+                if len > super::messages::MAX_SFI_VALUES {
+                    return Err(corrupt(&format!("one of the {what} has {len} values")));
+                }
+                let mut r = Vec::with_capacity(len);
+                for _ in 0..len {
+                    r.push(d.f32().ok_or_else(short)?);
+                }
+                list.push(r);
             }
-            references.push(r);
-        }
+            Ok(list)
+        };
+        let references = patches("references")?;
+        let anchors = patches("anchors")?;
         let nf = d.u32().ok_or_else(short)? as usize;
         if nf > 64 {
             return Err(corrupt(&format!("{nf} final states kept, at most 64")));
@@ -602,6 +614,7 @@ impl ReferenceCheckpoint {
             seq,
             b,
             references,
+            anchors,
             finals,
             session: SessionSnapshot {
                 frames,
@@ -668,6 +681,7 @@ mod tests {
             seq: 41,
             b: [0.5; N_STATE],
             references: vec![vec![1.0, 2.0], vec![3.0], vec![]],
+            anchors: vec![vec![4.0, 5.0], vec![6.0], vec![]],
             finals: vec![f],
             session: SessionSnapshot {
                 frames: 42,
@@ -686,6 +700,7 @@ mod tests {
         let back = ReferenceCheckpoint::decode(&bytes, Path::new("x")).unwrap();
         assert_eq!(back.seq, 41);
         assert_eq!(back.references, c.references);
+        assert_eq!(back.anchors, c.anchors);
         assert_eq!(back.finals[0].state.lineage, f.state.lineage);
         assert!(back.finals[0].state.residuals[2].is_nan());
         assert_eq!(back.finals[0].vertices, f.vertices);

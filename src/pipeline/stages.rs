@@ -1261,6 +1261,7 @@ impl ReferenceUpdate {
             references: t
                 .map(|t| t.sfis().iter().map(|s| s.x_ref.clone()).collect())
                 .unwrap_or_default(),
+            anchors: t.map(|t| t.anchors().to_vec()).unwrap_or_default(),
             finals,
             session: self.session.snapshot(),
         }
@@ -1281,7 +1282,8 @@ impl ReferenceUpdate {
 
     /// A restarted stage: takes over from checkpoint `ckpt`, with the tracker it was
     /// following (`tracker`: the initialisation's, or the acquired one of the
-    /// checkpoint's epoch, built over any references: the checkpoint's replace them).
+    /// checkpoint's epoch, built over any references: the checkpoint's references and
+    /// anchors replace them).
     pub fn rejoin(
         &mut self,
         ckpt: &super::recovery::ReferenceCheckpoint,
@@ -1298,6 +1300,11 @@ impl ReferenceUpdate {
                 }
                 for (k, r) in ckpt.references.iter().enumerate() {
                     t.set_reference(k, r)?;
+                }
+                // The anchored update pulls toward the epoch's frame-0 references, not
+                // the checkpoint's (a tracker rebuilt from them starts with those).
+                for (k, r) in ckpt.anchors.iter().enumerate() {
+                    t.set_anchor(k, r)?;
                 }
                 t.set_state(ckpt.b);
                 Some(t)

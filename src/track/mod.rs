@@ -110,21 +110,13 @@ pub struct TrackerConfig {
     pub passes: usize,
     /// Anchored reference update: after `x_ref ← α·x_ref + (1 − α)·x̂`, each updated pixel
     /// is also pulled toward the reference trained on frame 0, `x_ref ← x_ref +
-    /// γ·(x_ref0 − x_ref)` (0 = the paper's update). `x_ref0` is the reference the tracker
-    /// was built with: trained on frame 0, or loaded from a trained-model file (written
-    /// right after training, so the same). A pipeline reference-update stage restarted
-    /// from a checkpoint of its first epoch takes the checkpoint's references as `x_ref0`.
+    /// γ·(x_ref0 − x_ref)` (0 = the paper's update). `x_ref0` (the tracker's
+    /// [`Tracker::anchors`]) is the reference the tracker was built with: trained on frame
+    /// 0, or loaded from a trained-model file (written right after training, so the same);
+    /// a pipeline reference-update stage keeps it in its checkpoint. A configuration saved
+    /// without this field (older trained-model files) loads with 0, as it was trained.
     #[serde(default)]
     pub ref_anchor: f64,
-    /// Robust reference update: pixels whose `|x̂ − x_ref|` exceeds this many robust
-    /// standard deviations (1.4826·median of `|x̂ − x_ref|` over the SFI's updated
-    /// pixels) keep their reference (`None` = every visible pixel is updated).
-    #[serde(default)]
-    pub ref_outlier_k: Option<f64>,
-    /// Gated reference update: an SFI whose RMS residual at the final state is above this
-    /// keeps its whole reference for the frame (`None` = always updated).
-    #[serde(default)]
-    pub ref_max_residual: Option<f64>,
 }
 
 impl Default for TrackerConfig {
@@ -141,9 +133,11 @@ impl Default for TrackerConfig {
     /// lids cover at the state being evaluated left out of training, residual and
     /// reference update ([`lids`]); nuisance training (0.3 of the animation ranges for the
     /// pose SFI, 0.1 of the other ranges for the animation SFIs), which decouples the
-    /// sequential SFIs; gaze held while `eyes_closed` > 0.4; animation parameters clamped
+    /// sequential SFIs; gaze held while `eyes_closed` > 0.3; animation parameters clamped
     /// to [−1, 1.5], except `eyes_closed`, clamped to its physical range [0, 1] (open to
-    /// shut lids).
+    /// shut lids); the paper's reference update (α = 0.99) pulled toward the frame-0
+    /// reference with γ = 0.02 ([`TrackerConfig::ref_anchor`]: without it the references
+    /// drift, and `eyes_closed` with them).
     fn default() -> Self {
         let d = 6f64.to_radians();
         Self {
@@ -189,11 +183,9 @@ impl Default for TrackerConfig {
                 l[EYES_CLOSED - N_POSE] = (0.0, 1.0);
                 l
             },
-            gaze_hold_above: Some(0.4),
+            gaze_hold_above: Some(0.3),
             passes: 1,
-            ref_anchor: 0.0,
-            ref_outlier_k: None,
-            ref_max_residual: None,
+            ref_anchor: 0.02,
         }
     }
 }
@@ -368,10 +360,6 @@ struct Scratch {
     /// Per SFI: the reference as installed (trained on frame 0, or loaded); empty unless
     /// `ref_anchor` > 0.
     ref0: Vec<Vec<f32>>,
-    /// The pixels the reference update uses (indices into the SFI's patch).
-    sel: Vec<usize>,
-    /// `|x̂ − x_ref|` of those pixels (robust update).
-    absd: Vec<f32>,
 }
 
 /// The tracker: a person's geometry, the camera, the trained SFIs and the current state.
@@ -606,8 +594,6 @@ impl Tracker {
                 eyes: Vec::new(),
                 occluded: Vec::new(),
                 ref0: Vec::new(),
-                sel: Vec::new(),
-                absd: Vec::new(),
             },
         })
     }
@@ -779,8 +765,7 @@ impl Tracker {
     /// The reference update at the final state `b` (the end of [`Tracker::track_with`]):
     /// warps every SFI's patch at `b`, measures the RMS residual against the current
     /// reference and updates `x_ref ← α·x_ref + (1 − α)·x̂` on the visible triangles
-    /// (with the optional `ref_anchor`, `ref_outlier_k` and `ref_max_residual` variants of
-    /// [`TrackerConfig`]). Returns the residuals and the number of samples that fell outside the frame.
+    /// (then pulled toward the frame-0 reference by [`TrackerConfig::ref_anchor`]). Returns the residuals and the number of samples that fell outside the frame.
     pub fn reference_update(
         &mut self,
         frame: &FrameView<'_>,
@@ -803,27 +788,19 @@ impl Tracker {
             // the residual): a hidden triangle's samples are background or occluder.
             let eyes = &self.scratch.eyes[k];
             let occluded = &mut self.scratch.occluded[k];
-            let sel = &mut self.scratch.sel;
-            sel.clear();
             if !eyes.is_empty() {
                 eyes.for_covered(&b[N_POSE..], |c| occluded[c] = true);
             }
             let gamma = self.config.ref_anchor as f32;
             let ref0 = self.scratch.ref0.get(k).map_or(&[][..], Vec::as_slice);
-            // The paper's update and the anchored one run in the same pass as the
-            // residual; the robust and gated ones need the residuals first (`sel`).
-            let fused =
-                self.config.ref_outlier_k.is_none() && self.config.ref_max_residual.is_none();
+            let anchored = gamma > 0.0 && ref0.len() == sfi.x_ref.len();
+            // The residual and the (anchored) update in one pass.
             let (mut ss, mut n) = (0.0f64, 0usize);
             let x_ref = &mut sfi.x_ref;
             let mut visit = |range: std::ops::Range<usize>| {
-                if !fused {
-                    sel.extend(range);
-                    return;
-                }
                 n += range.len();
                 let pixels = x_ref[range.clone()].iter_mut().zip(&patch[range.clone()]);
-                if gamma > 0.0 {
+                if anchored {
                     for ((r, x), r0) in pixels.zip(&ref0[range]) {
                         let d = (x - *r) as f64;
                         ss += d * d;
@@ -866,41 +843,7 @@ impl Tracker {
                     visit(range);
                 }
             }
-            if fused {
-                residuals.push((ss / n.max(1) as f64).sqrt());
-                continue;
-            }
-            for &c in sel.iter() {
-                let d = (patch[c] - sfi.x_ref[c]) as f64;
-                ss += d * d;
-            }
-            let n = sel.len();
-            let rms = (ss / n.max(1) as f64).sqrt();
-            residuals.push(rms);
-            if self.config.ref_max_residual.is_some_and(|t| rms > t) {
-                continue;
-            }
-            let limit = match self.config.ref_outlier_k {
-                Some(kk) if n > 0 => {
-                    let absd = &mut self.scratch.absd;
-                    absd.clear();
-                    absd.extend(sel.iter().map(|&c| (patch[c] - sfi.x_ref[c]).abs()));
-                    let mid = n / 2;
-                    let (_, med, _) = absd.select_nth_unstable_by(mid, f32::total_cmp);
-                    (kk as f32) * 1.4826 * *med
-                }
-                _ => f32::INFINITY,
-            };
-            for &c in sel.iter() {
-                let (r, x) = (&mut sfi.x_ref[c], patch[c]);
-                if (x - *r).abs() > limit {
-                    continue;
-                }
-                *r = alpha * *r + (1.0 - alpha) * x;
-                if gamma > 0.0 {
-                    *r += gamma * (ref0[c] - *r);
-                }
-            }
+            residuals.push((ss / n.max(1) as f64).sqrt());
         }
         Ok((residuals, outside))
     }
@@ -922,6 +865,34 @@ impl Tracker {
             )));
         }
         sfi.x_ref.copy_from_slice(x_ref);
+        Ok(())
+    }
+
+    /// The references the anchored update pulls toward ([`TrackerConfig::ref_anchor`]),
+    /// one per SFI: those the tracker was built with. Empty when `ref_anchor` is 0.
+    pub fn anchors(&self) -> &[Vec<f32>] {
+        &self.scratch.ref0
+    }
+
+    /// Replaces SFI `k`'s anchor (see [`Tracker::anchors`]), e.g. with the one a
+    /// restarted pipeline stage kept in its checkpoint.
+    pub fn set_anchor(&mut self, k: usize, x_ref0: &[f32]) -> Result<(), TrackError> {
+        let sfi = self
+            .sfis
+            .get(k)
+            .ok_or_else(|| TrackError::Config(format!("no SFI {k} in this tracker")))?;
+        let anchor = self.scratch.ref0.get_mut(k).ok_or_else(|| {
+            TrackError::Config("this tracker's reference update is not anchored".into())
+        })?;
+        if x_ref0.len() != sfi.x_ref.len() {
+            return Err(TrackError::Config(format!(
+                "anchor for SFI `{}` has {} values, the template has {}",
+                sfi.template.spec().name,
+                x_ref0.len(),
+                sfi.x_ref.len()
+            )));
+        }
+        anchor.copy_from_slice(x_ref0);
         Ok(())
     }
 
@@ -1099,16 +1070,20 @@ mod tests {
     }
 
     #[test]
-    fn configs_without_the_reference_update_variants_load_with_them_off() {
+    fn configs_saved_without_the_anchor_load_with_the_papers_update() {
         let mut v = serde_json::to_value(TrackerConfig::default()).unwrap();
         let o = v.as_object_mut().unwrap();
-        for k in ["ref_anchor", "ref_outlier_k", "ref_max_residual"] {
-            assert!(o.remove(k).is_some(), "{k}");
-        }
+        assert!(o.remove("ref_anchor").is_some());
         let c: TrackerConfig = serde_json::from_value(v).unwrap();
-        assert_eq!(c, TrackerConfig::default());
+        // As it was trained: the paper's update.
         assert_eq!(c.ref_anchor, 0.0);
-        assert!(c.ref_outlier_k.is_none() && c.ref_max_residual.is_none());
+        assert_eq!(
+            c,
+            TrackerConfig {
+                ref_anchor: 0.0,
+                ..TrackerConfig::default()
+            }
+        );
         let bad = TrackerConfig {
             ref_anchor: 1.5,
             ..TrackerConfig::default()
