@@ -1,5 +1,7 @@
-//! Tracking accuracy on ground-truth synthetic sequences (shortened scenarios): the
-//! tracker is trained on frame 0 only and must meet the targets on every one.
+//! Tracking accuracy on the ground-truth synthetic sequences, full length (300 frames,
+//! `long` 1000): the tracker is trained on frame 0 only and must meet the targets
+//! on every one (rotation MAE ≤ 1° per axis, tx/ty ≤ 1 % of the face width, tz ≤ 2 %,
+//! every animation parameter ≤ 0.05, no divergence, no lost frame).
 
 use facetrack::app::{rendered_sequence, row};
 use facetrack::eval::{evaluate, EvalOptions, EvalReport};
@@ -41,24 +43,6 @@ fn run(name: &str, frames: usize, config: TrackerConfig) -> EvalReport {
     report
 }
 
-/// Known gaps against the AU target (0.05), measured on these shortened
-/// scenarios and asserted so that they cannot grow unnoticed. Blinks (the lids close to
-/// 0.8 in 4 frames) were where the upper-face SFI lost `eyes_closed` and the gaze; the
-/// lid mask (`src/track/lids.rs`) and the anchored reference update
-/// (`TrackerConfig::ref_anchor`) closed them except on the first 300 frames of `long`,
-/// where the left eyeball yaw measures 0.0516 (the full 1000 frames meet the target:
-/// 0.047 at worst, the README's accuracy table). Before the anchor: talk and long yaw L
-/// 0.056 / 0.058.
-const KNOWN_GAPS: &[(&str, &str, f64)] = &[("long", "eyeball_yaw_left", 0.055)];
-
-fn bound(scenario: &str, name: &str, target: f64) -> f64 {
-    KNOWN_GAPS
-        .iter()
-        .find(|(s, p, _)| *s == scenario && *p == name)
-        .map(|g| g.2)
-        .unwrap_or(target)
-}
-
 fn assert_targets(scenario: &str, r: &EvalReport) {
     for (axis, e) in r.rot_mae_deg.iter().enumerate() {
         assert!(
@@ -69,11 +53,9 @@ fn assert_targets(scenario: &str, r: &EvalReport) {
     let t = r.trans_mae_pct_face_width;
     assert!(t[0] <= 1.0, "{scenario}: tx {:.3}% > 1%", t[0]);
     assert!(t[1] <= 1.0, "{scenario}: ty {:.3}% > 1%", t[1]);
-    let tz = bound(scenario, "tz", 2.0);
-    assert!(t[2] <= tz, "{scenario}: tz {:.3}% > {tz}%", t[2]);
+    assert!(t[2] <= 2.0, "{scenario}: tz {:.3}% > 2%", t[2]);
     for (name, e) in &r.au_mae {
-        let b = bound(scenario, name, 0.05);
-        assert!(*e <= b, "{scenario}: AU {name} MAE {e:.4} > {b}");
+        assert!(*e <= 0.05, "{scenario}: AU {name} MAE {e:.4} > 0.05");
     }
     assert_eq!(r.diverged_frames, 0, "{scenario}: diverged frames");
     assert_eq!(r.lost_frames, 0, "{scenario}: lost frames");
@@ -83,21 +65,21 @@ fn assert_targets(scenario: &str, r: &EvalReport) {
 fn yaw_sweep() {
     assert_targets(
         "yaw-sweep",
-        &run("yaw-sweep", 160, TrackerConfig::default()),
+        &run("yaw-sweep", 300, TrackerConfig::default()),
     );
 }
 
 #[test]
 fn nod_roll() {
-    assert_targets("nod-roll", &run("nod-roll", 160, TrackerConfig::default()));
+    assert_targets("nod-roll", &run("nod-roll", 300, TrackerConfig::default()));
 }
 
 #[test]
 fn talk() {
-    assert_targets("talk", &run("talk", 160, TrackerConfig::default()));
+    assert_targets("talk", &run("talk", 300, TrackerConfig::default()));
 }
 
 #[test]
 fn long_mixed() {
-    assert_targets("long", &run("long", 300, TrackerConfig::default()));
+    assert_targets("long", &run("long", 1000, TrackerConfig::default()));
 }
