@@ -765,7 +765,8 @@ impl Tracker {
     /// The reference update at the final state `b` (the end of [`Tracker::track_with`]):
     /// warps every SFI's patch at `b`, measures the RMS residual against the current
     /// reference and updates `x_ref ← α·x_ref + (1 − α)·x̂` on the visible triangles
-    /// (then pulled toward the frame-0 reference by [`TrackerConfig::ref_anchor`]). Returns the residuals and the number of samples that fell outside the frame.
+    /// (then pulled toward the frame-0 reference by [`TrackerConfig::ref_anchor`]).
+    /// Returns the residuals and the number of samples that fell outside the frame.
     pub fn reference_update(
         &mut self,
         frame: &FrameView<'_>,
