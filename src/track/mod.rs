@@ -853,19 +853,8 @@ impl Tracker {
     /// tracker's [`Tracker::reference_update`], e.g. the pipeline's reference-update
     /// stage).
     pub fn set_reference(&mut self, k: usize, x_ref: &[f32]) -> Result<(), TrackError> {
-        let sfi = self
-            .sfis
-            .get_mut(k)
-            .ok_or_else(|| TrackError::Config(format!("no SFI {k} in this tracker")))?;
-        if x_ref.len() != sfi.x_ref.len() {
-            return Err(TrackError::Config(format!(
-                "reference for SFI `{}` has {} values, the template has {}",
-                sfi.template.spec().name,
-                x_ref.len(),
-                sfi.x_ref.len()
-            )));
-        }
-        sfi.x_ref.copy_from_slice(x_ref);
+        self.check_patch(k, "reference", x_ref)?;
+        self.sfis[k].x_ref.copy_from_slice(x_ref);
         Ok(())
     }
 
@@ -878,22 +867,28 @@ impl Tracker {
     /// Replaces SFI `k`'s anchor (see [`Tracker::anchors`]), e.g. with the one a
     /// restarted pipeline stage kept in its checkpoint.
     pub fn set_anchor(&mut self, k: usize, x_ref0: &[f32]) -> Result<(), TrackError> {
+        self.check_patch(k, "anchor", x_ref0)?;
+        let anchor = self.scratch.ref0.get_mut(k).ok_or_else(|| {
+            TrackError::Config("this tracker's reference update is not anchored".into())
+        })?;
+        anchor.copy_from_slice(x_ref0);
+        Ok(())
+    }
+
+    /// That SFI `k` exists and `values` has one value per pixel of its template.
+    fn check_patch(&self, k: usize, what: &str, values: &[f32]) -> Result<(), TrackError> {
         let sfi = self
             .sfis
             .get(k)
             .ok_or_else(|| TrackError::Config(format!("no SFI {k} in this tracker")))?;
-        let anchor = self.scratch.ref0.get_mut(k).ok_or_else(|| {
-            TrackError::Config("this tracker's reference update is not anchored".into())
-        })?;
-        if x_ref0.len() != sfi.x_ref.len() {
+        if values.len() != sfi.x_ref.len() {
             return Err(TrackError::Config(format!(
-                "anchor for SFI `{}` has {} values, the template has {}",
+                "{what} for SFI `{}` has {} values, the template has {}",
                 sfi.template.spec().name,
-                x_ref0.len(),
+                values.len(),
                 sfi.x_ref.len()
             )));
         }
-        anchor.copy_from_slice(x_ref0);
         Ok(())
     }
 
