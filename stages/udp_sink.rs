@@ -55,7 +55,7 @@ fn run() -> anyhow::Result<()> {
             if s.seq != e {
                 gaps += s.seq.saturating_sub(e);
                 eprintln!(
-                    "frames {e}..{} never arrived (this sink fell behind)",
+                    "warning: frames {e}..{} never arrived (this sink fell behind)",
                     s.seq
                 );
             }

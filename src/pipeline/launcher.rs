@@ -988,13 +988,22 @@ fn handle(ev: Event, running: &mut [Option<Running>], st: &mut LoopState) {
             {
                 return;
             }
-            // The last line a stage wrote on stderr is the error shown if it fails.
-            if let Some(r) = running[i].as_mut() {
-                r.last_error = line.clone();
+            // The last line a stage wrote on stderr is the error shown if it fails; its
+            // `info: ` lines (e.g. dead nodes of other runs it removed) are not errors.
+            if !is_info(&line) {
+                if let Some(r) = running[i].as_mut() {
+                    r.last_error = line.clone();
+                }
             }
             eprintln!("[{n}] {line}");
         }
     }
+}
+
+/// Whether a stage's stderr line is informational (`info: …`), never shown as the
+/// stage's last error.
+fn is_info(line: &str) -> bool {
+    line.starts_with("info: ")
 }
 
 fn drain_events(rx: &Receiver<Event>, running: &mut [Option<Running>], st: &mut LoopState) {
@@ -1067,6 +1076,46 @@ mod tests {
             state,
             vertices: [[0.0; 2]; crate::model::N_VERTICES],
         }
+    }
+
+    #[test]
+    fn a_stages_info_lines_never_become_its_last_error() {
+        let child = Command::new("true").spawn().unwrap();
+        let mut running = vec![Some(Running {
+            name: "patch-warp".into(),
+            child,
+            status: None,
+            last_error: String::new(),
+            stopped_since: None,
+        })];
+        let mut st = LoopState {
+            profiles: HashMap::new(),
+            stdout_lines: Vec::new(),
+            ready: vec![false],
+            failure: None,
+            verbose: false,
+        };
+        let last = |running: &[Option<Running>]| running[0].as_ref().unwrap().last_error.clone();
+        // A stage that removed another run's dead node, then was killed: no error to show.
+        let info = "info: removed the resources of 1 dead node(s): facetrack/314c/pose-cca";
+        handle(Event::Stderr(0, info.into()), &mut running, &mut st);
+        assert_eq!(last(&running), "");
+        // An error stays the last error when an info line follows it.
+        handle(
+            Event::Stderr(0, "error: bad frame".into()),
+            &mut running,
+            &mut st,
+        );
+        handle(Event::Stderr(0, info.into()), &mut running, &mut st);
+        assert_eq!(last(&running), "error: bad frame");
+        // Warnings and other lines (a custom stage's own words) do count.
+        handle(
+            Event::Stderr(0, "fatal: no camera".into()),
+            &mut running,
+            &mut st,
+        );
+        assert_eq!(last(&running), "fatal: no camera");
+        let _ = running[0].as_mut().unwrap().child.wait();
     }
 
     #[test]

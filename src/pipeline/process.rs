@@ -17,7 +17,8 @@
 //! input, so that an `exec` stage never has to read RON. A stage creates all its ports,
 //! then prints the line `ready` on stdout; at exit a built-in stage prints one line
 //! `profile {json}` ([`StageProfile`]). Every other stdout or stderr line is shown to the
-//! user prefixed with the stage's name. The run ends when the capture has seen every
+//! user prefixed with the stage's name; the last stderr line not starting with `info: `
+//! is the error the launcher reports if the stage fails. The run ends when the capture has seen every
 //! frame come back on its `done` input and requests the run's shutdown
 //! ([`IpcNode::request_shutdown`]); a stage woken by it between frames exits 0.
 //!
@@ -263,7 +264,7 @@ pub fn run_stage(args: &StageArgs, kinds: &[&str]) -> Result<StageProfile, Proce
     let removed = node.startup_cleanup();
     if removed.removed > 0 {
         eprintln!(
-            "removed the resources of {} dead node(s): {}",
+            "info: removed the resources of {} dead node(s): {}",
             removed.removed,
             removed.removed_names.join(", ")
         );
@@ -1021,7 +1022,9 @@ fn capture(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
         take(&m, &mut finished, sent, &mut rec)?;
     }
     if dropped > 0 {
-        eprintln!("realtime pacing dropped {dropped} frame(s) the pipeline could not take");
+        eprintln!(
+            "warning: realtime pacing dropped {dropped} frame(s) the pipeline could not take"
+        );
     }
     rec.set_frames(sent.max(finished));
     ctx.node.request_shutdown()?;
@@ -1439,7 +1442,7 @@ fn cca(ctx: &Ctx<'_>, mut rec: Recorder, fused: bool) -> Result<Recorder, Proces
             // This stage's correction broke the state: the frame will be lost.
             if rec.count_health("non-finite state") == 1 {
                 eprintln!(
-                    "frame {}: this stage's correction is not finite; reference-update marks \
+                    "warning: frame {}: this stage's correction is not finite; reference-update marks \
                      the frame lost and the next one starts from the last good state",
                     state.seq
                 );
@@ -1792,7 +1795,7 @@ fn sink(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
             let n = sink.redraw(Path::new(&input))?;
             if n < sink.rows() {
                 eprintln!(
-                    "overlay: frames 0..{} could not be drawn again (the input {input} cannot \
+                    "warning: overlay: frames 0..{} could not be drawn again (the input {input} cannot \
                      be read again): the overlay starts at frame {}",
                     sink.rows(),
                     sink.rows()
