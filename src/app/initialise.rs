@@ -5,7 +5,8 @@
 //! - 68 iBUG landmarks of frame 0 (`.pts`, or `.csv` with one `x,y` row per point):
 //!   pose and shape units fitted by [`crate::fit::fit_landmarks`];
 //! - `auto`: the largest face and its eyes found by OpenCV's Haar cascades
-//!   ([`crate::video::detect`]), then the frontal b0 of [`crate::fit::auto::coarse_b0`].
+//!   ([`crate::video::detect`]), then the b0 of [`crate::fit::auto::auto_b0`] (frontal,
+//!   its yaw refined by the face's mirror symmetry).
 //!
 //! Landmarks and `auto` use the default camera of the frame size (focal = width).
 
@@ -13,7 +14,7 @@ use std::path::{Path, PathBuf};
 
 use thiserror::Error;
 
-use crate::fit::auto::{coarse_b0, Detection};
+use crate::fit::auto::{auto_b0, Detection};
 use crate::fit::{fit_landmarks, FitError, FitOptions};
 use crate::frame::FrameView;
 use crate::io::init::{Init, InitError};
@@ -211,9 +212,11 @@ pub fn initialise(
                     .ok_or_else(|| InitialiseError::NoFace {
                         what: what.to_string(),
                     })?;
-            let b0 = coarse_b0(model, &det, &camera).map_err(|source| InitialiseError::Coarse {
-                what: what.to_string(),
-                source,
+            let b0 = auto_b0(model, frame0, &det, &camera).map_err(|source| {
+                InitialiseError::Coarse {
+                    what: what.to_string(),
+                    source,
+                }
             })?;
             Ok(Initialised {
                 init: Init::from_state(&b0, &[], None),

@@ -10,8 +10,8 @@
 //!    `tracked`; otherwise the track ends;
 //! 3. without a tracker (lost, after a cut, or never acquired), the face detector
 //!    ([`DetectOptions::reacquire`]: both eyes required, so that a pattern without eyes is
-//!    never taken for a face) searches the frame. A face gives the coarse frontal b0
-//!    ([`coarse_b0`]), the tracker is trained on this frame at b0 (training takes a
+//!    never taken for a face) searches the frame. A face gives the automatic b0
+//!    ([`auto_b0`]: frontal, the yaw refined by symmetry), the tracker is trained on this frame at b0 (training takes a
 //!    fraction of a second), and the frame is `init` (the first acquisition) or
 //!    `reacquired`. No face: the frame is `lost`, with a non-finite state (no estimate).
 //!
@@ -22,7 +22,7 @@
 use serde::Serialize;
 
 use super::AppError;
-use crate::fit::auto::coarse_b0;
+use crate::fit::auto::auto_b0;
 use crate::frame::FrameView;
 use crate::io::states_csv::Status;
 use crate::model::{Camera, FaceModel, State, N_STATE, N_VERTICES};
@@ -409,7 +409,7 @@ impl Session {
         let Some(det) = det else {
             return Ok(FrameOutcome::lost(n_sfi));
         };
-        let b0 = coarse_b0(&self.model, &det, &self.camera)
+        let b0 = auto_b0(&self.model, frame, &det, &self.camera)
             .map_err(|e| AppError::Other(format!("frame {seq}: {e}")))?;
         let started = std::time::Instant::now();
         let mut t = Tracker::train(
