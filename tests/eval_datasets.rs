@@ -142,6 +142,8 @@ fn talking_face_fixture_known_answers() {
         "{text}"
     );
     assert!(text.contains("with pose noise"), "{text}");
+    // The image sequence's end is no warning (OpenCV logs only errors).
+    assert!(!text.contains("WARN"), "{text}");
     let rep = json(&out.join("talking-face-report.json"));
     assert_eq!(
         (rep["first"].as_u64(), rep["last"].as_u64()),

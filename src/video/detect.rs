@@ -84,6 +84,7 @@ fn load(name: &'static str) -> Result<CascadeClassifier, DetectError> {
             looked: dirs.clone(),
         })?;
     let shown = path.display().to_string();
+    super::quiet_opencv();
     let c = CascadeClassifier::new(&shown).map_err(cv(&shown))?;
     if c.empty().map_err(cv(&shown))? {
         return Err(DetectError::OpenCv {

@@ -23,6 +23,20 @@ use opencv::{imgcodecs, imgproc, videoio};
 
 use crate::frame::{Frame, FrameView, PixelFormat};
 
+/// Makes OpenCV log errors only, once per process, unless `OPENCV_LOG_LEVEL` is set: its
+/// warnings repeat what facetrack reports itself, or are noise (reading past the last
+/// file of an image sequence, which is how a sequence ends, warns on every run). Called
+/// by every entry point here that reaches OpenCV.
+pub fn quiet_opencv() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        if std::env::var_os("OPENCV_LOG_LEVEL").is_none() {
+            // Only fails if OpenCV's logger is missing; its warnings then stay.
+            let _ = core::set_log_level(core::LogLevel::LOG_LEVEL_ERROR);
+        }
+    });
+}
+
 /// Errors from reading or writing video files and images.
 #[derive(Debug, thiserror::Error)]
 pub enum VideoError {
@@ -202,6 +216,7 @@ impl VideoReader {
     /// A file that opens but holds no decodable frame is only found out at the first
     /// read, which then gives [`VideoError::NoFrames`].
     pub fn open(path: &Path) -> Result<Self, VideoError> {
+        quiet_opencv();
         let shown = path.display().to_string();
         if let Some(index) = camera_index(&shown) {
             return Self::open_camera(path, index, None);
@@ -277,6 +292,7 @@ impl VideoReader {
         index: i32,
         size: Option<(usize, usize, f64)>,
     ) -> Result<Self, VideoError> {
+        quiet_opencv();
         if !path.exists() {
             return Err(VideoError::OpenFailed {
                 path: path.to_path_buf(),
@@ -755,6 +771,7 @@ impl VideoWriter {
         }
         let size = Size::new(width as i32, height as i32);
         let partial = partial_path(path);
+        quiet_opencv();
         let writer = videoio::VideoWriter::new_with_backend(
             partial.as_os_str(),
             file_backend(),
@@ -900,6 +917,7 @@ pub fn read_image(path: &Path) -> Result<Frame, VideoError> {
         path: path.to_path_buf(),
         message,
     };
+    quiet_opencv();
     let mat = imgcodecs::imread(path.as_os_str(), imgcodecs::IMREAD_COLOR)
         .map_err(|e| image_err(format!("OpenCV failed to read it: {}", e.message)))?;
     if mat.empty() {
@@ -929,6 +947,7 @@ pub fn write_image(path: &Path, frame: FrameView<'_>) -> Result<(), VideoError> 
             parent.display()
         )));
     }
+    quiet_opencv();
     let can = imgcodecs::have_image_writer(path.as_os_str()).unwrap_or(false);
     if !can {
         return Err(image_err(
