@@ -229,8 +229,9 @@ fn no_face_is_one_clear_error() {
 }
 
 /// The yaw of the automatic b0 on synthetic frames turned by known amounts: where the
-/// face's symmetry gives an answer it is within 3° of the truth (4° under strong pitch), it is never more than 2°
-/// worse than the frontal yaw 0, and over the yaw sweep it halves the frontal error.
+/// face's symmetry gives an answer it is within 3° of the truth (4° under strong pitch),
+/// it is never more than 2° worse than the frontal yaw 0, and over the yaw sweep it
+/// halves the frontal error.
 #[test]
 fn yaw_by_symmetry_against_the_synthetic_truth() {
     let m = FaceModel::load_default(None).unwrap();

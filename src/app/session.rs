@@ -11,9 +11,10 @@
 //! 3. without a tracker (lost, after a cut, or never acquired), the face detector
 //!    ([`DetectOptions::reacquire`]: both eyes required, so that a pattern without eyes is
 //!    never taken for a face) searches the frame. A face gives the automatic b0
-//!    ([`auto_b0`]: frontal, the yaw refined by symmetry), the tracker is trained on this frame at b0 (training takes a
-//!    fraction of a second), and the frame is `init` (the first acquisition) or
-//!    `reacquired`. No face: the frame is `lost`, with a non-finite state (no estimate).
+//!    ([`auto_b0`]: frontal, the yaw refined by symmetry), the tracker is trained on this
+//!    frame at b0 (training takes a fraction of a second), and the frame is `init` (the
+//!    first acquisition) or `reacquired`. No face: the frame is `lost`, with a non-finite
+//!    state (no estimate).
 //!
 //! Detection runs on every frame without a tracker, so a face that appears is acquired
 //! on its first frame the detector finds it in. Every frame gets exactly one

@@ -1,5 +1,5 @@
-//! Automatic initialisation: a near-frontal b0 from a face detection (the face box and, when
-//! found, the two eye centres; the detector is OpenCV's Haar cascades in
+//! Automatic initialisation: a near-frontal b0 from a face detection (the face box and,
+//! when found, the two eye centres; the detector is OpenCV's Haar cascades in
 //! `video::detect`).
 //!
 //! - With both eyes: a similarity from the eye centres to the Candide eye centres (the
@@ -316,7 +316,7 @@ mod tests {
     }
 
     /// Hand-computed asymmetries: mirrored equal values give 0, with or without a
-    /// left-to-right ramp; a pattern and its negative in the two halves give 1.
+    /// left-to-right ramp; an alternating row gives 1.6, worked out below.
     #[test]
     fn asymmetry_of_small_patches() {
         // Two pairs at column offsets −1.5 and −0.5 (a 4-wide row): x = [a, b, b', a'].

@@ -18,8 +18,8 @@
 //! then prints the line `ready` on stdout; at exit a built-in stage prints one line
 //! `profile {json}` ([`StageProfile`]). Every other stdout or stderr line is shown to the
 //! user prefixed with the stage's name; the last stderr line not starting with `info: `
-//! is the error the launcher reports if the stage fails. The run ends when the capture has seen every
-//! frame come back on its `done` input and requests the run's shutdown
+//! is the error the launcher reports if the stage fails. The run ends when the capture
+//! has seen every frame come back on its `done` input and requests the run's shutdown
 //! ([`IpcNode::request_shutdown`]); a stage woken by it between frames exits 0.
 //!
 //! # Waiting
@@ -1442,8 +1442,8 @@ fn cca(ctx: &Ctx<'_>, mut rec: Recorder, fused: bool) -> Result<Recorder, Proces
             // This stage's correction broke the state: the frame will be lost.
             if rec.count_health("non-finite state") == 1 {
                 eprintln!(
-                    "warning: frame {}: this stage's correction is not finite; reference-update marks \
-                     the frame lost and the next one starts from the last good state",
+                    "warning: frame {}: this stage's correction is not finite; reference-update \
+                     marks the frame lost and the next one starts from the last good state",
                     state.seq
                 );
             }
@@ -1795,8 +1795,8 @@ fn sink(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
             let n = sink.redraw(Path::new(&input))?;
             if n < sink.rows() {
                 eprintln!(
-                    "warning: overlay: frames 0..{} could not be drawn again (the input {input} cannot \
-                     be read again): the overlay starts at frame {}",
+                    "warning: overlay: frames 0..{} could not be drawn again (the input \
+                     {input} cannot be read again): the overlay starts at frame {}",
                     sink.rows(),
                     sink.rows()
                 );
