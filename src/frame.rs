@@ -161,6 +161,22 @@ impl<'a> FrameView<'a> {
         }
     }
 
+    /// A packed copy of this frame, in its format (e.g. for another thread).
+    pub fn to_owned_frame(&self) -> Frame {
+        let row = self.width * self.format.channels();
+        let mut data = Vec::with_capacity(row * self.height);
+        for y in 0..self.height {
+            data.extend_from_slice(&self.data[y * self.stride..y * self.stride + row]);
+        }
+        Frame {
+            width: self.width,
+            height: self.height,
+            stride: row,
+            format: self.format,
+            data,
+        }
+    }
+
     /// A packed gray copy of this frame (stride = width).
     pub fn to_gray(&self) -> Frame {
         let mut out = vec![0u8; self.width * self.height];

@@ -19,6 +19,12 @@
 //! Detection runs on every frame without a tracker, so a face that appears is acquired
 //! on its first frame the detector finds it in. Every frame gets exactly one
 //! [`FrameOutcome`], and every change of track an [`Event`].
+//!
+//! With a drift correction ([`SessionOptions::correction`] and a landmarker,
+//! [`Session::with_landmarker`]), the tracked frames the correction's schedule names are
+//! checked against 68 landmarks, and the check of frame `n` is applied when frame
+//! `n + delay` begins ([`crate::track::correct`]): a blend or a reset of the state, or the
+//! track judged lost (then the frame is searched as above).
 
 use serde::Serialize;
 
@@ -27,6 +33,9 @@ use crate::fit::auto::auto_b0;
 use crate::frame::FrameView;
 use crate::io::states_csv::Status;
 use crate::model::{Camera, FaceModel, State, N_STATE, N_VERTICES};
+use crate::track::correct::{
+    self, Action, CheckWorker, CorrectionConfig, Landmarker, Observation, Outcome, Subject,
+};
 use crate::track::health::{judge, CutDetector, CutSnapshot, HealthConfig, LossReason};
 use crate::track::{PoseNoise, SplitMix, Tracker, TrackerConfig};
 use crate::video::detect::{DetectOptions, FaceDetector};
@@ -52,6 +61,18 @@ pub enum Event {
         frame: u64,
         /// Why, in words.
         reason: String,
+    },
+    /// A landmark check that changed the track (a reset or a loss; blends are counted
+    /// in [`CorrectionCounts`]).
+    Corrected {
+        /// The frame it was applied at.
+        frame: u64,
+        /// The frame checked.
+        checked: u64,
+        /// `reset` or `lost`.
+        action: &'static str,
+        /// The disagreement of the tracked and the landmark-fitted state.
+        disagreement: f64,
     },
     /// A shot cut.
     Cut {
@@ -96,6 +117,10 @@ pub struct SessionOptions {
     /// Look for a face again after a loss or a cut (and until the first face when frame
     /// 0 has none). Off: the first loss ends tracking; every later frame is `lost`.
     pub reacquire: bool,
+    /// The drift correction from landmarks (`None`: the paper's tracker). It runs only
+    /// with a landmarker ([`Session::with_landmarker`]) or checks given from outside
+    /// ([`Session::submit_check`]).
+    pub correction: Option<CorrectionConfig>,
 }
 
 impl Default for SessionOptions {
@@ -103,8 +128,48 @@ impl Default for SessionOptions {
         Self {
             health: HealthConfig::default(),
             reacquire: true,
+            correction: None,
         }
     }
+}
+
+/// How many landmark checks a session made and what they did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct CorrectionCounts {
+    /// Checks applied (each on its frame `n + delay`).
+    pub checked: u64,
+    /// Gated: no face found, or landmarks the model does not fit.
+    pub gated: u64,
+    /// Within the dead band: nothing to correct.
+    pub agreed: u64,
+    /// Blends.
+    pub blend: u64,
+    /// Resets.
+    pub reset: u64,
+    /// Tracks judged lost.
+    pub lost: u64,
+}
+
+/// The drift correction's part of a session.
+struct Correction {
+    config: CorrectionConfig,
+    /// The session's own landmarker (else checks come from outside).
+    landmarker: Option<std::sync::Arc<dyn Landmarker>>,
+    /// The thread that runs the session's checks (started at the first).
+    worker: Option<CheckWorker>,
+    /// The person of the current track, as the checks need it.
+    subject: Option<std::sync::Arc<Subject>>,
+    /// The current track's number: answers of an earlier track's checks are void.
+    track: u64,
+    /// Frame of the current track's acquisition (the schedule counts from it).
+    acquired_at: u64,
+    /// Checks answered, waiting for their frame, by the frame they apply at.
+    pending: std::collections::BTreeMap<u64, Observation>,
+    /// Frames checked (by the worker or outside) whose answer has not come yet.
+    requested: Vec<u64>,
+    /// A check judged the track lost from this frame on.
+    lose_at: Option<(u64, LossReason)>,
+    counts: CorrectionCounts,
 }
 
 /// A clip being tracked (see the module documentation).
@@ -121,6 +186,7 @@ pub struct Session {
     frames: u64,
     train_s: f64,
     epoch: u32,
+    correction: Option<Correction>,
 }
 
 /// The part of a [`Session`] that a process taking it over needs besides its tracker
@@ -161,7 +227,20 @@ impl Session {
             // Raw residuals are grey levels, not the normalised patches' unitless RMS.
             opts.health.max_pose_residual = f64::INFINITY;
         }
+        let correction = opts.correction.clone().map(|config| Correction {
+            config,
+            landmarker: None,
+            worker: None,
+            subject: None,
+            track: 0,
+            acquired_at: 0,
+            pending: Default::default(),
+            requested: Vec::new(),
+            lose_at: None,
+            counts: CorrectionCounts::default(),
+        });
         Self {
+            correction,
             model: model.clone(),
             camera,
             cuts: CutDetector::new(opts.health.cut.clone()),
@@ -175,6 +254,16 @@ impl Session {
             train_s: 0.0,
             epoch: 0,
         }
+    }
+
+    /// The landmarker the drift correction checks frames with (when
+    /// [`SessionOptions::correction`] is set; without one, checks come from
+    /// [`Session::submit_check`]).
+    pub fn with_landmarker(mut self, landmarker: std::sync::Arc<dyn Landmarker>) -> Self {
+        if let Some(c) = self.correction.as_mut() {
+            c.landmarker = Some(landmarker);
+        }
+        self
     }
 
     /// Frame 0 with the tracker the initialisation trained on it (`init`), or `None`
@@ -195,6 +284,7 @@ impl Session {
                 let n = t.sfis().len();
                 self.tracker = Some(t);
                 self.acquired = true;
+                self.restart_correction(0);
                 self.events.push(Event::Acquired {
                     frame: 0,
                     status: Status::Init.as_str(),
@@ -257,7 +347,185 @@ impl Session {
                 self.lose(seq, LossReason::Cut(cut));
             }
         }
+        if let Some(reason) = self.correction.as_mut().and_then(|c| c.lose_at.take()) {
+            if reason.0 == seq && self.tracker.take().is_some() {
+                self.lose(seq, reason.1);
+            }
+        }
         self.tracker.as_mut()
+    }
+
+    /// Applies the landmark check due at frame `seq`, if any: when frame `seq − 1` is
+    /// closed, so that the state frame `seq` starts from and the references sent with
+    /// frame `seq − 1` (the pipeline's reference-update) carry it. A loss takes effect
+    /// when frame `seq` begins.
+    fn correct(&mut self, seq: u64) -> Result<(), AppError> {
+        let (Some(c), Some(t)) = (self.correction.as_mut(), self.tracker.as_mut()) else {
+            return Ok(());
+        };
+        let delay = c.config.delay as u64;
+        if let Some(n) = seq.checked_sub(delay).filter(|n| c.requested.contains(n)) {
+            // The answer is due now: wait for the worker (or complain that the outside's
+            // answer is late).
+            let Some(w) = c.worker.as_ref() else {
+                return Err(AppError::Other(format!(
+                    "frame {seq}: the landmark check of frame {n} was not given before it was \
+                     due (Session::submit_check)"
+                )));
+            };
+            while c.requested.contains(&n) {
+                let (track, answer) = w.take().map_err(|e| AppError::Other(e.to_string()))?;
+                if track != c.track {
+                    continue;
+                }
+                let obs = answer.map_err(|e| AppError::Other(format!("frame {n}: {e}")))?;
+                c.requested.retain(|&f| f != obs.frame);
+                c.pending.insert(obs.frame + delay, obs);
+            }
+        }
+        // Checks overtaken by a loss or a new track are void.
+        c.pending.retain(|&at, _| at >= seq);
+        let Some(obs) = c.pending.remove(&seq) else {
+            return Ok(());
+        };
+        let action = correct::apply(&c.config, t, &obs).unwrap_or_else(|e| {
+            tracing::warn!(frame = seq, error = %e, "drift correction not applied");
+            Action::Gated
+        });
+        let disagreement = match obs.outcome {
+            Outcome::Fitted { disagreement, .. } => disagreement,
+            _ => f64::NAN,
+        };
+        tracing::debug!(
+            frame = seq,
+            checked = obs.frame,
+            action = action.as_str(),
+            disagreement,
+            "landmark check"
+        );
+        c.counts.checked += 1;
+        match action {
+            Action::Gated => c.counts.gated += 1,
+            Action::Agreed => c.counts.agreed += 1,
+            Action::Blend => c.counts.blend += 1,
+            Action::Reset => c.counts.reset += 1,
+            Action::Lost => c.counts.lost += 1,
+        }
+        let limit = c.config.lost_above;
+        if matches!(action, Action::Reset | Action::Lost) {
+            self.events.push(Event::Corrected {
+                frame: seq,
+                checked: obs.frame,
+                action: action.as_str(),
+                disagreement,
+            });
+        }
+        if action == Action::Lost {
+            c.lose_at = Some((
+                seq,
+                LossReason::Landmarks {
+                    frame: obs.frame,
+                    disagreement,
+                    limit,
+                },
+            ));
+        }
+        Ok(())
+    }
+
+    /// A new track starts at frame `seq`: its checks count from there.
+    fn restart_correction(&mut self, seq: u64) {
+        if let Some(c) = self.correction.as_mut() {
+            c.acquired_at = seq;
+            c.track += 1;
+            c.subject = None;
+            c.pending.clear();
+            c.requested.clear();
+            c.lose_at = None;
+        }
+    }
+
+    /// After a tracked frame `seq` at `state`: checks it when the schedule says so, with
+    /// the session's landmarker (or notes it as requested from outside).
+    fn schedule_check(
+        &mut self,
+        frame: &FrameView<'_>,
+        seq: u64,
+        state: &State,
+        pose_residual: f64,
+    ) -> Result<(), AppError> {
+        let (Some(c), Some(t)) = (self.correction.as_mut(), self.tracker.as_mut()) else {
+            return Ok(());
+        };
+        if !c.config.wants(seq - c.acquired_at, pose_residual) {
+            return Ok(());
+        }
+        if let Some(lm) = &c.landmarker {
+            let err = |e: correct::CorrectError| AppError::Other(format!("frame {seq}: {e}"));
+            if c.worker.is_none() {
+                c.worker = Some(CheckWorker::spawn(lm.clone()).map_err(err)?);
+            }
+            let subject = c
+                .subject
+                .get_or_insert_with(|| std::sync::Arc::new(Subject::of(t)))
+                .clone();
+            c.worker
+                .as_ref()
+                .expect("started above")
+                .request(c.track, subject, frame, seq, state)
+                .map_err(err)?;
+        }
+        c.requested.push(seq);
+        Ok(())
+    }
+
+    /// The frames checked so far whose [`Observation`] the session still waits for from
+    /// outside (a pipeline's `landmarks` stage; empty with the session's own landmarker),
+    /// oldest first. Each must be given with [`Session::submit_check`] before frame
+    /// `n + delay − 1` is closed (so `delay` must be at least 2 for checks from outside).
+    pub fn requested_checks(&self) -> &[u64] {
+        match &self.correction {
+            Some(c) if c.landmarker.is_none() => &c.requested,
+            _ => &[],
+        }
+    }
+
+    /// The person of the face followed now, as a landmark check needs it.
+    pub fn subject(&self) -> Option<Subject> {
+        self.tracker.as_ref().map(Subject::of)
+    }
+
+    /// The answer of a check made outside the session ([`correct::observe`] on the frame
+    /// and state of a requested check).
+    pub fn submit_check(&mut self, obs: Observation) -> Result<(), AppError> {
+        let Some(c) = self.correction.as_mut() else {
+            return Err(AppError::Other(format!(
+                "a landmark check of frame {} while the session has no drift correction",
+                obs.frame
+            )));
+        };
+        let Some(i) = c
+            .requested
+            .iter()
+            .position(|&f| f == obs.frame)
+            .filter(|_| c.landmarker.is_none())
+        else {
+            return Err(AppError::Other(format!(
+                "a landmark check of frame {}, which was not requested (requested: {:?})",
+                obs.frame, c.requested
+            )));
+        };
+        c.requested.remove(i);
+        c.pending.insert(obs.frame + c.config.delay as u64, obs);
+        Ok(())
+    }
+
+    /// What the drift correction did so far.
+    pub fn correction_counts(&self) -> CorrectionCounts {
+        self.correction
+            .as_ref()
+            .map(|c| c.counts)
+            .unwrap_or_default()
     }
 
     /// The second half of [`Session::step`] on a tracked frame: `res` is the tracker's
@@ -284,12 +552,17 @@ impl Session {
             samples,
             (frame.width(), frame.height()),
         ) {
-            None => Ok(FrameOutcome {
-                status: Status::Tracked,
-                state: res.state,
-                residuals: res.residuals,
-                pts,
-            }),
+            None => {
+                let pose_residual = res.residuals.first().copied().unwrap_or(f64::NAN);
+                self.schedule_check(frame, seq, &res.state, pose_residual)?;
+                self.correct(seq + 1)?;
+                Ok(FrameOutcome {
+                    status: Status::Tracked,
+                    state: res.state,
+                    residuals: res.residuals,
+                    pts,
+                })
+            }
             Some(reason) => {
                 self.tracker = None;
                 self.lose(seq, reason);
@@ -443,6 +716,7 @@ impl Session {
             face: Some(det.face),
         });
         self.tracker = Some(t);
+        self.restart_correction(seq);
         Ok(FrameOutcome {
             status,
             state: b0,

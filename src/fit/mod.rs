@@ -155,40 +155,45 @@ struct Problem<'a> {
     opts: &'a FitOptions,
     /// Pixels per percent of the face width at the start (residual normalisation).
     px_per_pct: f64,
+    /// The state the parameters that are not fitted keep (zero for [`fit_landmarks`]).
+    base: State,
+    /// The shape, when it is held fixed ([`fit_to_state`]); `None`: shape units from the
+    /// parameters (or 0 when not fitted).
+    fixed_shape: Option<Vec<nalgebra::Vector3<f64>>>,
+    /// The animation parameters fitted (indices into the 9), in parameter order.
+    anim: Vec<usize>,
 }
 
 impl Problem<'_> {
-    /// Parameter layout: pose (6), then shape (14) if fitted, then animation (9) if fitted.
+    /// Parameter layout: pose (6), then shape (14) if fitted, then the animation
+    /// parameters of `anim`.
     fn n_shape(&self) -> usize {
-        if self.opts.fit_shape {
+        if self.opts.fit_shape && self.fixed_shape.is_none() {
             self.model.n_shape()
-        } else {
-            0
-        }
-    }
-    fn n_anim(&self) -> usize {
-        if self.opts.fit_animation {
-            N_ANIM
         } else {
             0
         }
     }
 
     fn unpack(&self, p: &[f64]) -> (State, Vec<f64>) {
-        let mut b = [0.0; N_STATE];
+        let mut b = self.base;
         b[..N_POSE].copy_from_slice(&p[..N_POSE]);
         let ns = self.n_shape();
         let mut sigma = vec![0.0; self.model.n_shape()];
         sigma[..ns].copy_from_slice(&p[N_POSE..N_POSE + ns]);
-        let na = self.n_anim();
-        b[N_POSE..N_POSE + na].copy_from_slice(&p[N_POSE + ns..N_POSE + ns + na]);
+        for (&a, &v) in self.anim.iter().zip(&p[N_POSE + ns..]) {
+            b[N_POSE + a] = v;
+        }
         (b, sigma)
     }
 
     /// Unweighted pixel errors (dx, dy) of every pair.
     fn errors(&self, p: &[f64]) -> Vec<[f64; 2]> {
         let (b, sigma) = self.unpack(p);
-        let gs = self.model.shape(&sigma);
+        let gs = match &self.fixed_shape {
+            Some(gs) => std::borrow::Cow::Borrowed(gs),
+            None => std::borrow::Cow::Owned(self.model.shape(&sigma)),
+        };
         let mut proj = vec![[0.0; 2]; gs.len()];
         self.model.project(&gs, &b, self.camera, &mut proj);
         CORRESPONDENCES
@@ -342,6 +347,80 @@ pub fn fit_landmarks(
     camera: &Camera,
     opts: &FitOptions,
 ) -> Result<Fit, FitError> {
+    check_input(pts, camera)?;
+    let b0 = initial_pose(model, pts, camera)?;
+    let prob = Problem {
+        model,
+        pts,
+        camera,
+        opts,
+        px_per_pct: camera.focal / b0[5] * model.face_width() / 100.0,
+        base: [0.0; N_STATE],
+        fixed_shape: None,
+        anim: if opts.fit_animation {
+            (0..N_ANIM).collect()
+        } else {
+            Vec::new()
+        },
+    };
+    let n = N_POSE + prob.n_shape() + prob.anim.len();
+    let mut p = vec![0.0; n];
+    p[..N_POSE].copy_from_slice(&b0[..N_POSE]);
+    prob.solve(&mut p, N_POSE);
+    if n > N_POSE {
+        prob.solve(&mut p, n);
+    }
+    prob.finish(&p)
+}
+
+/// The animation parameters 68 iBUG landmarks show (indices into the 9 of
+/// [`crate::model::ParamMap`]): the lips, jaw, brows and lids. The eyeball yaws are not
+/// among them: no iBUG point lies on the pupil.
+pub const LANDMARK_ANIMATION: [usize; 7] = [0, 1, 2, 3, 4, 5, 6];
+
+/// Fits the pose and the animation parameters `anim` of a person whose shape units are
+/// known (`shape_units`, e.g. a tracker's) to 68 iBUG landmarks, starting from `start`;
+/// the other animation parameters keep their values in `start`. This is the fit of the
+/// drift correction ([`crate::track::correct`]): the start is the tracked state, so no
+/// similarity start and no pose-only stage are needed. `opts.fit_shape` and
+/// `opts.fit_animation` are ignored; the priors, the jaw weight and the iteration limit
+/// apply.
+pub fn fit_to_state(
+    model: &FaceModel,
+    shape_units: &[f64],
+    start: &State,
+    anim: &[usize],
+    pts: &[[f64; 2]],
+    camera: &Camera,
+    opts: &FitOptions,
+) -> Result<Fit, FitError> {
+    check_input(pts, camera)?;
+    if !(start.iter().all(|v| v.is_finite()) && start[5] > 0.0) {
+        return Err(FitError::Degenerate(
+            "the start state is not finite or lies behind the camera",
+        ));
+    }
+    let prob = Problem {
+        model,
+        pts,
+        camera,
+        opts,
+        px_per_pct: camera.focal / start[5] * model.face_width() / 100.0,
+        base: *start,
+        fixed_shape: Some(model.shape(shape_units)),
+        anim: anim.iter().copied().filter(|&a| a < N_ANIM).collect(),
+    };
+    let mut p: Vec<f64> = start[..N_POSE].to_vec();
+    p.extend(prob.anim.iter().map(|&a| start[N_POSE + a]));
+    let n = p.len();
+    prob.solve(&mut p, n);
+    let mut fit = prob.finish(&p)?;
+    fit.shape_units = shape_units.to_vec();
+    Ok(fit)
+}
+
+/// The checks every fit makes on its input.
+fn check_input(pts: &[[f64; 2]], camera: &Camera) -> Result<(), FitError> {
     if pts.len() != N_PTS {
         return Err(FitError::WrongCount(pts.len()));
     }
@@ -354,35 +433,27 @@ pub fn fit_landmarks(
     if !(camera.focal > 0.0 && camera.focal.is_finite()) {
         return Err(FitError::BadCamera(camera.focal));
     }
-    let b0 = initial_pose(model, pts, camera)?;
-    let prob = Problem {
-        model,
-        pts,
-        camera,
-        opts,
-        px_per_pct: camera.focal / b0[5] * model.face_width() / 100.0,
-    };
-    let n = N_POSE + prob.n_shape() + prob.n_anim();
-    let mut p = vec![0.0; n];
-    p[..N_POSE].copy_from_slice(&b0[..N_POSE]);
-    prob.solve(&mut p, N_POSE);
-    if n > N_POSE {
-        prob.solve(&mut p, n);
+    Ok(())
+}
+
+impl Problem<'_> {
+    /// The [`Fit`] at the solution `p`.
+    fn finish(&self, p: &[f64]) -> Result<Fit, FitError> {
+        let e = self.errors(p);
+        let per_point_px: Vec<f64> = e.iter().map(|d| d[0].hypot(d[1])).collect();
+        let rms_px =
+            (per_point_px.iter().map(|d| d * d).sum::<f64>() / per_point_px.len() as f64).sqrt();
+        if !rms_px.is_finite() {
+            return Err(FitError::Diverged);
+        }
+        let (state, shape_units) = self.unpack(p);
+        Ok(Fit {
+            state,
+            shape_units,
+            rms_px,
+            per_point_px,
+        })
     }
-    let e = prob.errors(&p);
-    let per_point_px: Vec<f64> = e.iter().map(|d| d[0].hypot(d[1])).collect();
-    let rms_px =
-        (per_point_px.iter().map(|d| d * d).sum::<f64>() / per_point_px.len() as f64).sqrt();
-    if !rms_px.is_finite() {
-        return Err(FitError::Diverged);
-    }
-    let (state, shape_units) = prob.unpack(&p);
-    Ok(Fit {
-        state,
-        shape_units,
-        rms_px,
-        per_point_px,
-    })
 }
 
 #[cfg(test)]

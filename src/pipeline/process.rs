@@ -1735,6 +1735,19 @@ fn log_events(ru: &ReferenceUpdate, seen: usize, rec: &mut Recorder) -> usize {
                 rec.count_health("track lost");
                 println!("frame {frame}: track lost: {reason}");
             }
+            Event::Corrected {
+                frame,
+                checked,
+                action,
+                disagreement,
+            } => {
+                rec.count_health("landmark correction");
+                println!(
+                    "frame {frame}: landmark check of frame {checked}: {action} (disagreement \
+                     {:.1} % of the eye distance)",
+                    disagreement * 100.0
+                );
+            }
             Event::Acquired {
                 frame,
                 status,

@@ -120,6 +120,16 @@ pub enum LossReason {
     },
     /// A shot cut.
     Cut(CutScore),
+    /// The landmarks of a checked frame disagree with its tracked state
+    /// ([`crate::track::correct`]).
+    Landmarks {
+        /// The frame checked.
+        frame: u64,
+        /// The disagreement.
+        disagreement: f64,
+        /// The limit.
+        limit: f64,
+    },
 }
 
 impl fmt::Display for LossReason {
@@ -144,6 +154,17 @@ impl fmt::Display for LossReason {
                 f,
                 "shot cut (mean difference {:.1}, histogram distance {:.3})",
                 s.mean_abs_diff, s.hist_distance
+            ),
+            LossReason::Landmarks {
+                frame,
+                disagreement,
+                limit,
+            } => write!(
+                f,
+                "the landmarks of frame {frame} disagree with the tracked state \
+                 (disagreement {:.1} % of the eye distance, above {:.1} %)",
+                disagreement * 100.0,
+                limit * 100.0
             ),
         }
     }

@@ -10,6 +10,7 @@
 //! `b[params] ← b[params] + (W(g(b), Y_t) − x_ref)·G`; then, once the frame's state is
 //! final, every reference is updated `x_ref ← α·x_ref + (1 − α)·W(g(b_t), Y_t)` (α = 0.99).
 
+pub mod correct;
 pub mod health;
 pub mod lids;
 pub mod store;

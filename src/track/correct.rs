@@ -1,0 +1,608 @@
+//! Drift correction from 68 landmarks: what the paper's tracker lacks on real video.
+//!
+//! The paper's tracker has no anchor to the face's real geometry: once the state is off,
+//! the reference update absorbs the misalignment and nothing pulls it back. Every
+//! [`CorrectionConfig::every`] tracked frames (and on a frame whose pose residual is above
+//! [`CorrectionConfig::on_residual`]), a **check** runs a 68-point [`Landmarker`] in the box
+//! of the tracked state and fits the model's pose and the animation parameters the
+//! landmarks show ([`crate::fit::LANDMARK_ANIMATION`]) to its points, with the person's
+//! shape held (the tracker's shape units; [`crate::fit::fit_to_state`]), starting from the
+//! tracked state ([`observe`]). The answer is an [`Observation`].
+//!
+//! The check of frame `n` is applied at the start of frame `n + delay`
+//! ([`CorrectionConfig::delay`], at least 1), never earlier and never later: the landmark
+//! check can run beside the tracking (a worker thread of `facetrack track`, the pipeline's
+//! `landmarks` stage) without holding the chain up, and every runner gives the same
+//! states. What it changes ([`decide`], [`apply`]), by the disagreement `D` (the mean
+//! distance between the model's 46 scored vertices at the tracked state and at the fitted
+//! state of frame `n`, over the landmarks' outer-eye-corner distance; 0 when they agree;
+//! the model's own misfit to the points does not count):
+//!
+//! - **gate**: no face found, or landmarks the model cannot fit (the fit's mean point
+//!   error over the eye distance above [`CorrectionConfig::max_fit_nme`]): nothing;
+//! - **agreed** (`D ≤ dead_band`): within the landmarks' own noise: nothing;
+//! - **blend** (`dead_band < D ≤ reset_above`): the start state of frame `n + delay` moves
+//!   by `w · (b_fit(n) − b(n))` on the pose and the shown animation parameters, with
+//!   `w = gain · (1 − dead_band / D)` (the part of the difference beyond the dead band) —
+//!   the difference measured at frame `n`, added to the newest state, so the motion since
+//!   `n` is kept;
+//! - **reset** (`reset_above < D ≤ lost_above`): the whole difference is applied and each
+//!   SFI's reference is reset to its anchor (the reference trained on the acquisition
+//!   frame), which the drift had absorbed;
+//! - **lost** (`D > lost_above`): the tracked state cannot be trusted: the track is judged
+//!   lost at frame `n + delay` (`app::session` then searches the frame and re-acquires).
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use nalgebra::Vector3;
+
+use super::{TrackError, Tracker};
+use crate::fit::{fit_to_state, FitError, FitOptions, CORRESPONDENCES, LANDMARK_ANIMATION};
+use crate::frame::FrameView;
+use crate::model::{Camera, FaceModel, State, N_POSE};
+
+/// Errors of the drift correction.
+#[derive(Debug, Error)]
+pub enum CorrectError {
+    /// The landmarker failed (not: found no face, which is [`Outcome::NoFace`]).
+    #[error("landmarks: {0}")]
+    Landmarker(String),
+    /// The configuration is unusable.
+    #[error("correction configuration: {0}")]
+    Config(String),
+    /// Applying the correction to the tracker failed.
+    #[error(transparent)]
+    Track(#[from] TrackError),
+}
+
+/// A 68-point (iBUG order) facial landmark detector, run on a box the tracked state gives.
+pub trait Landmarker: Send + Sync {
+    /// The 68 points of the face in `frame` within (about) `face_box` (x, y, width,
+    /// height, pixels: the box of the model's 46 scored vertices at the tracked state,
+    /// [`face_box`]), or `None` when it finds no face there.
+    fn locate(
+        &self,
+        frame: &FrameView<'_>,
+        face_box: [f64; 4],
+    ) -> Result<Option<Vec<[f64; 2]>>, CorrectError>;
+}
+
+/// When the landmark check runs and what its answer changes (see the module
+/// documentation). The defaults were measured on the sample clips and the synthetic
+/// scenarios (docs/tracking.md, "Drift correction").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CorrectionConfig {
+    /// Check every this many tracked frames, counted from the acquisition (the
+    /// acquisition frame itself is not checked: the landmarks started it). 0: only on the
+    /// residual trigger. Default 5.
+    pub every: u32,
+    /// Apply the check of frame `n` at the start of frame `n + delay` (≥ 1). Default 2.
+    pub delay: u32,
+    /// Also check a tracked frame whose pose residual is above this. Default none.
+    pub on_residual: Option<f64>,
+    /// The fraction of the disagreement beyond the dead band a blend removes, in (0, 1].
+    /// Default 0.5.
+    pub gain: f64,
+    /// Disagreement at or below which the state is left alone: the landmarks' own noise.
+    /// Default 0.03.
+    pub dead_band: f64,
+    /// Disagreement above which the whole difference is applied and the references are
+    /// reset to their anchors. Default 0.08.
+    pub reset_above: f64,
+    /// Disagreement above which the track is judged lost. Default 0.25.
+    pub lost_above: f64,
+    /// The landmark fit's mean point error over the eye distance above which the
+    /// landmarks are not trusted (no correction). Default 0.12.
+    pub max_fit_nme: f64,
+}
+
+impl Default for CorrectionConfig {
+    fn default() -> Self {
+        Self {
+            every: 5,
+            delay: 2,
+            on_residual: None,
+            gain: 0.5,
+            dead_band: 0.03,
+            reset_above: 0.08,
+            lost_above: 0.25,
+            max_fit_nme: 0.12,
+        }
+    }
+}
+
+impl CorrectionConfig {
+    /// Checks the values (the RON parameters of the `landmarks` stage, `track` flags).
+    pub fn validate(&self) -> Result<(), CorrectError> {
+        let bad = |m: String| Err(CorrectError::Config(m));
+        if self.delay == 0 {
+            return bad("delay must be at least 1 frame (the check of frame n is applied at frame n + delay)".into());
+        }
+        if !(self.gain > 0.0 && self.gain <= 1.0) {
+            return bad(format!("gain must lie in (0, 1], got {}", self.gain));
+        }
+        if !(self.dead_band.is_finite()
+            && self.dead_band >= 0.0
+            && self.reset_above.is_finite()
+            && self.reset_above > self.dead_band
+            && self.lost_above.is_finite()
+            && self.lost_above >= self.reset_above)
+        {
+            return bad(format!(
+                "need 0 ≤ dead_band < reset_above ≤ lost_above (finite), got {}, {} and {}",
+                self.dead_band, self.reset_above, self.lost_above
+            ));
+        }
+        if !(self.max_fit_nme.is_finite() && self.max_fit_nme > 0.0) {
+            return bad(format!(
+                "max_fit_nme must be a positive number, got {}",
+                self.max_fit_nme
+            ));
+        }
+        if self
+            .on_residual
+            .is_some_and(|r| !(r.is_finite() && r > 0.0))
+        {
+            return bad("on_residual must be a positive number".into());
+        }
+        Ok(())
+    }
+
+    /// Whether the tracked frame `since` frames after the acquisition, with pose residual
+    /// `pose_residual`, is checked. One function for every runner, so that the library
+    /// and the pipeline check the same frames.
+    pub fn wants(&self, since: u64, pose_residual: f64) -> bool {
+        (self.every > 0 && since > 0 && since % self.every as u64 == 0)
+            || self.on_residual.is_some_and(|r| pose_residual > r)
+    }
+}
+
+/// What a check found on its frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "outcome", rename_all = "snake_case")]
+pub enum Outcome {
+    /// The landmarker found no face in the box.
+    NoFace,
+    /// The model does not fit the landmarks (mean point error over eye distance).
+    Untrusted {
+        /// The fit's normalised mean point error.
+        fit_nme: f64,
+    },
+    /// The landmarks, fitted.
+    Fitted {
+        /// The fitted state.
+        fitted: State,
+        /// The disagreement of the tracked and the fitted state (module documentation).
+        disagreement: f64,
+        /// The fit's normalised mean point error (the model's misfit to the points).
+        fit_nme: f64,
+    },
+}
+
+/// The answer of the check of one frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Observation {
+    /// The frame checked.
+    pub frame: u64,
+    /// The tracked state of that frame (what the fit started from).
+    pub tracked: State,
+    /// What was found.
+    pub outcome: Outcome,
+}
+
+/// What applying an [`Observation`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Action {
+    /// Nothing: no face, or landmarks not trusted.
+    Gated,
+    /// Nothing: the state agrees with the landmarks within the dead band.
+    Agreed,
+    /// Part of the difference applied.
+    Blend,
+    /// The whole difference applied, references reset to their anchors.
+    Reset,
+    /// The track is lost.
+    Lost,
+}
+
+impl Action {
+    /// `gated`, `blend`, `reset` or `lost`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Action::Gated => "gated",
+            Action::Agreed => "agreed",
+            Action::Blend => "blend",
+            Action::Reset => "reset",
+            Action::Lost => "lost",
+        }
+    }
+}
+
+/// The box (x, y, width, height) of the model's 46 scored vertices among `pts` (the
+/// tracker's projected vertices): what a [`Landmarker`] is run on.
+pub fn face_box(pts: &[[f64; 2]]) -> [f64; 4] {
+    let (mut x0, mut y0, mut x1, mut y1) = (
+        f64::INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::NEG_INFINITY,
+    );
+    for &(_, v) in &CORRESPONDENCES {
+        let [x, y] = pts[v];
+        x0 = x0.min(x);
+        y0 = y0.min(y);
+        x1 = x1.max(x);
+        y1 = y1.max(y);
+    }
+    [x0, y0, x1 - x0, y1 - y0]
+}
+
+/// The landmarks' outer-eye-corner distance (iBUG 36 and 45), pixels: the NME's unit.
+pub fn eye_distance(landmarks: &[[f64; 2]]) -> f64 {
+    let (a, b) = (landmarks[36], landmarks[45]);
+    (a[0] - b[0]).hypot(a[1] - b[1])
+}
+
+/// Mean distance between the 46 scored vertices of `a` and `b` (projected vertices),
+/// pixels.
+pub fn mean_vertex_distance(a: &[[f64; 2]], b: &[[f64; 2]]) -> f64 {
+    let sum: f64 = CORRESPONDENCES
+        .iter()
+        .map(|&(_, v)| (a[v][0] - b[v][0]).hypot(a[v][1] - b[v][1]))
+        .sum();
+    sum / CORRESPONDENCES.len() as f64
+}
+
+/// The fit of the checks: landmark residuals in percent of the face width, the shape held;
+/// the animation prior as the initialisation's.
+fn fit_options() -> FitOptions {
+    FitOptions {
+        max_iter: 30,
+        ..FitOptions::default()
+    }
+}
+
+/// What a check needs of the person tracked: the model, the person's shape units and
+/// shape, the camera. Cheap to share between threads ([`Subject::of`] a tracker).
+#[derive(Debug, Clone)]
+pub struct Subject {
+    model: FaceModel,
+    shape_units: Vec<f64>,
+    gs: Vec<Vector3<f64>>,
+    camera: Camera,
+}
+
+impl Subject {
+    /// The person `tracker` follows.
+    pub fn of(tracker: &Tracker) -> Self {
+        let model = tracker.model().clone();
+        let shape_units = tracker.shape_units().to_vec();
+        let gs = model.shape(&shape_units);
+        Self {
+            model,
+            shape_units,
+            gs,
+            camera: *tracker.camera(),
+        }
+    }
+
+    /// The 113 projected vertices at `b`.
+    pub fn project(&self, b: &State) -> Vec<[f64; 2]> {
+        let mut out = vec![[0.0; 2]; self.gs.len()];
+        self.model.project(&self.gs, b, &self.camera, &mut out);
+        out
+    }
+}
+
+/// The check of a tracked frame `seq` at `state`: the landmarks in the box of `state`,
+/// fitted from it (module documentation).
+pub fn observe(
+    landmarker: &dyn Landmarker,
+    subject: &Subject,
+    frame: &FrameView<'_>,
+    seq: u64,
+    state: &State,
+) -> Result<Observation, CorrectError> {
+    let tracked_pts = subject.project(state);
+    let outcome = match landmarker.locate(frame, face_box(&tracked_pts))? {
+        None => Outcome::NoFace,
+        Some(lm) => fitted_outcome(subject, state, &tracked_pts, &lm)?,
+    };
+    Ok(Observation {
+        frame: seq,
+        tracked: *state,
+        outcome,
+    })
+}
+
+fn fitted_outcome(
+    subject: &Subject,
+    state: &State,
+    tracked_pts: &[[f64; 2]],
+    lm: &[[f64; 2]],
+) -> Result<Outcome, CorrectError> {
+    if lm.len() != crate::io::pts::N_PTS {
+        return Err(CorrectError::Landmarker(format!(
+            "{} points, expected {} (iBUG order)",
+            lm.len(),
+            crate::io::pts::N_PTS
+        )));
+    }
+    let eye = eye_distance(lm);
+    if !(eye.is_finite() && eye > 1.0) {
+        return Ok(Outcome::Untrusted {
+            fit_nme: f64::INFINITY,
+        });
+    }
+    let fit = match fit_to_state(
+        &subject.model,
+        &subject.shape_units,
+        state,
+        &LANDMARK_ANIMATION,
+        lm,
+        &subject.camera,
+        &fit_options(),
+    ) {
+        Ok(f) => f,
+        Err(FitError::Diverged) | Err(FitError::Degenerate(_)) | Err(FitError::NonFinite(_)) => {
+            return Ok(Outcome::Untrusted {
+                fit_nme: f64::INFINITY,
+            })
+        }
+        Err(e) => return Err(CorrectError::Landmarker(e.to_string())),
+    };
+    let fit_nme = fit.per_point_px.iter().sum::<f64>() / fit.per_point_px.len() as f64 / eye;
+    let fitted_pts = subject.project(&fit.state);
+    let disagreement = mean_vertex_distance(tracked_pts, &fitted_pts) / eye;
+    Ok(Outcome::Fitted {
+        fitted: fit.state,
+        disagreement,
+        fit_nme,
+    })
+}
+
+/// Checks made on a thread of their own, beside the tracking: [`CheckWorker::request`]
+/// returns at once, [`CheckWorker::take`] waits for a check's answer. The answers are those
+/// of [`observe`] on the same input (the worker calls it), so a session that takes each
+/// answer at its fixed frame gives the same states as one that checks inline.
+pub struct CheckWorker {
+    tx: Option<crossbeam_channel::Sender<CheckJob>>,
+    rx: crossbeam_channel::Receiver<(u64, Result<Observation, CorrectError>)>,
+    handle: Option<std::thread::JoinHandle<()>>,
+}
+
+struct CheckJob {
+    tag: u64,
+    subject: std::sync::Arc<Subject>,
+    frame: crate::frame::Frame,
+    seq: u64,
+    state: State,
+}
+
+impl std::fmt::Debug for CheckWorker {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CheckWorker").finish_non_exhaustive()
+    }
+}
+
+impl CheckWorker {
+    /// A worker thread checking with `landmarker`.
+    pub fn spawn(landmarker: std::sync::Arc<dyn Landmarker>) -> Result<Self, CorrectError> {
+        let (tx, jobs) = crossbeam_channel::unbounded::<CheckJob>();
+        let (done, rx) = crossbeam_channel::unbounded();
+        let handle = std::thread::Builder::new()
+            .name("landmark-checks".into())
+            .spawn(move || {
+                for j in jobs {
+                    let answer = j
+                        .frame
+                        .view()
+                        .map_err(|e| CorrectError::Landmarker(e.to_string()))
+                        .and_then(|v| {
+                            observe(landmarker.as_ref(), &j.subject, &v, j.seq, &j.state)
+                        });
+                    if done.send((j.tag, answer)).is_err() {
+                        break;
+                    }
+                }
+            })
+            .map_err(|e| CorrectError::Landmarker(format!("cannot start the check thread: {e}")))?;
+        Ok(Self {
+            tx: Some(tx),
+            rx,
+            handle: Some(handle),
+        })
+    }
+
+    /// Queues the check of frame `seq` at `state` (a copy of the frame is taken), tagged
+    /// `tag` (answers come back with it, in the order asked).
+    pub fn request(
+        &self,
+        tag: u64,
+        subject: std::sync::Arc<Subject>,
+        frame: &FrameView<'_>,
+        seq: u64,
+        state: &State,
+    ) -> Result<(), CorrectError> {
+        let job = CheckJob {
+            tag,
+            subject,
+            frame: frame.to_owned_frame(),
+            seq,
+            state: *state,
+        };
+        self.tx
+            .as_ref()
+            .and_then(|tx| tx.send(job).ok())
+            .ok_or_else(|| CorrectError::Landmarker("the check thread has stopped".into()))
+    }
+
+    /// The next answer, in the order asked (waits for it).
+    pub fn take(&self) -> Result<(u64, Result<Observation, CorrectError>), CorrectError> {
+        self.rx
+            .recv()
+            .map_err(|_| CorrectError::Landmarker("the check thread has stopped".into()))
+    }
+}
+
+impl Drop for CheckWorker {
+    fn drop(&mut self) {
+        self.tx = None;
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+/// What an observation calls for (module documentation).
+pub fn decide(config: &CorrectionConfig, obs: &Observation) -> Action {
+    match &obs.outcome {
+        Outcome::NoFace => Action::Gated,
+        Outcome::Untrusted { .. } => Action::Gated,
+        Outcome::Fitted { fit_nme, .. } if !(*fit_nme <= config.max_fit_nme) => Action::Gated,
+        Outcome::Fitted { disagreement, .. } if *disagreement > config.lost_above => Action::Lost,
+        Outcome::Fitted { disagreement, .. } if *disagreement > config.reset_above => Action::Reset,
+        Outcome::Fitted { disagreement, .. } if *disagreement > config.dead_band => Action::Blend,
+        Outcome::Fitted { .. } => Action::Agreed,
+    }
+}
+
+/// The state entries a correction moves: the pose and the shown animation parameters.
+fn corrected_entries() -> impl Iterator<Item = usize> {
+    (0..N_POSE).chain(LANDMARK_ANIMATION.iter().map(|a| N_POSE + a))
+}
+
+/// Applies `obs` to `tracker` before the frame `obs.frame + delay` is tracked: moves its
+/// state by the difference measured at `obs.frame` (the blend's share of it, or all of it
+/// for a reset) and, for a reset, sets each SFI's reference to its anchor. Returns what it
+/// did; on every other action the tracker is unchanged.
+pub fn apply(
+    config: &CorrectionConfig,
+    tracker: &mut Tracker,
+    obs: &Observation,
+) -> Result<Action, CorrectError> {
+    let action = decide(config, obs);
+    let Outcome::Fitted {
+        fitted,
+        disagreement,
+        ..
+    } = &obs.outcome
+    else {
+        return Ok(action);
+    };
+    let w = match action {
+        Action::Blend => config.gain * (1.0 - config.dead_band / disagreement),
+        Action::Reset => 1.0,
+        Action::Gated | Action::Agreed | Action::Lost => return Ok(action),
+    };
+    let mut b = *tracker.state();
+    for i in corrected_entries() {
+        b[i] += w * (fitted[i] - obs.tracked[i]);
+    }
+    tracker.set_state(b);
+    if action == Action::Reset {
+        let anchors: Vec<Vec<f32>> = tracker.anchors().to_vec();
+        for (k, a) in anchors.iter().enumerate() {
+            tracker.set_reference(k, a)?;
+        }
+    }
+    Ok(action)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fitted(disagreement: f64, fit_nme: f64) -> Observation {
+        Observation {
+            frame: 10,
+            tracked: [0.0; crate::model::N_STATE],
+            outcome: Outcome::Fitted {
+                fitted: [0.0; crate::model::N_STATE],
+                disagreement,
+                fit_nme,
+            },
+        }
+    }
+
+    #[test]
+    fn decisions_follow_the_thresholds() {
+        let c = CorrectionConfig::default();
+        assert_eq!(decide(&c, &fitted(0.01, 0.03)), Action::Agreed);
+        assert_eq!(decide(&c, &fitted(0.03, 0.03)), Action::Agreed);
+        assert_eq!(decide(&c, &fitted(0.031, 0.03)), Action::Blend);
+        assert_eq!(decide(&c, &fitted(0.08, 0.03)), Action::Blend);
+        assert_eq!(decide(&c, &fitted(0.0801, 0.03)), Action::Reset);
+        assert_eq!(decide(&c, &fitted(0.25, 0.03)), Action::Reset);
+        assert_eq!(decide(&c, &fitted(0.26, 0.03)), Action::Lost);
+        assert_eq!(decide(&c, &fitted(0.01, 0.2)), Action::Gated);
+        assert_eq!(decide(&c, &fitted(0.01, f64::NAN)), Action::Gated);
+        let none = Observation {
+            outcome: Outcome::NoFace,
+            ..fitted(0.0, 0.0)
+        };
+        assert_eq!(decide(&c, &none), Action::Gated);
+    }
+
+    #[test]
+    fn the_schedule_counts_from_the_acquisition() {
+        let c = CorrectionConfig::default();
+        let checked: Vec<u64> = (0..16).filter(|&s| c.wants(s, 0.5)).collect();
+        assert_eq!(checked, vec![5, 10, 15]);
+        let every = CorrectionConfig {
+            every: 1,
+            ..c.clone()
+        };
+        assert_eq!((0..4).filter(|&s| every.wants(s, 0.5)).count(), 3);
+        let trigger = CorrectionConfig {
+            every: 0,
+            on_residual: Some(0.8),
+            ..c
+        };
+        assert!(!trigger.wants(5, 0.5));
+        assert!(trigger.wants(3, 0.9));
+    }
+
+    #[test]
+    fn bad_configurations_are_errors() {
+        let ok = CorrectionConfig::default();
+        assert!(ok.validate().is_ok());
+        for bad in [
+            CorrectionConfig {
+                delay: 0,
+                ..ok.clone()
+            },
+            CorrectionConfig {
+                gain: 0.0,
+                ..ok.clone()
+            },
+            CorrectionConfig {
+                gain: 1.5,
+                ..ok.clone()
+            },
+            CorrectionConfig {
+                reset_above: 0.3,
+                lost_above: 0.2,
+                ..ok.clone()
+            },
+            CorrectionConfig {
+                dead_band: 0.1,
+                ..ok.clone()
+            },
+            CorrectionConfig {
+                max_fit_nme: f64::NAN,
+                ..ok.clone()
+            },
+            CorrectionConfig {
+                on_residual: Some(-1.0),
+                ..ok.clone()
+            },
+        ] {
+            let e = bad.validate().unwrap_err().to_string();
+            assert!(e.starts_with("correction configuration:"), "{e}");
+        }
+    }
+}

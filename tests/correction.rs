@@ -1,0 +1,329 @@
+//! Known answers of the drift correction (`track::correct`, `app::session`): landmarks
+//! projected from a known state are fitted back to it; applying a check moves the state by
+//! exactly the gain's share of the measured difference (a reset by all of it, with the
+//! references back at their anchors); a session applies each check exactly `delay` frames
+//! after the frame checked, and the same checks given from outside (the pipeline's way)
+//! give the same states bit for bit.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use facetrack::app::session::{Session, SessionOptions};
+use facetrack::app::{rendered_sequence, RenderedSequence};
+use facetrack::fit::CORRESPONDENCES;
+use facetrack::frame::FrameView;
+use facetrack::io::pts::N_PTS;
+use facetrack::model::{FaceModel, State, N_STATE};
+use facetrack::track::correct::{
+    self, Action, CorrectError, CorrectionConfig, Landmarker, Observation, Outcome,
+};
+use facetrack::track::{Tracker, TrackerConfig};
+
+/// The 68 points a perfect landmarker would give for the model at `b` (the 22 iBUG points
+/// without a Candide vertex at the centroid: the fit does not use them).
+fn landmarks_of(t: &mut Tracker, b: &State) -> Vec<[f64; 2]> {
+    let v = t.project_vertices(b);
+    let mut pts = vec![[0.0; 2]; N_PTS];
+    let mut c = [0.0; 2];
+    for &(i, k) in &CORRESPONDENCES {
+        pts[i] = v[k];
+        c[0] += v[k][0] / CORRESPONDENCES.len() as f64;
+        c[1] += v[k][1] / CORRESPONDENCES.len() as f64;
+    }
+    for (i, p) in pts.iter_mut().enumerate() {
+        if !CORRESPONDENCES.iter().any(|&(j, _)| j == i) {
+            *p = c;
+        }
+    }
+    pts
+}
+
+fn digest(f: &FrameView<'_>) -> u64 {
+    f.data().iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| {
+        (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+    })
+}
+
+/// A landmarker that knows the truth of every frame of a rendered sequence (by content),
+/// and counts its calls.
+struct Oracle {
+    truth: HashMap<u64, Vec<[f64; 2]>>,
+    calls: Mutex<Vec<u64>>,
+}
+
+impl Oracle {
+    fn new(seq: &RenderedSequence, t: &mut Tracker) -> Self {
+        let truth = seq
+            .frames
+            .iter()
+            .zip(&seq.states)
+            .map(|(f, b)| (digest(&f.view().unwrap()), landmarks_of(t, b)))
+            .collect();
+        Self {
+            truth,
+            calls: Mutex::new(Vec::new()),
+        }
+    }
+}
+
+impl Landmarker for Oracle {
+    fn locate(
+        &self,
+        frame: &FrameView<'_>,
+        _face_box: [f64; 4],
+    ) -> Result<Option<Vec<[f64; 2]>>, CorrectError> {
+        let d = digest(frame);
+        self.calls.lock().unwrap().push(d);
+        Ok(self.truth.get(&d).cloned())
+    }
+}
+
+fn setup(frames: usize) -> (FaceModel, RenderedSequence, Tracker) {
+    let model = FaceModel::load_default(None).unwrap();
+    let seq = rendered_sequence(&model, "talk", Some(frames)).unwrap();
+    let tracker = Tracker::train(
+        &model,
+        &seq.frames[0].view().unwrap(),
+        &seq.states[0],
+        &seq.texture.shape_units,
+        seq.camera,
+        TrackerConfig::default(),
+    )
+    .unwrap();
+    (model, seq, tracker)
+}
+
+fn offset(b: &State) -> State {
+    let mut o = *b;
+    o[1] += 4f64.to_radians();
+    o[3] += 0.05;
+    o[5] *= 1.08;
+    o[7] += 0.2; // jaw drop
+    o[13] += 0.3; // eyeball yaw: not shown by landmarks
+    o
+}
+
+#[test]
+fn landmarks_of_a_known_state_are_fitted_back() {
+    let (_, seq, mut t) = setup(2);
+    let truth = seq.states[1];
+    let oracle = Oracle::new(&seq, &mut t);
+    let start = offset(&truth);
+    let subject = correct::Subject::of(&t);
+    let obs =
+        correct::observe(&oracle, &subject, &seq.frames[1].view().unwrap(), 1, &start).unwrap();
+    let Outcome::Fitted {
+        fitted,
+        disagreement,
+        fit_nme,
+    } = obs.outcome
+    else {
+        panic!("{:?}", obs.outcome)
+    };
+    for i in 0..3 {
+        assert!(
+            (fitted[i] - truth[i]).abs().to_degrees() < 0.05,
+            "rotation {i}: {} vs {}",
+            fitted[i].to_degrees(),
+            truth[i].to_degrees()
+        );
+    }
+    for i in 3..6 {
+        assert!(
+            (fitted[i] - truth[i]).abs() < 2e-3 * truth[5],
+            "translation {i}"
+        );
+    }
+    assert!(
+        (fitted[7] - truth[7]).abs() < 0.02,
+        "jaw drop {} vs {}",
+        fitted[7],
+        truth[7]
+    );
+    assert_eq!(
+        fitted[13], start[13],
+        "the eyeball yaw is not fitted: it keeps the start's"
+    );
+    assert!(fit_nme < 1e-3, "exact points fit exactly: {fit_nme}");
+    // The disagreement, computed independently: the 46 vertices at the start vs the truth.
+    let (a, b) = (t.project_vertices(&start), t.project_vertices(&truth));
+    let lm = landmarks_of(&mut t, &truth);
+    let eye = (lm[36][0] - lm[45][0]).hypot(lm[36][1] - lm[45][1]);
+    let want = CORRESPONDENCES
+        .iter()
+        .map(|&(_, v)| (a[v][0] - b[v][0]).hypot(a[v][1] - b[v][1]))
+        .sum::<f64>()
+        / 46.0
+        / eye;
+    assert!(
+        (disagreement - want).abs() < 0.02 * want,
+        "{disagreement} vs {want}"
+    );
+}
+
+#[test]
+fn applying_a_check_moves_the_state_by_the_gain() {
+    let (_, seq, mut t) = setup(2);
+    let mut tracked = seq.states[1];
+    tracked[13] = 0.1;
+    let mut fitted = offset(&tracked);
+    fitted[13] = tracked[13];
+    let obs = |disagreement| Observation {
+        frame: 1,
+        tracked,
+        outcome: Outcome::Fitted {
+            fitted,
+            disagreement,
+            fit_nme: 0.03,
+        },
+    };
+    // The state has moved on since the frame checked.
+    let mut now = tracked;
+    now[2] += 0.01;
+    now[13] = -0.2;
+    t.set_state(now);
+    let c = CorrectionConfig::default();
+    assert_eq!(
+        correct::apply(&c, &mut t, &obs(0.05)).unwrap(),
+        Action::Blend
+    );
+    let got = *t.state();
+    for i in 0..N_STATE {
+        let w = c.gain * (1.0 - c.dead_band / 0.05);
+        let want = if i < 13 {
+            now[i] + w * (fitted[i] - tracked[i])
+        } else {
+            now[i]
+        };
+        assert!(
+            (got[i] - want).abs() < 1e-12,
+            "entry {i}: {} vs {want}",
+            got[i]
+        );
+    }
+    // A reset applies all of it and puts every reference back at its anchor.
+    for k in 0..t.sfis().len() {
+        let mut r = t.sfis()[k].x_ref.clone();
+        r.iter_mut().for_each(|v| *v += 0.5);
+        t.set_reference(k, &r).unwrap();
+    }
+    t.set_state(now);
+    assert_eq!(
+        correct::apply(&c, &mut t, &obs(0.1)).unwrap(),
+        Action::Reset
+    );
+    for i in 0..13 {
+        assert!((t.state()[i] - (now[i] + fitted[i] - tracked[i])).abs() < 1e-12);
+    }
+    for (k, s) in t.sfis().iter().enumerate() {
+        assert_eq!(s.x_ref, t.anchors()[k], "SFI {k}'s reference is its anchor");
+    }
+    // Lost and gated leave the tracker as it is.
+    t.set_state(now);
+    assert_eq!(correct::apply(&c, &mut t, &obs(0.3)).unwrap(), Action::Lost);
+    assert_eq!(*t.state(), now);
+}
+
+fn run(
+    seq: &RenderedSequence,
+    model: &FaceModel,
+    tracker: &Tracker,
+    landmarker: Option<Arc<dyn Landmarker>>,
+    external: Option<&dyn Landmarker>,
+    config: &CorrectionConfig,
+) -> (Vec<State>, Session) {
+    let opts = SessionOptions {
+        correction: Some(config.clone()),
+        ..SessionOptions::default()
+    };
+    let mut s = Session::new(model, seq.camera, TrackerConfig::default(), opts);
+    if let Some(l) = landmarker {
+        s = s.with_landmarker(l);
+    }
+    let mut states = vec![
+        s.start(&seq.frames[0].view().unwrap(), Some(tracker.clone()))
+            .unwrap()
+            .state,
+    ];
+    for (n, f) in seq.frames.iter().enumerate().skip(1) {
+        let v = f.view().unwrap();
+        states.push(s.step(&v, None).unwrap().state);
+        if let Some(l) = external {
+            // The pipeline's way: the session asks, a landmarks stage answers.
+            let asked = s.requested_checks().to_vec();
+            for frame in asked {
+                assert_eq!(frame, n as u64, "a check is asked for on its own frame");
+                let subject = s.subject().unwrap();
+                let obs = correct::observe(l, &subject, &v, frame, &states[n]).unwrap();
+                s.submit_check(obs).unwrap();
+            }
+        }
+    }
+    (states, s)
+}
+
+#[test]
+fn a_session_applies_each_check_delay_frames_later_and_outside_checks_agree() {
+    let (model, seq, mut t) = setup(40);
+    let oracle = Arc::new(Oracle::new(&seq, &mut t));
+    // No dead band: every check of this close track blends.
+    let config = CorrectionConfig {
+        every: 5,
+        delay: 3,
+        dead_band: 0.0,
+        ..CorrectionConfig::default()
+    };
+    let (local, s) = run(&seq, &model, &t, Some(oracle.clone()), None, &config);
+    // Checked: frames 5, 10, …, 35; applied at 8, …, 38 (all inside the 40 frames).
+    let calls = oracle.calls.lock().unwrap().clone();
+    let want: Vec<u64> = (5..40)
+        .step_by(5)
+        .map(|n| digest(&seq.frames[n].view().unwrap()))
+        .collect();
+    assert_eq!(calls, want, "the landmarker ran on frames 5, 10, …, 35");
+    let counts = s.correction_counts();
+    assert_eq!(counts.checked, 7);
+    assert_eq!(counts.blend, 7, "{counts:?}");
+    // A check changes nothing before its frame: frames up to 7 are those of the paper's
+    // tracker, frame 8 is not.
+    let (paper, _) = {
+        let opts = SessionOptions::default();
+        let mut s = Session::new(&model, seq.camera, TrackerConfig::default(), opts);
+        let mut st = vec![
+            s.start(&seq.frames[0].view().unwrap(), Some(t.clone()))
+                .unwrap()
+                .state,
+        ];
+        for f in &seq.frames[1..] {
+            st.push(s.step(&f.view().unwrap(), None).unwrap().state);
+        }
+        (st, s)
+    };
+    assert_eq!(local[..8], paper[..8]);
+    assert_ne!(local[8], paper[8]);
+    // The same checks made outside the session give the same states, bit for bit.
+    let outside = Oracle::new(&seq, &mut t);
+    let (external, s2) = run(&seq, &model, &t, None, Some(&outside), &config);
+    assert_eq!(external, local);
+    assert_eq!(s2.correction_counts(), counts);
+}
+
+#[test]
+fn a_check_that_was_not_asked_for_is_refused() {
+    let (model, seq, t) = setup(3);
+    let opts = SessionOptions {
+        correction: Some(CorrectionConfig::default()),
+        ..SessionOptions::default()
+    };
+    let mut s = Session::new(&model, seq.camera, TrackerConfig::default(), opts);
+    s.start(&seq.frames[0].view().unwrap(), Some(t)).unwrap();
+    let e = s
+        .submit_check(Observation {
+            frame: 7,
+            tracked: seq.states[0],
+            outcome: Outcome::NoFace,
+        })
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("frame 7, which was not requested"), "{e}");
+}
