@@ -5,6 +5,7 @@
 //! [`warp`] (shape-free image patches), [`cca`] (the linear map G), [`track`] (the
 //! iterative tracker). Around them: [`frame`] (pixels), [`io`] (file formats), [`fit`]
 //! (fitting the model to 68 landmarks), [`eval`] (accuracy against ground truth),
+//! [`landmarks`] (dlib's 68-point shape predictor, inference in Rust),
 //! [`synth`] (ground-truth sequences), [`video`] (OpenCV I/O, feature `video`),
 //! [`app`] (the commands of the `facetrack` binary), and [`graph`] (the `pipeline.ron`
 //! schema and its validator, for the multi-process pipeline), [`pipeline`] (the stages of
@@ -20,6 +21,7 @@ pub mod fit;
 pub mod frame;
 pub mod graph;
 pub mod io;
+pub mod landmarks;
 pub mod model;
 #[cfg(feature = "video")]
 pub mod pipeline;

@@ -1,0 +1,282 @@
+//! 68-point facial landmarks: inference of dlib's shape predictor (an ensemble of
+//! regression trees, Kazemi & Sullivan 2014) in Rust, from dlib's own model file.
+//!
+//! [`ShapePredictor::load`] reads a dlib `.dat` (format in [`dat`]); by default Debian's
+//! `libdlib-data` file [`DEFAULT_PATH`], overridden by the environment variable
+//! [`PATH_ENV`] or a `--landmarks PATH` flag ([`model_path`]). A loaded predictor is
+//! immutable (`Send + Sync`): load it once and call [`ShapePredictor::predict`] from any
+//! thread, on any frame, as often as needed.
+//!
+//! One prediction, as dlib computes it: the shape starts at the model's mean shape in the
+//! unit box; each cascade level reads its feature pixels (an anchor landmark plus a delta,
+//! the delta turned and scaled by the similarity from the mean shape to the current shape,
+//! mapped from the unit box to the image box, rounded to the nearest pixel, the grey value
+//! `(r + g + b) / 3` or 0 outside the image), walks each tree on pixel differences against
+//! its thresholds and adds the leaf's vector to the shape. The points are the final shape
+//! mapped to the box. Agreement with dlib (dlib-bin 20.0) is tested in
+//! `tests/landmarks.rs` against `tests/data/dlib_landmarks.csv`
+//! (written by `tools/dlib_reference.py`).
+
+pub mod dat;
+
+use std::path::{Path, PathBuf};
+
+use thiserror::Error;
+
+use crate::frame::{FrameView, PixelFormat};
+
+/// Where Debian 12's package `libdlib-data` installs dlib's 68-point model.
+pub const DEFAULT_PATH: &str = "/usr/share/dlib/shape_predictor_68_face_landmarks.dat";
+
+/// Environment variable that overrides [`DEFAULT_PATH`].
+pub const PATH_ENV: &str = "FACETRACK_LANDMARKS";
+
+/// The model file to use: `flag` if given, else `$FACETRACK_LANDMARKS` if set and not
+/// empty, else [`DEFAULT_PATH`].
+pub fn model_path(flag: Option<&Path>) -> PathBuf {
+    if let Some(p) = flag {
+        return p.to_path_buf();
+    }
+    match std::env::var_os(PATH_ENV) {
+        Some(v) if !v.is_empty() => PathBuf::from(v),
+        _ => PathBuf::from(DEFAULT_PATH),
+    }
+}
+
+/// Errors of the landmarker.
+#[derive(Debug, Error)]
+pub enum LandmarkError {
+    /// The model file cannot be read.
+    #[error(
+        "{}: cannot read the 68-point landmark model ({source}); install the Debian package \
+         libdlib-data (tools/setup does), or name the file with --landmarks PATH or \
+         {PATH_ENV}=PATH", path.display()
+    )]
+    Missing {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The model file is damaged or not a dlib shape predictor.
+    #[error(
+        "{}: byte {offset}: expected {expected}; this is not an intact dlib shape predictor \
+         (reinstall the Debian package libdlib-data, or fetch the model again)", path.display()
+    )]
+    Corrupt {
+        /// The file.
+        path: PathBuf,
+        /// Byte offset of the bad value.
+        offset: usize,
+        /// What should have been there.
+        expected: String,
+    },
+    /// The box to predict in is not a finite box of positive size.
+    #[error("landmark box {0:?} must be finite with right > left and bottom > top")]
+    BadBox(LandmarkBox),
+}
+
+/// The image box a prediction runs in, pixels, with dlib's rectangle convention: the
+/// unit box's (0, 0) is (`left`, `top`) and its (1, 1) is (`right`, `bottom`), so that a
+/// dlib `rectangle(l, t, r, b)` covering `r − l + 1` pixels is `LandmarkBox { left: l, .. }`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LandmarkBox {
+    /// x of the unit box's left edge.
+    pub left: f64,
+    /// y of the unit box's top edge.
+    pub top: f64,
+    /// x of the unit box's right edge.
+    pub right: f64,
+    /// y of the unit box's bottom edge.
+    pub bottom: f64,
+}
+
+impl LandmarkBox {
+    /// Width of the unit box in pixels (`right − left`).
+    pub fn width(&self) -> f64 {
+        self.right - self.left
+    }
+
+    /// Height of the unit box in pixels (`bottom − top`).
+    pub fn height(&self) -> f64 {
+        self.bottom - self.top
+    }
+
+    fn valid(&self) -> bool {
+        [self.left, self.top, self.right, self.bottom]
+            .iter()
+            .all(|v| v.is_finite())
+            && self.right > self.left
+            && self.bottom > self.top
+    }
+}
+
+/// One split node: go left when `pixel[a] − pixel[b] > thresh`.
+#[derive(Debug, Clone, Copy)]
+struct Split {
+    a: u32,
+    b: u32,
+    thresh: f32,
+}
+
+/// A full binary tree: splits in breadth-first order, then `splits + 1` leaf vectors of
+/// the shape's length, stored back to back.
+#[derive(Debug, Clone)]
+struct Tree {
+    splits: Vec<Split>,
+    leaves: Vec<f32>,
+}
+
+/// One cascade level: its feature pixels and its trees.
+#[derive(Debug, Clone)]
+struct Cascade {
+    anchors: Vec<u32>,
+    deltas: Vec<[f32; 2]>,
+    trees: Vec<Tree>,
+}
+
+/// dlib's shape predictor, loaded from its `.dat`.
+#[derive(Debug, Clone)]
+pub struct ShapePredictor {
+    /// Mean shape in the unit box, x0 y0 x1 y1 ….
+    mean: Vec<f32>,
+    cascades: Vec<Cascade>,
+}
+
+impl ShapePredictor {
+    /// Reads a dlib shape predictor file.
+    pub fn load(path: impl AsRef<Path>) -> Result<Self, LandmarkError> {
+        let path = path.as_ref();
+        let bytes = std::fs::read(path).map_err(|source| LandmarkError::Missing {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_bytes(&bytes, path)
+    }
+
+    /// Parses the bytes of a shape predictor file; `path` names it in errors.
+    pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self, LandmarkError> {
+        dat::parse(bytes, path)
+    }
+
+    /// Number of landmarks per shape (68 for the iBUG model).
+    pub fn num_parts(&self) -> usize {
+        self.mean.len() / 2
+    }
+
+    /// Number of cascade levels and trees in all (15 and 7500 for dlib's 68-point model).
+    pub fn size(&self) -> (usize, usize) {
+        let trees = self.cascades.iter().map(|c| c.trees.len()).sum();
+        (self.cascades.len(), trees)
+    }
+
+    /// The landmarks of the face in `bx` of `frame`, 0-based pixel coordinates (dlib rounds
+    /// them to integers; these are not rounded).
+    pub fn predict(
+        &self,
+        frame: &FrameView<'_>,
+        bx: &LandmarkBox,
+    ) -> Result<Vec<[f64; 2]>, LandmarkError> {
+        if !bx.valid() {
+            return Err(LandmarkError::BadBox(*bx));
+        }
+        let n = self.mean.len();
+        let mut shape = self.mean.clone();
+        let mut pixels: Vec<f32> = Vec::new();
+        for level in &self.cascades {
+            let m = similarity(&self.mean, &shape);
+            pixels.clear();
+            pixels.extend(level.anchors.iter().zip(&level.deltas).map(|(&k, d)| {
+                let k = k as usize;
+                let ux = m[0] * d[0] + m[1] * d[1] + shape[2 * k];
+                let uy = m[2] * d[0] + m[3] * d[1] + shape[2 * k + 1];
+                let x = (bx.width() * ux as f64 + bx.left + 0.5).floor();
+                let y = (bx.height() * uy as f64 + bx.top + 0.5).floor();
+                grey(frame, x, y)
+            }));
+            for tree in &level.trees {
+                let leaf = tree.leaf(&pixels);
+                for (s, l) in shape.iter_mut().zip(&tree.leaves[leaf * n..(leaf + 1) * n]) {
+                    *s += *l;
+                }
+            }
+        }
+        Ok(shape
+            .chunks_exact(2)
+            .map(|p| {
+                [
+                    bx.width() * p[0] as f64 + bx.left,
+                    bx.height() * p[1] as f64 + bx.top,
+                ]
+            })
+            .collect())
+    }
+}
+
+impl Tree {
+    /// Index of the leaf the feature pixel values lead to.
+    fn leaf(&self, pixels: &[f32]) -> usize {
+        let mut i = 0;
+        while i < self.splits.len() {
+            let s = self.splits[i];
+            // The parser checked every index against the level's pixel count.
+            i = if pixels[s.a as usize] - pixels[s.b as usize] > s.thresh {
+                2 * i + 1
+            } else {
+                2 * i + 2
+            };
+        }
+        i - self.splits.len()
+    }
+}
+
+/// The 2x2 part (row order) of the least-squares similarity transform from shape `from`
+/// to shape `to` (Umeyama; in 2D its scaled rotation has the closed form below), computed
+/// in f64 from the f32 points and rounded to f32 as dlib does.
+fn similarity(from: &[f32], to: &[f32]) -> [f32; 4] {
+    let n = (from.len() / 2) as f64;
+    let mean = |s: &[f32]| {
+        let (mut x, mut y) = (0.0f64, 0.0f64);
+        for p in s.chunks_exact(2) {
+            x += p[0] as f64;
+            y += p[1] as f64;
+        }
+        (x / n, y / n)
+    };
+    let (fx, fy) = mean(from);
+    let (tx, ty) = mean(to);
+    let (mut sigma, mut c00, mut c01, mut c10, mut c11) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for (f, t) in from.chunks_exact(2).zip(to.chunks_exact(2)) {
+        let (ax, ay) = (f[0] as f64 - fx, f[1] as f64 - fy);
+        let (bx, by) = (t[0] as f64 - tx, t[1] as f64 - ty);
+        sigma += ax * ax + ay * ay;
+        c00 += bx * ax;
+        c01 += bx * ay;
+        c10 += by * ax;
+        c11 += by * ay;
+    }
+    if sigma == 0.0 {
+        return [1.0, 0.0, 0.0, 1.0];
+    }
+    let a = (c00 + c11) / sigma;
+    let b = (c10 - c01) / sigma;
+    [a as f32, -b as f32, b as f32, a as f32]
+}
+
+/// dlib's grey value of the pixel at integer `(x, y)`: `(b + g + r) / 3` (integer
+/// division) for colour, the value for grey, 0 outside the frame.
+fn grey(frame: &FrameView<'_>, x: f64, y: f64) -> f32 {
+    if x < 0.0 || y < 0.0 || x >= frame.width() as f64 || y >= frame.height() as f64 {
+        return 0.0;
+    }
+    let (x, y) = (x as usize, y as usize);
+    let data = frame.data();
+    match frame.format() {
+        PixelFormat::Gray8 => data[y * frame.stride() + x] as f32,
+        PixelFormat::Bgr8 => {
+            let i = y * frame.stride() + 3 * x;
+            ((data[i] as u32 + data[i + 1] as u32 + data[i + 2] as u32) / 3) as f32
+        }
+    }
+}
