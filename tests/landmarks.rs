@@ -232,3 +232,57 @@ fn a_truncated_or_damaged_model_names_the_offset() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// How OpenCV's Haar box (facetrack's detector) and the model's own box around dlib's
+/// points relate to dlib's HOG box, on the fixture's frames; what one and two refinement
+/// rounds from the mapped Haar box gain (NME against dlib's points on the HOG box).
+#[test]
+fn haar_boxes_map_to_dlibs_boxes() {
+    let Some(sp) = predictor() else { return };
+    let mut det = facetrack::video::detect::FaceDetector::new().unwrap();
+    let mut n = 0;
+    for row in fixture().iter().filter(|r| r.kind == "hog") {
+        let frame = load(&row.source, row.frame);
+        let grey = frame.view().unwrap().to_gray();
+        let g = grey.view().unwrap();
+        let hog = dlib_box(row.rect);
+        let around = sp.box_around(&row.pts);
+        let Some(d) = det.detect(&g).unwrap() else {
+            eprintln!("{} {}: no Haar face", row.source, row.frame);
+            continue;
+        };
+        let [x, y, w, h] = d.face;
+        let (hcx, hcy) = ((hog.left + hog.right) / 2.0, (hog.top + hog.bottom) / 2.0);
+        if (hcx - x - w / 2.0).abs() > w / 2.0 || (hcy - y - h / 2.0).abs() > h / 2.0 {
+            eprintln!(
+                "{} {}: the Haar face is another face",
+                row.source, row.frame
+            );
+            continue;
+        }
+        let mapped = LandmarkBox::from_haar(d.face);
+        let nmes: Vec<f64> = (0..3)
+            .map(|k| nme68(&sp.predict_refined(&g, &mapped, k).unwrap().0, &row.pts))
+            .collect();
+        eprintln!(
+            "{} {}: hog/haar width {:.3}, (hog cx - haar cx)/w {:+.3}, (hog cy - haar cy)/w {:+.3}; \
+             around/hog width {:.3}, centre dx {:+.3} dy {:+.3}; NME vs dlib from mapped Haar, 0/1/2 rounds: {:.2}% {:.2}% {:.2}%",
+            row.source,
+            row.frame,
+            hog.width() / w,
+            (hcx - x - w / 2.0) / w,
+            (hcy - y - h / 2.0) / w,
+            around.width() / hog.width(),
+            ((around.left + around.right) / 2.0 - hcx) / hog.width(),
+            ((around.top + around.bottom) / 2.0 - hcy) / hog.width(),
+            100.0 * nmes[0],
+            100.0 * nmes[1],
+            100.0 * nmes[2],
+        );
+        // Measured 0.57–0.96% unrefined (docs/landmarks.md): the mapped box is as good as
+        // dlib's own to about 1% of the eye distance.
+        assert!(nmes[0] < 0.015, "{} {}: {nmes:?}", row.source, row.frame);
+        n += 1;
+    }
+    assert!(n >= 3);
+}

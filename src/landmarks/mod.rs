@@ -103,6 +103,23 @@ impl LandmarkBox {
         self.bottom - self.top
     }
 
+    /// The box of a Haar face detection `[x, y, width, height]`
+    /// ([`crate::fit::auto::Detection::face`]) mapped to the box dlib's HOG detector gives
+    /// the same face, which the model was trained on: same centre moved down by
+    /// [`HAAR_DY`] of the width, width scaled by [`HAAR_SCALE`] (measured in
+    /// `tests/landmarks.rs`, docs/landmarks.md).
+    pub fn from_haar(face: [f64; 4]) -> Self {
+        let [x, y, w, h] = face;
+        let (cx, cy) = (x + w / 2.0, y + h / 2.0 + HAAR_DY * w);
+        let half = HAAR_SCALE * w / 2.0;
+        Self {
+            left: cx - half,
+            top: cy - half,
+            right: cx + half,
+            bottom: cy + half,
+        }
+    }
+
     fn valid(&self) -> bool {
         [self.left, self.top, self.right, self.bottom]
             .iter()
@@ -111,6 +128,12 @@ impl LandmarkBox {
             && self.bottom > self.top
     }
 }
+
+/// Width of dlib's HOG box over the width of OpenCV's Haar `alt2` box of the same face.
+pub const HAAR_SCALE: f64 = 0.87;
+
+/// Centre of dlib's HOG box below the Haar box's centre, in Haar box widths.
+pub const HAAR_DY: f64 = 0.095;
 
 /// One split node: go left when `pixel[a] − pixel[b] > thresh`.
 #[derive(Debug, Clone, Copy)]
@@ -169,6 +192,53 @@ impl ShapePredictor {
     pub fn size(&self) -> (usize, usize) {
         let trees = self.cascades.iter().map(|c| c.trees.len()).sum();
         (self.cascades.len(), trees)
+    }
+
+    /// The square box in which the model's mean shape best fits `points` (least-squares
+    /// similarity, its scale and the points' centroid): the box a detector of the kind the
+    /// model was trained on would have given these landmarks. With
+    /// [`ShapePredictor::predict_refined`] it moves a rough box (a Haar box, the tracked
+    /// mesh's) to where the model expects it.
+    pub fn box_around(&self, points: &[[f64; 2]]) -> LandmarkBox {
+        let pts: Vec<f32> = points
+            .iter()
+            .flat_map(|p| [p[0] as f32, p[1] as f32])
+            .collect();
+        let m = similarity(&self.mean, &pts);
+        let scale = (m[0] as f64).hypot(m[2] as f64);
+        let n = points.len() as f64;
+        let c = |v: &mut dyn Iterator<Item = f64>| v.sum::<f64>() / n;
+        let (px, py) = (
+            c(&mut points.iter().map(|p| p[0])),
+            c(&mut points.iter().map(|p| p[1])),
+        );
+        let (mx, my) = (
+            c(&mut self.mean.iter().step_by(2).map(|&v| v as f64)),
+            c(&mut self.mean.iter().skip(1).step_by(2).map(|&v| v as f64)),
+        );
+        LandmarkBox {
+            left: px - scale * mx,
+            top: py - scale * my,
+            right: px - scale * mx + scale,
+            bottom: py - scale * my + scale,
+        }
+    }
+
+    /// [`ShapePredictor::predict`] in `bx`, then `rounds` times again in the
+    /// [`ShapePredictor::box_around`] the last points; the points and the last box used.
+    pub fn predict_refined(
+        &self,
+        frame: &FrameView<'_>,
+        bx: &LandmarkBox,
+        rounds: usize,
+    ) -> Result<(Vec<[f64; 2]>, LandmarkBox), LandmarkError> {
+        let mut bx = *bx;
+        let mut pts = self.predict(frame, &bx)?;
+        for _ in 0..rounds {
+            bx = self.box_around(&pts);
+            pts = self.predict(frame, &bx)?;
+        }
+        Ok((pts, bx))
     }
 
     /// The landmarks of the face in `bx` of `frame`, 0-based pixel coordinates (dlib rounds
