@@ -64,6 +64,17 @@ enum Cmd {
         /// Stop after this many frames.
         #[arg(long)]
         max_frames: Option<usize>,
+        /// Drift correction: check every Nth tracked frame against 68 landmarks (dlib's
+        /// shape predictor) and correct the track; 0 = the paper's tracker, no checks.
+        #[arg(long, default_value_t = facetrack::track::correct::CorrectionConfig::default().every)]
+        correct_every: u32,
+        /// Drift correction: the check of frame n is applied at frame n + K (>= 1).
+        #[arg(long, default_value_t = facetrack::track::correct::CorrectionConfig::default().delay)]
+        correct_delay: u32,
+        /// dlib's 68-point landmark model (default: FACETRACK_LANDMARKS, else Debian's
+        /// libdlib-data file /usr/share/dlib/shape_predictor_68_face_landmarks.dat).
+        #[arg(long)]
+        landmarks: Option<PathBuf>,
     },
     /// Render a ground-truth synthetic sequence: OUT/video.avi, OUT/gt.csv, OUT/init.ron.
     Synth {
@@ -331,7 +342,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             no_reacquire,
             gt,
             jsonl,
+            correct_every,
+            correct_delay,
+            landmarks,
         } => {
+            let correction = (correct_every > 0).then(|| {
+                facetrack::track::correct::CorrectionConfig {
+                    every: correct_every,
+                    delay: correct_delay,
+                    ..Default::default()
+                }
+            });
+            if let Some(c) = &correction {
+                c.validate()?;
+            }
             let mut config = TrackerConfig::default();
             if raw {
                 config.normalisation = Normalisation::Raw;
@@ -349,9 +373,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 overlay: overlay.clone(),
                 session: app::session::SessionOptions {
                     reacquire: !no_reacquire,
+                    correction,
                     ..Default::default()
                 },
                 jsonl,
+                landmarks,
             })?;
             println!(
                 "tracked {} frames ({} lost, {} reacquired, shot cuts at {:?}): training {:.3} s, tracking {:.3} ms/frame",
@@ -362,6 +388,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 s.train_s,
                 s.track_s_per_frame * 1e3
             );
+            if let Some(c) = &s.corrections {
+                println!(
+                    "landmark checks: {} ({} agreed, {} blended, {} reset, {} judged lost, {} gated)",
+                    c.checked, c.agreed, c.blend, c.reset, c.lost, c.gated
+                );
+            }
             println!("wrote {}", s.states.display());
             println!("wrote {}", s.events.display());
             if jsonl {

@@ -70,7 +70,7 @@ impl Landmarker for Oracle {
     fn locate(
         &self,
         frame: &FrameView<'_>,
-        _face_box: [f64; 4],
+        _expected: &[[f64; 2]],
     ) -> Result<Option<Vec<[f64; 2]>>, CorrectError> {
         let d = digest(frame);
         self.calls.lock().unwrap().push(d);

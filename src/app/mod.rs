@@ -109,6 +109,9 @@ pub struct TrackOptions {
     /// the rotations in radians, `residuals`; `null` for a lost frame's values), the
     /// sink's format without the lineage.
     pub jsonl: bool,
+    /// dlib's landmark model for the drift correction (`session.correction`); `None`:
+    /// [`crate::landmarks::model_path`]'s default.
+    pub landmarks: Option<PathBuf>,
 }
 
 /// What a tracking run produced.
@@ -130,6 +133,8 @@ pub struct TrackSummary {
     pub train_s: f64,
     /// Mean tracking time per frame, seconds (excluding decode).
     pub track_s_per_frame: f64,
+    /// What the drift correction did (`None` without one).
+    pub corrections: Option<session::CorrectionCounts>,
 }
 
 /// Builds a states.csv row.
@@ -204,6 +209,12 @@ pub fn track_video(opts: &TrackOptions) -> Result<TrackSummary, AppError> {
     }
     let mut session =
         session::Session::new(&model, camera, opts.config.clone(), opts.session.clone());
+    if opts.session.correction.is_some() {
+        let path = crate::landmarks::model_path(opts.landmarks.as_deref());
+        let predictor = crate::landmarks::ShapePredictor::load(&path)
+            .map_err(|e| AppError::Other(e.to_string()))?;
+        session = session.with_landmarker(std::sync::Arc::new(predictor));
+    }
     let mut writer = StatesWriter::create(&states_path)?;
     let jsonl_path = opts.out.join("states.jsonl");
     let mut jsonl = if opts.jsonl {
@@ -296,6 +307,11 @@ pub fn track_video(opts: &TrackOptions) -> Result<TrackSummary, AppError> {
         events: events_path,
         train_s: train_s + session.train_s(),
         track_s_per_frame: track_time / tracked_frames.max(1) as f64,
+        corrections: opts
+            .session
+            .correction
+            .as_ref()
+            .map(|_| session.correction_counts()),
     })
 }
 
@@ -624,6 +640,7 @@ pub fn sensitivity(
             overlay: None,
             session: session::SessionOptions::default(),
             jsonl: false,
+            landmarks: None,
         };
         let s = track_video(&opts)?;
         reports.push(eval_files(

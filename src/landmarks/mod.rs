@@ -196,25 +196,30 @@ impl ShapePredictor {
 
     /// The square box in which the model's mean shape best fits `points` (least-squares
     /// similarity, its scale and the points' centroid): the box a detector of the kind the
-    /// model was trained on would have given these landmarks. With
-    /// [`ShapePredictor::predict_refined`] it moves a rough box (a Haar box, the tracked
-    /// mesh's) to where the model expects it.
+    /// model was trained on would have given these landmarks. Points that are not finite
+    /// are left out (with the mean shape's same points), so a partial set works too: the
+    /// 46 points a Candide mesh gives ([`crate::track::correct::expected_landmarks`]).
+    /// With [`ShapePredictor::predict_refined`] it moves a rough box (a Haar box, the
+    /// tracked mesh's) to where the model expects it.
     pub fn box_around(&self, points: &[[f64; 2]]) -> LandmarkBox {
-        let pts: Vec<f32> = points
-            .iter()
-            .flat_map(|p| [p[0] as f32, p[1] as f32])
-            .collect();
-        let m = similarity(&self.mean, &pts);
+        let (mut mean, mut pts) = (Vec::new(), Vec::new());
+        for (m, p) in self.mean.chunks_exact(2).zip(points) {
+            if p[0].is_finite() && p[1].is_finite() {
+                mean.extend_from_slice(m);
+                pts.extend([p[0] as f32, p[1] as f32]);
+            }
+        }
+        let m = similarity(&mean, &pts);
         let scale = (m[0] as f64).hypot(m[2] as f64);
-        let n = points.len() as f64;
+        let n = (pts.len() / 2).max(1) as f64;
         let c = |v: &mut dyn Iterator<Item = f64>| v.sum::<f64>() / n;
         let (px, py) = (
-            c(&mut points.iter().map(|p| p[0])),
-            c(&mut points.iter().map(|p| p[1])),
+            c(&mut pts.iter().step_by(2).map(|&v| v as f64)),
+            c(&mut pts.iter().skip(1).step_by(2).map(|&v| v as f64)),
         );
         let (mx, my) = (
-            c(&mut self.mean.iter().step_by(2).map(|&v| v as f64)),
-            c(&mut self.mean.iter().skip(1).step_by(2).map(|&v| v as f64)),
+            c(&mut mean.iter().step_by(2).map(|&v| v as f64)),
+            c(&mut mean.iter().skip(1).step_by(2).map(|&v| v as f64)),
         );
         LandmarkBox {
             left: px - scale * mx,

@@ -56,16 +56,40 @@ pub enum CorrectError {
     Track(#[from] TrackError),
 }
 
-/// A 68-point (iBUG order) facial landmark detector, run on a box the tracked state gives.
+/// A 68-point (iBUG order) facial landmark detector, run where the tracked state puts the
+/// face.
 pub trait Landmarker: Send + Sync {
-    /// The 68 points of the face in `frame` within (about) `face_box` (x, y, width,
-    /// height, pixels: the box of the model's 46 scored vertices at the tracked state,
-    /// [`face_box`]), or `None` when it finds no face there.
+    /// The 68 points of the face in `frame` near `expected` (68 points in iBUG order: the
+    /// model's vertices at the tracked state for the 46 iBUG points with a Candide vertex,
+    /// NaN for the others; [`expected_landmarks`]), or `None` when it finds no face there.
     fn locate(
         &self,
         frame: &FrameView<'_>,
-        face_box: [f64; 4],
+        expected: &[[f64; 2]],
     ) -> Result<Option<Vec<[f64; 2]>>, CorrectError>;
+}
+
+/// dlib's 68-point shape predictor as the correction's landmarker: predicted in the box in
+/// which its mean shape best fits the tracked mesh's 46 points, then once more in the box
+/// of its own first answer ([`crate::landmarks::ShapePredictor::predict_refined`]). It
+/// always answers (a shape predictor has no "no face"); the fit's gate
+/// ([`CorrectionConfig::max_fit_nme`]) and the disagreement judge its answer.
+impl Landmarker for crate::landmarks::ShapePredictor {
+    fn locate(
+        &self,
+        frame: &FrameView<'_>,
+        expected: &[[f64; 2]],
+    ) -> Result<Option<Vec<[f64; 2]>>, CorrectError> {
+        let bx = self.box_around(expected);
+        if !(bx.width().is_finite() && bx.width() > 8.0) {
+            return Ok(None);
+        }
+        match self.predict_refined(frame, &bx, 1) {
+            Ok((pts, _)) => Ok(Some(pts)),
+            Err(crate::landmarks::LandmarkError::BadBox(_)) => Ok(None),
+            Err(e) => Err(CorrectError::Landmarker(e.to_string())),
+        }
+    }
 }
 
 /// When the landmark check runs and what its answer changes (see the module
@@ -221,23 +245,15 @@ impl Action {
     }
 }
 
-/// The box (x, y, width, height) of the model's 46 scored vertices among `pts` (the
-/// tracker's projected vertices): what a [`Landmarker`] is run on.
-pub fn face_box(pts: &[[f64; 2]]) -> [f64; 4] {
-    let (mut x0, mut y0, mut x1, mut y1) = (
-        f64::INFINITY,
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-        f64::NEG_INFINITY,
-    );
-    for &(_, v) in &CORRESPONDENCES {
-        let [x, y] = pts[v];
-        x0 = x0.min(x);
-        y0 = y0.min(y);
-        x1 = x1.max(x);
-        y1 = y1.max(y);
+/// The 68 iBUG points the model puts at `pts` (the tracker's 113 projected vertices):
+/// the vertex of each of the 46 [`CORRESPONDENCES`], NaN for the 22 points without one.
+/// What a [`Landmarker`] is run near.
+pub fn expected_landmarks(pts: &[[f64; 2]]) -> Vec<[f64; 2]> {
+    let mut out = vec![[f64::NAN; 2]; crate::io::pts::N_PTS];
+    for &(i, v) in &CORRESPONDENCES {
+        out[i] = pts[v];
     }
-    [x0, y0, x1 - x0, y1 - y0]
+    out
 }
 
 /// The landmarks' outer-eye-corner distance (iBUG 36 and 45), pixels: the NME's unit.
@@ -307,7 +323,7 @@ pub fn observe(
     state: &State,
 ) -> Result<Observation, CorrectError> {
     let tracked_pts = subject.project(state);
-    let outcome = match landmarker.locate(frame, face_box(&tracked_pts))? {
+    let outcome = match landmarker.locate(frame, &expected_landmarks(&tracked_pts))? {
         None => Outcome::NoFace,
         Some(lm) => fitted_outcome(subject, state, &tracked_pts, &lm)?,
     };
