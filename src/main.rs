@@ -67,7 +67,7 @@ enum Cmd {
     },
     /// Render a ground-truth synthetic sequence: OUT/video.avi, OUT/gt.csv, OUT/init.ron.
     Synth {
-        /// Scenario: yaw-sweep, nod-roll, talk, long.
+        /// Scenario: yaw-sweep, nod-roll, talk, long, zoom, occlusion.
         #[arg(long)]
         scenario: String,
         /// Output folder.
@@ -98,7 +98,8 @@ enum Cmd {
         format: facetrack::synth::formats::SynthFormat,
     },
     /// Compare states.csv with a ground truth gt.csv (prints a table, writes JSON), or
-    /// run the paper's experiments: `eval bu DIR`, `eval talking-face DIR`.
+    /// run the paper's experiments: `eval bu DIR`, `eval talking-face DIR`; or score real
+    /// video against a landmark reference: `eval landmarks`.
     #[command(args_conflicts_with_subcommands = true)]
     Eval {
         /// The paper's experiments on a data set folder.
@@ -116,6 +117,12 @@ enum Cmd {
         /// Candide-3 model file (for the face width).
         #[arg(long)]
         model: Option<PathBuf>,
+        /// Also score the frames A..B (B excluded) or A..=B alone, and the frames until
+        /// the rotation error is back within 1.5° after them (e.g. the occlusion of
+        /// `synth --scenario occlusion`: its OUT/occlusion-window.txt); its JSON goes to
+        /// JSON with the extension .window.json.
+        #[arg(long, value_parser = app::eval_cmd::parse_frames)]
+        window: Option<(u64, u64)>,
     },
     /// The paper's sensitivity experiment: AU error with and without pose noise.
     Sensitivity {
@@ -212,6 +219,31 @@ enum Cmd {
 /// The data sets of `facetrack eval`.
 #[derive(Subcommand, Debug)]
 enum EvalDataset {
+    /// Real video: NME of a tracker's mesh against a 68-point landmark reference
+    /// (eval/ref/, tools/make-references) through the 46 iBUG-Candide pairs; prints a
+    /// table, writes JSON with the per-frame NME.
+    Landmarks {
+        /// The reference: CLIP.mediapipe.csv or CLIP.dlib.csv.
+        #[arg(long = "ref")]
+        reference: PathBuf,
+        /// The tracker's states.csv.
+        #[arg(long, required_unless_present = "against")]
+        states: Option<PathBuf>,
+        /// Another reference to score instead of states.csv (landmarker against
+        /// landmarker).
+        #[arg(long, conflicts_with = "states")]
+        against: Option<PathBuf>,
+        /// Also score the model floor: per frame, a fit of pose, shape units and
+        /// animation to the reference's own points.
+        #[arg(long)]
+        floor: bool,
+        /// Write the report here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Candide-3 model file (for --floor).
+        #[arg(long)]
+        model: Option<PathBuf>,
+    },
     /// BU head pose: track every NAME.avi of DIR (auto init), score against NAME.dat
     /// as OpenFace's scripts do; OUT/NAME-pose.png, OUT/bu-report.json.
     Bu {
@@ -259,6 +291,31 @@ fn run_eval_dataset(d: EvalDataset) -> anyhow::Result<()> {
     let no_font =
         || eprintln!("note: no TrueType font found (see facetrack::plot); the plots have no text");
     match d {
+        EvalDataset::Landmarks {
+            reference,
+            states,
+            against,
+            floor,
+            json,
+            model,
+        } => {
+            let estimate = match (states, against) {
+                (Some(s), _) => ec::LandmarkEstimate::States(s),
+                (None, Some(a)) => ec::LandmarkEstimate::Reference(a),
+                (None, None) => anyhow::bail!("eval landmarks: give --states or --against"),
+            };
+            let r = ec::eval_landmarks(&ec::LandmarksEvalOptions {
+                reference,
+                estimate,
+                floor,
+                model,
+                json: json.clone(),
+            })?;
+            print!("{}", ec::format_landmarks(&r));
+            if let Some(j) = json {
+                println!("wrote {}", j.display());
+            }
+        }
         EvalDataset::Bu {
             dir,
             out,
@@ -410,6 +467,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 s.gt.display(),
                 s.init.display()
             );
+            if let Some(((a, b), p)) = &s.occlusion {
+                println!(
+                    "wrote {} (occluder on frames {a}..{b}: in the video, not in gt.csv)",
+                    p.display()
+                );
+            }
         }
         Cmd::Eval {
             dataset: Some(d), ..
@@ -420,6 +483,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             states,
             json,
             model,
+            window,
         } => {
             let (Some(gt), Some(states)) = (gt, states) else {
                 anyhow::bail!(
@@ -429,8 +493,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             let r = app::eval_files(&gt, &states, json.as_deref(), model.as_deref())?;
             print!("{}", facetrack::eval::format_table(&r));
-            if let Some(j) = json {
+            if let Some(j) = &json {
                 println!("wrote {}", j.display());
+            }
+            if let Some(w) = window {
+                let wj = json.as_ref().map(|j| j.with_extension("window.json"));
+                let r = app::eval_window_files(&gt, &states, w, wj.as_deref(), model.as_deref())?;
+                print!("\n{}", facetrack::eval::format_window(&r));
+                if let Some(j) = wj {
+                    println!("wrote {}", j.display());
+                }
             }
         }
         Cmd::Sensitivity {

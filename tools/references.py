@@ -33,6 +33,7 @@ import json
 import os
 import sys
 import time
+from importlib.metadata import version
 
 # MediaPipe face mesh (468 points) -> iBUG 68, after Peizhi Yan's published table
 # (github.com/PeizhiYan/Mediapipe_2_Dlib_Landmarks, mediapipe2dlib/mp2dlib.py, MIT): each
@@ -92,7 +93,7 @@ class MediaPipe:
             refine_landmarks=False,
             min_detection_confidence=0.5,
         )
-        self.version = mp.__version__
+        self.version = version("mediapipe")
 
     def points(self, bgr, rgb):
         h, w = rgb.shape[:2]
@@ -121,7 +122,7 @@ class Dlib:
             )
         self.detector = dlib.get_frontal_face_detector()
         self.predictor = dlib.shape_predictor(model)
-        self.version = dlib.__version__
+        self.version = version("dlib-bin")
 
     def points(self, bgr, rgb):
         rects = self.detector(rgb, 1)

@@ -16,6 +16,7 @@ use std::path::{Path, PathBuf};
 use crate::eval::bu::{
     self, BuSequenceReport, OPENFACE_BU_CAMERA, OPENFACE_BU_MAE_DEG, OPENFACE_BU_MEAN_DEG,
 };
+use crate::eval::landmarks::{self as lm, LandmarkReport};
 use crate::eval::talking_face::{self as tf, PointReport};
 use crate::eval::{self, EvalOptions, EvalReport};
 use crate::fit::CORRESPONDENCES;
@@ -904,6 +905,97 @@ pub fn format_talking_face(r: &TalkingFaceReport) -> String {
             n.points.mean_std_px, n.points.mean_distance_px
         );
         au_lines(&mut s, r.au.as_ref(), n.au.as_ref());
+    }
+    s
+}
+
+// ---------------------------------------------------------------------------------------
+// Landmarks
+
+/// What `facetrack eval landmarks` scores against the reference.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub enum LandmarkEstimate {
+    /// A tracker's states.csv (its vertices through [`CORRESPONDENCES`]).
+    States(PathBuf),
+    /// Another landmark reference (two landmarkers measured against each other).
+    Reference(PathBuf),
+}
+
+/// Options of [`eval_landmarks`].
+#[derive(Debug, Clone)]
+pub struct LandmarksEvalOptions {
+    /// The reference (`tools/make-references`, [`crate::eval::landmarks`]).
+    pub reference: PathBuf,
+    /// What is scored.
+    pub estimate: LandmarkEstimate,
+    /// Also score the model floor (a landmark fit to every reference frame).
+    pub floor: bool,
+    /// Candide-3 model file (for the floor).
+    pub model: Option<PathBuf>,
+    /// Write the reports (with the per-frame NME) here.
+    pub json: Option<PathBuf>,
+}
+
+/// What `facetrack eval landmarks` found.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct LandmarksEvalReport {
+    /// The reference file.
+    pub reference: PathBuf,
+    /// What was scored.
+    pub estimate: LandmarkEstimate,
+    /// The estimate's score.
+    pub report: LandmarkReport,
+    /// The model floor's score, with [`LandmarksEvalOptions::floor`].
+    pub floor: Option<LandmarkReport>,
+}
+
+/// `facetrack eval landmarks`: NME of states.csv (or another reference) against a
+/// landmark reference, and optionally the model floor; see [`crate::eval::landmarks`].
+pub fn eval_landmarks(opts: &LandmarksEvalOptions) -> Result<LandmarksEvalReport, AppError> {
+    let reference = lm::read_reference(&opts.reference)?;
+    let est = match &opts.estimate {
+        LandmarkEstimate::States(p) => lm::estimate_from_states(&states_csv::read_states(p)?),
+        LandmarkEstimate::Reference(p) => lm::estimate_from_reference(&lm::read_reference(p)?),
+    };
+    let report = lm::score(&reference, &est)?;
+    let floor = if opts.floor {
+        let model = FaceModel::load_default(opts.model.as_deref())?;
+        Some(lm::score(
+            &reference,
+            &lm::floor_estimate(&model, &reference)?,
+        )?)
+    } else {
+        None
+    };
+    let r = LandmarksEvalReport {
+        reference: opts.reference.clone(),
+        estimate: opts.estimate.clone(),
+        report,
+        floor,
+    };
+    if let Some(j) = &opts.json {
+        write_json(j, &r)?;
+    }
+    Ok(r)
+}
+
+/// The landmark report as a table: the estimate, and the floor beside it if scored.
+pub fn format_landmarks(r: &LandmarksEvalReport) -> String {
+    let name = match &r.estimate {
+        LandmarkEstimate::States(_) => "tracker",
+        LandmarkEstimate::Reference(_) => "landmarker",
+    };
+    let mut cols = vec![(name, &r.report)];
+    if let Some(f) = &r.floor {
+        cols.push(("model floor", f));
+    }
+    let mut s = format!("against {}\n", r.reference.display());
+    s += &lm::format_reports(&cols);
+    if let Some(f) = &r.floor {
+        s += &format!(
+            "tracker / floor (mean NME): {:.2}x\n",
+            r.report.nme_mean_pct / f.nme_mean_pct
+        );
     }
     s
 }

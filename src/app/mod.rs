@@ -49,6 +49,9 @@ pub enum AppError {
     /// Evaluation problem.
     #[error(transparent)]
     Eval(#[from] eval::EvalError),
+    /// Landmark reference problem (`eval landmarks`).
+    #[error(transparent)]
+    Landmarks(#[from] eval::landmarks::LandmarksError),
     /// Synthetic generator problem.
     #[error(transparent)]
     Synth(#[from] crate::synth::SynthError),
@@ -353,6 +356,29 @@ pub fn eval_files(
     Ok(report)
 }
 
+/// `facetrack eval --window A..B`: the frames `window` (first, last) of states.csv scored
+/// against gt.csv, and the recovery after them ([`eval::window_report`]); writes the JSON
+/// report if asked.
+pub fn eval_window_files(
+    gt: &Path,
+    states: &Path,
+    window: (u64, u64),
+    json: Option<&Path>,
+    model: Option<&Path>,
+) -> Result<eval::WindowReport, AppError> {
+    let model = FaceModel::load_default(model)?;
+    let gt_rows = states_csv::read_states(gt)?;
+    let est = states_csv::read_states(states)?;
+    let opts = EvalOptions::new(model.face_width());
+    let report = eval::window_report(&gt_rows, &est, window, &opts)?;
+    if let Some(j) = json {
+        let text =
+            serde_json::to_string_pretty(&report).map_err(|e| AppError::Other(e.to_string()))?;
+        crate::io::write_atomic(j, (text + "\n").as_bytes()).map_err(io_err(j))?;
+    }
+    Ok(report)
+}
+
 /// Options of `facetrack synth`.
 #[derive(Debug, Clone)]
 pub struct SynthArgs {
@@ -469,10 +495,17 @@ pub struct SynthSummary {
     pub init: PathBuf,
     /// Frames written.
     pub frames: usize,
+    /// For a scenario with an occluder: its window `(first, end)` (frames `first..end`)
+    /// and the file it was written to, `DIR/occlusion-window.txt` (`first..end`, the
+    /// form `facetrack eval --window` reads).
+    pub occlusion: Option<((usize, usize), PathBuf)>,
 }
 
+/// The file of [`SynthSummary::occlusion`] in a synth output folder.
+pub const OCCLUSION_WINDOW_FILE: &str = "occlusion-window.txt";
+
 /// `facetrack synth`: renders a scenario into DIR/video.avi (lossless FFV1), DIR/gt.csv
-/// and DIR/init.ron.
+/// and DIR/init.ron (and DIR/occlusion-window.txt for a scenario with an occluder).
 pub fn synth_scenario(args: &SynthArgs) -> Result<SynthSummary, AppError> {
     let model = FaceModel::load_default(args.model.as_deref())?;
     let scenario = crate::synth::scenario(&args.scenario)?;
@@ -520,11 +553,20 @@ pub fn synth_scenario(args: &SynthArgs) -> Result<SynthSummary, AppError> {
     writer.finish()?;
     gtw.flush()?;
     Init::from_state(&info.b0, &info.shape_units, Some(info.camera)).write(&init_path)?;
+    let occlusion = match scenario.occlusion_window() {
+        Some((a, b)) => {
+            let p = args.out.join(OCCLUSION_WINDOW_FILE);
+            crate::io::write_atomic(&p, format!("{a}..{b}\n").as_bytes()).map_err(io_err(&p))?;
+            Some(((a, b), p))
+        }
+        None => None,
+    };
     Ok(SynthSummary {
         video,
         gt,
         init: init_path,
         frames: info.frames,
+        occlusion,
     })
 }
 

@@ -38,6 +38,7 @@
 
 pub mod bu;
 pub mod euler;
+pub mod landmarks;
 pub mod talking_face;
 
 use std::collections::{BTreeMap, BTreeSet};
@@ -435,6 +436,121 @@ pub fn evaluate(
         divergence_deg: opts.divergence_deg,
         skip_frames: opts.skip_frames,
     })
+}
+
+/// Rotation error, in degrees, within which (on every axis) a frame after a scoring window
+/// counts towards the tracker being back ([`window_report`]).
+pub const RECOVERY_DEG: f64 = 1.5;
+/// Consecutive frames within [`RECOVERY_DEG`] that make the tracker count as back.
+pub const RECOVERY_RUN: usize = 5;
+
+/// Scores of a window of frames `first..=last` (e.g. an occlusion) and of the recovery
+/// after it: [`window_report`].
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct WindowReport {
+    /// First frame of the window.
+    pub first: u64,
+    /// Last frame of the window (included).
+    pub last: u64,
+    /// The report of the frames inside the window alone ([`evaluate`]).
+    pub inside: EvalReport,
+    /// Frames after `last` until the tracker is back: the first frame `f > last` that
+    /// starts [`RECOVERY_RUN`] consecutive compared frames, each with a rotation error
+    /// ≤ [`RECOVERY_DEG`] on every axis, gives `f − last − 1` (0: back on the first frame
+    /// after the window). `None`: never back before the end of the files.
+    pub recovery_frames: Option<u64>,
+    /// [`RECOVERY_DEG`].
+    pub recovery_deg: f64,
+    /// [`RECOVERY_RUN`].
+    pub recovery_run: usize,
+}
+
+/// Scores the frames `first..=last` of `est` against `gt` ([`evaluate`] on those rows) and
+/// counts the frames until the tracker is back after them (see
+/// [`WindowReport::recovery_frames`]). A non-finite or `lost` frame after the window
+/// breaks a run.
+pub fn window_report(
+    gt: &[StateRow],
+    est: &[StateRow],
+    (first, last): (u64, u64),
+    opts: &EvalOptions,
+) -> Result<WindowReport, EvalError> {
+    let within = |rows: &[StateRow]| -> Vec<StateRow> {
+        rows.iter()
+            .filter(|r| (first..=last).contains(&r.frame))
+            .cloned()
+            .collect()
+    };
+    let inside = evaluate(&within(gt), &within(est), opts)?;
+    let gt_map = by_frame(gt, last.saturating_add(1), GT)?;
+    let est_map = by_frame(est, last.saturating_add(1), EST)?;
+    let mut run_start = None;
+    let mut run = 0usize;
+    let mut recovery = None;
+    for (&frame, g) in &gt_map {
+        let Some(e) = est_map.get(&frame) else {
+            continue;
+        };
+        let ok = e.status != Status::Lost
+            && (0..3).all(|k| {
+                let err = angle_error_deg(e.state[k], g.state[k]);
+                err.is_finite() && err <= RECOVERY_DEG
+            });
+        if ok {
+            if run == 0 {
+                run_start = Some(frame);
+            }
+            run += 1;
+            if run >= RECOVERY_RUN {
+                recovery = run_start.map(|f| f - last - 1);
+                break;
+            }
+        } else {
+            run = 0;
+        }
+    }
+    Ok(WindowReport {
+        first,
+        last,
+        inside,
+        recovery_frames: recovery,
+        recovery_deg: RECOVERY_DEG,
+        recovery_run: RECOVERY_RUN,
+    })
+}
+
+/// The window report as text: rotation MAE and max inside it, divergence, recovery.
+pub fn format_window(w: &WindowReport) -> String {
+    let r = &w.inside;
+    let mut s = format!(
+        "window frames {}..={} ({} compared)\n",
+        w.first, w.last, r.frames
+    );
+    let _ = writeln!(
+        s,
+        "{:<LABEL$}{:>VALUE$.4}{:>VALUE$.4}{:>VALUE$.4}",
+        "  rotation MAE (deg)", r.rot_mae_deg[0], r.rot_mae_deg[1], r.rot_mae_deg[2]
+    );
+    let _ = writeln!(
+        s,
+        "{:<LABEL$}{:>VALUE$.4}{:>VALUE$.4}{:>VALUE$.4}",
+        "  rotation max (deg)", r.rot_max_deg[0], r.rot_max_deg[1], r.rot_max_deg[2]
+    );
+    let _ = writeln!(s, "{:<LABEL$}{:>VALUE$}", "  diverged", r.diverged_frames);
+    let _ = writeln!(s, "{:<LABEL$}{:>VALUE$}", "  lost", r.lost_frames);
+    let back = match w.recovery_frames {
+        Some(n) => n.to_string(),
+        None => "never".into(),
+    };
+    let _ = writeln!(
+        s,
+        "{:<LABEL$}{back:>VALUE$}",
+        format!(
+            "recovery (frames to {}x ≤ {}°)",
+            w.recovery_run, w.recovery_deg
+        )
+    );
+    s
 }
 
 const LABEL: usize = 34;
@@ -891,6 +1007,56 @@ mod tests {
         assert_eq!(width("  jaw_drop"), width("frames compared"));
         assert_eq!(width("  jaw_drop"), width("point mean distance"));
         assert_eq!(width("rotation MAE"), width("translation MAE"));
+    }
+
+    #[test]
+    fn window_and_recovery() {
+        // Frames 0..20; the estimate is off by 5° in yaw on frames 5..=9 (the window)
+        // and by 2° on 10..=12, 0.5° from 13 on: back 3 frames after the window.
+        let gt: Vec<StateRow> = (0..20).map(gt_row).collect();
+        let est: Vec<StateRow> = (0..20)
+            .map(|f| {
+                let mut r = gt_row(f);
+                r.status = Status::Tracked;
+                let off = match f {
+                    5..=9 => 5.0,
+                    10..=12 => 2.0,
+                    13.. => 0.5,
+                    _ => 0.0,
+                };
+                r.state[1] += f64::to_radians(off);
+                r
+            })
+            .collect();
+        let w = window_report(&gt, &est, (5, 9), &EvalOptions::new(1.0)).unwrap();
+        assert_eq!(w.inside.frames, 5);
+        assert_close(w.inside.rot_mae_deg[1], 5.0);
+        assert_close(w.inside.rot_mae_deg[0], 0.0);
+        assert_eq!(w.recovery_frames, Some(3));
+        assert!(format_window(&w).contains("recovery (frames to 5x ≤ 1.5°)"));
+        // A lost frame inside the first run of 5 restarts it.
+        let mut est2 = est.clone();
+        est2[14].status = Status::Lost;
+        let w = window_report(&gt, &est2, (5, 9), &EvalOptions::new(1.0)).unwrap();
+        assert_eq!(w.recovery_frames, Some(5));
+        // Never back: off by 2° to the end.
+        let mut est3 = est.clone();
+        est3[13..]
+            .iter_mut()
+            .for_each(|r| r.state[1] += f64::to_radians(1.5));
+        let w = window_report(&gt, &est3, (5, 9), &EvalOptions::new(1.0)).unwrap();
+        assert_eq!(w.recovery_frames, None);
+        assert!(format_window(&w).contains("never"));
+        let w = window_report(&gt, &est, (0, 4), &EvalOptions::new(1.0)).unwrap();
+        assert_eq!(w.recovery_frames, Some(8)); // 5..=12 are off: the run starts at 13
+                                                // Back at once: 0.
+        let w = window_report(&gt, &est, (10, 12), &EvalOptions::new(1.0)).unwrap();
+        assert_eq!(w.recovery_frames, Some(0));
+        // A window with no frame is the evaluation's error.
+        assert!(matches!(
+            window_report(&gt, &est, (50, 60), &EvalOptions::new(1.0)),
+            Err(EvalError::NoCommonFrames { .. })
+        ));
     }
 
     #[test]

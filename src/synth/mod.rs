@@ -7,7 +7,8 @@
 //! 2. [`generate`] places the face frontal, neutral and centred, about
 //!    [`SynthOptions::face_width_px`] wide ([`start_state`]: that is `b0`, frame 0 is `b0`
 //!    exactly), follows a [`Scenario`] and renders every frame with the z-buffered
-//!    rasteriser of [`render`] over the (resized) background; then blurs (3×3 binomial),
+//!    rasteriser of [`render`] over the (resized) background, draws the scenario's
+//!    occluder if it has one ([`occluder`]: in the video, not in the ground truth); then blurs (3×3 binomial),
 //!    applies the illumination gain `1 + gain_drift · sin(2π t / gain_period)` and adds
 //!    Gaussian sensor noise (seeded, per frame: [`effects`]). Each frame goes to the
 //!    caller's sink with its ground-truth state.
@@ -26,6 +27,7 @@
 
 pub mod effects;
 pub mod formats;
+pub mod occluder;
 pub mod render;
 pub mod scenario;
 
@@ -551,6 +553,9 @@ where
         let b = scenario.state(&b0, t);
         frame.data.copy_from_slice(&bg.data);
         renderer.render(&b, &texture.image, &mut frame)?;
+        if let Some(offset) = scenario.occluder_offset(t) {
+            occluder::draw_hand(&mut frame, &renderer.screen, offset);
+        }
         if opts.blur {
             blur_binomial3(&mut frame, &mut tmp);
         }

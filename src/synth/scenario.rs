@@ -19,7 +19,14 @@ use crate::model::{State, N_POSE, N_STATE};
 use super::SynthError;
 
 /// The scenario names, in the order [`names`] lists them.
-const NAMES: [&str; 4] = ["yaw-sweep", "nod-roll", "talk", "long"];
+const NAMES: [&str; 6] = ["yaw-sweep", "nod-roll", "talk", "long", "zoom", "occlusion"];
+
+/// Frames of the `occlusion` scenario during which the hand overlaps the face: it enters
+/// over [`OCCLUSION_RAMP`] frames from frame 120, covers ~30% of the face, and is out of
+/// it again from frame 180.
+pub const OCCLUSION_WINDOW: (usize, usize) = (120, 180);
+/// Frames the hand takes to slide in (and out) at each end of [`OCCLUSION_WINDOW`].
+pub const OCCLUSION_RAMP: usize = 12;
 
 /// Length of the scripted animation loop of `talk` (also tiled in `long`).
 const TALK_LEN: usize = 300;
@@ -30,6 +37,8 @@ enum Kind {
     NodRoll,
     Talk,
     Long,
+    Zoom,
+    Occlusion,
 }
 
 /// A scripted sequence.
@@ -71,6 +80,16 @@ pub fn scenario(name: &str) -> Result<Scenario, SynthError> {
             Kind::Long,
             1000,
             "1000 frames mixing yaw ±28°, pitch ±12°, roll ±12°, translations, depth ±20% and the talk animation",
+        ),
+        "zoom" => (
+            Kind::Zoom,
+            300,
+            "depth tz ±30% (away to 1.3x, towards to 0.7x, smoothly), mild rotations, the talk animation",
+        ),
+        "occlusion" => (
+            Kind::Occlusion,
+            300,
+            "a hand-like blob slides over ~30% of the face for frames 120..180 (in the video only, not in gt.csv), mild motion, the talk animation",
         ),
         _ => {
             return Err(SynthError::UnknownScenario {
@@ -266,8 +285,42 @@ impl Scenario {
                 d[5] = wave(tf, 0.20, 500.0);
                 d[N_POSE..].copy_from_slice(&talk_animation(t));
             }
+            Kind::Zoom | Kind::Occlusion => {
+                d[0] = deg(wave(tf, 4.0, 130.0));
+                d[1] = deg(wave(tf, 8.0, 170.0));
+                d[2] = deg(wave(tf, 3.0, 190.0));
+                d[5] = if self.kind == Kind::Zoom {
+                    // One period over the 300 frames: away (+30%) by frame 75, towards
+                    // (−30%) by frame 225, back at the start distance at the end.
+                    wave(tf, 0.30, 300.0)
+                } else {
+                    wave(tf, 0.03, 250.0)
+                };
+                d[N_POSE..].copy_from_slice(&talk_animation(t));
+            }
         }
         d
+    }
+
+    /// The frames `[first, end)` during which something not in the ground truth covers
+    /// part of the face (`occlusion`: [`OCCLUSION_WINDOW`]); `None` for the others.
+    pub fn occlusion_window(&self) -> Option<(usize, usize)> {
+        (self.kind == Kind::Occlusion).then_some(OCCLUSION_WINDOW)
+    }
+
+    /// Where the occluder of frame `t` is: 0 in place over the face, 1 (or more) fully
+    /// beside it, `None` on frames outside [`Scenario::occlusion_window`]. It slides in
+    /// over the first [`OCCLUSION_RAMP`] frames of the window and out over the last ones
+    /// (smootherstep).
+    pub fn occluder_offset(&self, t: usize) -> Option<f64> {
+        let (a, b) = self.occlusion_window()?;
+        if t < a || t >= b {
+            return None;
+        }
+        let ramp = OCCLUSION_RAMP as f64;
+        let into = (t - a) as f64 / ramp;
+        let out = (b - 1 - t) as f64 / ramp;
+        Some(1.0 - smootherstep(into.min(out)))
     }
 
     /// The state of frame `t`: b0 with [`Scenario::delta`] applied.
@@ -297,7 +350,7 @@ mod tests {
         }
         let e = scenario("dance").unwrap_err().to_string();
         assert!(
-            e.contains("`dance`") && e.contains("yaw-sweep, nod-roll, talk, long"),
+            e.contains("`dance`") && e.contains("yaw-sweep, nod-roll, talk, long, zoom, occlusion"),
             "{e}"
         );
     }
@@ -309,6 +362,8 @@ mod tests {
             ("nod-roll", 300),
             ("talk", 300),
             ("long", 1000),
+            ("zoom", 300),
+            ("occlusion", 300),
         ];
         let mut b0 = [0.0; N_STATE];
         b0[4] = -0.1;
@@ -375,6 +430,33 @@ mod tests {
             let (lo, hi) = range(&s, N_POSE + a);
             assert!(hi - lo > 0.5, "long moves param {a}");
         }
+        let s = scenario("zoom").unwrap();
+        let (lo, hi) = range(&s, 5);
+        assert!(
+            (lo + 0.3).abs() < 1e-3 && (hi - 0.3).abs() < 1e-3,
+            "{lo}..{hi}"
+        );
+        assert!(
+            s.delta(299)[5].abs() < 0.01,
+            "zoom ends near the start distance"
+        );
+        assert_eq!(s.occlusion_window(), None);
+    }
+
+    #[test]
+    fn the_occluder_slides_in_and_out_inside_its_window() {
+        let s = scenario("occlusion").unwrap();
+        assert_eq!(s.occlusion_window(), Some((120, 180)));
+        assert_eq!(s.occluder_offset(119), None);
+        assert_eq!(s.occluder_offset(180), None);
+        assert_eq!(s.occluder_offset(120), Some(1.0));
+        assert_eq!(s.occluder_offset(179), Some(1.0));
+        for t in 132..=167 {
+            assert_eq!(s.occluder_offset(t), Some(0.0), "frame {t}");
+        }
+        let o: Vec<f64> = (120..132).map(|t| s.occluder_offset(t).unwrap()).collect();
+        assert!(o.windows(2).all(|w| w[1] < w[0]), "{o:?}");
+        assert_eq!(scenario("talk").unwrap().occluder_offset(150), None);
     }
 
     #[test]

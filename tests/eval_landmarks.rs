@@ -1,0 +1,131 @@
+//! Real video scored against the committed independent reference: `facetrack track` on
+//! `single_face.mp4` (72 frames, default settings) and `facetrack eval landmarks` against
+//! MediaPipe face mesh's points (`eval/ref/`, made by `tools/make-references`; see
+//! docs/evaluation-real.md), and the command's errors on bad input.
+
+mod common;
+
+use common::{bin, root, run_err, run_ok, tmp};
+use facetrack::io::samples_dir;
+
+/// NME against MediaPipe that `track --init auto` (the paper's tracker, no landmark init,
+/// no drift correction) gave on single_face.mp4 when this test was written, percent.
+pub const MEASURED_NME_PCT: f64 = 8.76;
+/// The bound asserted: today's number with a margin for decoder and libm differences.
+/// Lower it when the landmark initialisation and the drift correction land (the issue's
+/// target is 4.5 %).
+pub const NME_BOUND_PCT: f64 = 9.5;
+/// The model floor against the same reference, measured with the same command (`--floor`):
+/// no tracker can be far below it, so a score under 90 % of it means the scorer is broken.
+pub const FLOOR_NME_PCT: f64 = 3.56;
+
+fn reference(name: &str) -> std::path::PathBuf {
+    root().join("eval/ref").join(name)
+}
+
+fn number(report: &serde_json::Value, key: &str) -> f64 {
+    report[key]
+        .as_f64()
+        .unwrap_or_else(|| panic!("{key} in {report}"))
+}
+
+#[test]
+fn single_face_against_mediapipe() {
+    let out = tmp("evlm-track");
+    run_ok(
+        bin()
+            .arg("track")
+            .arg("--input")
+            .arg(samples_dir().join("single_face.mp4"))
+            .arg("--out")
+            .arg(&out),
+    );
+    let json = out.join("nme.json");
+    let text = run_ok(
+        bin()
+            .args(["eval", "landmarks", "--ref"])
+            .arg(reference("single_face.mp4.mediapipe.csv"))
+            .arg("--states")
+            .arg(out.join("states.csv"))
+            .arg("--json")
+            .arg(&json),
+    );
+    println!("{text}");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let r = &v["report"];
+    let nme = number(r, "nme_mean_pct");
+    println!("NME {nme:.2} % (measured {MEASURED_NME_PCT} %, bound {NME_BOUND_PCT} %)");
+    assert_eq!(r["frames_scored"], 72, "{r}");
+    assert_eq!(r["lost_with_face"], 0, "{r}");
+    assert_eq!(r["reacquisitions"], 0, "{r}");
+    assert_eq!(r["per_frame"].as_array().unwrap().len(), 72);
+    assert!(nme <= NME_BOUND_PCT, "NME {nme:.2} % > {NME_BOUND_PCT} %");
+    assert!(
+        nme >= 0.9 * FLOOR_NME_PCT,
+        "NME {nme:.2} % below the model floor"
+    );
+    assert!(text.contains("NME mean (%)") && text.contains(&format!("{nme:.2}")));
+}
+
+#[test]
+fn the_two_references_agree_and_the_floor_is_below_both() {
+    let text = run_ok(
+        bin()
+            .args(["eval", "landmarks", "--ref"])
+            .arg(reference("single_face.mp4.dlib.csv"))
+            .arg("--against")
+            .arg(reference("single_face.mp4.mediapipe.csv")),
+    );
+    let mean = |t: &str| -> Vec<f64> {
+        t.lines()
+            .find(|l| l.starts_with("NME mean (%)"))
+            .unwrap_or_else(|| panic!("{t}"))
+            .split_whitespace()
+            .skip(3)
+            .map(|v| v.parse().unwrap())
+            .collect()
+    };
+    // MediaPipe against dlib through the 46 pairs: 3.74 % when measured.
+    let m = mean(&text)[0];
+    assert!((3.0..4.5).contains(&m), "MediaPipe vs dlib {m} %\n{text}");
+}
+
+#[test]
+fn bad_inputs_name_the_file() {
+    let dir = tmp("evlm-bad");
+    let states = dir.join("states.csv");
+    std::fs::write(&states, "frame,status\n").unwrap();
+    let e = run_err(
+        bin()
+            .args(["eval", "landmarks", "--ref"])
+            .arg(dir.join("none.csv"))
+            .arg("--states")
+            .arg(&states),
+    );
+    assert!(
+        e.contains("none.csv: cannot read the landmark reference"),
+        "{e}"
+    );
+    let bad_ref = dir.join("bad.csv");
+    std::fs::write(&bad_ref, "frame,x0,y1\n").unwrap();
+    let e = run_err(
+        bin()
+            .args(["eval", "landmarks", "--ref"])
+            .arg(&bad_ref)
+            .arg("--states")
+            .arg(&states),
+    );
+    assert!(
+        e.contains("bad.csv:1: header column 2: expected `y0`, found `y1`"),
+        "{e}"
+    );
+    let e = run_err(
+        bin()
+            .args(["eval", "landmarks", "--ref"])
+            .arg(reference("single_face.mp4.mediapipe.csv"))
+            .arg("--states")
+            .arg(&states),
+    );
+    assert!(e.contains("states.csv:1: header column"), "{e}");
+}
