@@ -64,11 +64,12 @@ enum Cmd {
         /// Stop after this many frames.
         #[arg(long)]
         max_frames: Option<usize>,
-        /// Drift correction: check every Nth tracked frame against 68 landmarks (dlib's
-        /// shape predictor) and correct the track; 0 = the paper's tracker, no checks.
-        #[arg(long, default_value_t = facetrack::track::correct::CorrectionConfig::default().every)]
+        /// Drift correction (experimental, off by default: not yet measured better on
+        /// the real clips, docs/tracking.md): check every Nth tracked frame against 68
+        /// landmarks (dlib's shape predictor) and correct the track; 0 = off.
+        #[arg(long, default_value_t = 0)]
         correct_every: u32,
-        /// Drift correction: the check of frame n is applied at frame n + K (>= 1).
+        /// Drift correction: the check of frame n is applied when frame n + K starts (>= 1).
         #[arg(long, default_value_t = facetrack::track::correct::CorrectionConfig::default().delay)]
         correct_delay: u32,
         /// dlib's 68-point landmark model (default: FACETRACK_LANDMARKS, else Debian's
