@@ -16,6 +16,12 @@ struct Cli {
     /// training), -vv for details (detection times), -vvv for everything.
     #[arg(short, long, action = clap::ArgAction::Count, global = true)]
     verbose: u8,
+    /// dlib's 68-point landmark model, read by `--init auto` and the re-acquisition
+    /// (default: FACETRACK_LANDMARKS, else Debian's libdlib-data file
+    /// /usr/share/dlib/shape_predictor_68_face_landmarks.dat). Sets FACETRACK_LANDMARKS
+    /// for this process and the pipeline's stage processes.
+    #[arg(long, global = true, value_name = "PATH")]
+    landmarks: Option<PathBuf>,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -653,6 +659,10 @@ fn print_plots(states: &std::path::Path, gt: Option<&std::path::Path>) -> anyhow
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    if let Some(p) = &cli.landmarks {
+        // Before any thread starts; the stage processes inherit it.
+        std::env::set_var(facetrack::landmarks::PATH_ENV, p);
+    }
     // What facetrack creates is the user's alone unless a graph says otherwise.
     facetrack::graph::Permissions::User.apply();
     let level = match cli.verbose {

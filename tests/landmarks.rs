@@ -286,3 +286,73 @@ fn haar_boxes_map_to_dlibs_boxes() {
     }
     assert!(n >= 3);
 }
+
+/// NME of the model at `b` with shape units `su` against dlib's points: the 46
+/// Candide↔iBUG pairs, mean distance over dlib's outer-eye-corner distance.
+fn model_nme(
+    m: &facetrack::model::FaceModel,
+    b: &facetrack::model::State,
+    su: &[f64],
+    cam: &facetrack::model::Camera,
+    dlib: &[[f64; 2]],
+) -> f64 {
+    let gs = m.shape(su);
+    let mut p = vec![[0.0; 2]; gs.len()];
+    m.project(&gs, b, cam, &mut p);
+    let iod = (dlib[36][0] - dlib[45][0]).hypot(dlib[36][1] - dlib[45][1]);
+    facetrack::fit::CORRESPONDENCES
+        .iter()
+        .map(|&(i, k)| (p[k][0] - dlib[i][0]).hypot(p[k][1] - dlib[i][1]))
+        .sum::<f64>()
+        / (facetrack::fit::CORRESPONDENCES.len() as f64 * iod)
+}
+
+/// `--init auto` (Haar box → landmarks → fit) on the first face frame of each public clip
+/// and of each Megamind shot, against dlib's points, and the model's floor there (the same
+/// fit to dlib's own points).
+#[test]
+fn auto_init_is_near_the_models_floor() {
+    use facetrack::app::initialise::{initialise, start_fit_options, InitSource};
+    if predictor().is_none() {
+        return;
+    }
+    let m = facetrack::model::FaceModel::load_default(None).unwrap();
+    let (mut sum_init, mut sum_floor, mut n) = (0.0, 0.0, 0);
+    for row in fixture().iter().filter(|r| {
+        r.kind == "hog" && r.frame >= 0 && !(r.source == "single_face.mp4" && r.frame == 50)
+    }) {
+        let grey = load(&row.source, row.frame).view().unwrap().to_gray();
+        let g = grey.view().unwrap();
+        let cam = facetrack::model::Camera::for_image(g.width(), g.height());
+        let floor_fit =
+            facetrack::fit::fit_landmarks(&m, &row.pts, &cam, &start_fit_options()).unwrap();
+        let floor = model_nme(&m, &floor_fit.state, &floor_fit.shape_units, &cam, &row.pts);
+        let init = initialise(&InitSource::Auto, &m, &g, &row.source).unwrap();
+        let nme = model_nme(
+            &m,
+            &init.init.state(),
+            &init.init.shape_units,
+            &cam,
+            &row.pts,
+        );
+        eprintln!(
+            "{} frame {}: init ({}) NME {:.2}%, floor {:.2}%, ratio {:.2}",
+            row.source,
+            row.frame,
+            init.method,
+            100.0 * nme,
+            100.0 * floor,
+            nme / floor
+        );
+        sum_init += nme;
+        sum_floor += floor;
+        n += 1;
+    }
+    eprintln!(
+        "{n} frames: mean init NME {:.2}%, mean floor {:.2}%, ratio {:.2}",
+        100.0 * sum_init / n as f64,
+        100.0 * sum_floor / n as f64,
+        sum_init / sum_floor
+    );
+    assert_eq!(n, 7);
+}

@@ -42,6 +42,11 @@ FIXTURE = [
     ("single_face.mp4", 0, [(3, 4, 1.1)]),
     ("single_face.mp4", 50, []),
     ("face_noface.mov", 0, []),
+    ("noface_face.mov", 96, []),
+    ("Megamind.avi", 1, []),
+    ("Megamind.avi", 98, []),
+    ("Megamind.avi", 154, []),
+    ("Megamind.avi", 200, []),
 ]
 
 

@@ -4,9 +4,13 @@
 //! - an init file (RON, [`crate::io::init`]): pose, animation, shape units, camera;
 //! - 68 iBUG landmarks of frame 0 (`.pts`, or `.csv` with one `x,y` row per point):
 //!   pose and shape units fitted by [`crate::fit::fit_landmarks`];
-//! - `auto`: the largest face and its eyes found by OpenCV's Haar cascades
-//!   ([`crate::video::detect`]), then the b0 of [`crate::fit::auto::auto_b0`] (frontal,
-//!   its yaw refined by the face's mirror symmetry).
+//! - `auto`: the largest face found by OpenCV's Haar cascades ([`crate::video::detect`]),
+//!   its 68 landmarks predicted in the face box mapped to dlib's
+//!   ([`crate::landmarks::LandmarkBox::from_haar`]), and pose, the 14 shape units and the
+//!   animation parameters fitted to them ([`crate::fit::fit_landmarks`]): see
+//!   [`detection_start`]. Only when that fit fails or is implausible, the eye-based b0
+//!   of [`crate::fit::auto::auto_b0`] (frontal, its yaw refined by the face's mirror
+//!   symmetry, neutral shape).
 //!
 //! Landmarks and `auto` use the default camera of the frame size (focal = width).
 
@@ -19,7 +23,8 @@ use crate::fit::{fit_landmarks, FitError, FitOptions};
 use crate::frame::FrameView;
 use crate::io::init::{Init, InitError};
 use crate::io::pts::{read_pts, PtsError, N_PTS};
-use crate::model::{Camera, FaceModel};
+use crate::landmarks::{self, LandmarkBox, LandmarkError};
+use crate::model::{Camera, FaceModel, State};
 use crate::video::detect::{DetectError, FaceDetector};
 
 /// Where the state of frame 0 comes from.
@@ -95,6 +100,9 @@ pub enum InitialiseError {
     /// The detector could not run.
     #[error(transparent)]
     Detect(#[from] DetectError),
+    /// The landmark model could not be loaded.
+    #[error(transparent)]
+    Landmarks(#[from] LandmarkError),
     /// No face in frame 0.
     #[error(
         "{what}: no face found in frame 0; start the video on a frontal face, or give \
@@ -115,12 +123,84 @@ pub enum InitialiseError {
     },
 }
 
+/// Largest RMS reprojection error of the landmark fit, in Haar box widths, for the
+/// landmarks to be trusted by [`detection_start`] (a plausibility guard: fits of faces
+/// the landmarker found stay below 2% on the public clips, docs/landmarks.md).
+pub const MAX_FIT_RMS_PER_BOX: f64 = 0.06;
+
+/// Fit options of the landmark-fitted start: pose, the 14 shape units and the animation
+/// parameters.
+pub fn start_fit_options() -> FitOptions {
+    FitOptions {
+        fit_animation: true,
+        ..FitOptions::default()
+    }
+}
+
+/// Where tracking of a detected face starts.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DetectionStart {
+    /// The state.
+    pub state: State,
+    /// The 14 shape units (empty: neutral).
+    pub shape_units: Vec<f64>,
+    /// `auto (landmarks)`, else `auto (eyes)` or `auto (face box)`.
+    pub method: &'static str,
+    /// RMS reprojection error of the landmark fit, pixels.
+    pub fit_rms_px: Option<f64>,
+}
+
+/// The start of the face `det` found in `frame` (the initialisation's and the
+/// re-acquisition's): dlib's 68 landmarks ([`landmarks::shared`]) in the Haar box mapped
+/// to dlib's, fitted with [`start_fit_options`]; the eye-based [`auto_b0`] (neutral
+/// shape) when the fit fails or its RMS error exceeds [`MAX_FIT_RMS_PER_BOX`]. Errors:
+/// the landmark model cannot be loaded, or no start at all.
+pub fn detection_start(
+    model: &FaceModel,
+    frame: &FrameView<'_>,
+    det: &Detection,
+    camera: &Camera,
+) -> Result<DetectionStart, InitialiseError> {
+    let sp = landmarks::shared()?;
+    let pts = sp.predict(frame, &LandmarkBox::from_haar(det.face))?;
+    match fit_landmarks(model, &pts, camera, &start_fit_options()) {
+        Ok(fit) if fit.rms_px <= MAX_FIT_RMS_PER_BOX * det.face[2] => Ok(DetectionStart {
+            state: fit.state,
+            shape_units: fit.shape_units,
+            method: "auto (landmarks)",
+            fit_rms_px: Some(fit.rms_px),
+        }),
+        fitted => {
+            tracing::info!(
+                face = ?det.face,
+                fit = ?fitted.map(|f| f.rms_px),
+                "landmark fit failed or implausible; eye-based start"
+            );
+            let state =
+                auto_b0(model, frame, det, camera).map_err(|source| InitialiseError::Coarse {
+                    what: String::new(),
+                    source,
+                })?;
+            Ok(DetectionStart {
+                state,
+                shape_units: Vec::new(),
+                method: if det.eyes.is_some() {
+                    "auto (eyes)"
+                } else {
+                    "auto (face box)"
+                },
+                fit_rms_px: None,
+            })
+        }
+    }
+}
+
 /// How frame 0 was initialised.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Initialised {
     /// The init (state, shape units, camera).
     pub init: Init,
-    /// `file`, `landmarks`, `auto (eyes)` or `auto (face box)`.
+    /// `file`, `landmarks`, `auto (landmarks)`, `auto (eyes)` or `auto (face box)`.
     pub method: &'static str,
     /// The detection, for `auto`.
     pub detection: Option<Detection>,
@@ -212,21 +292,18 @@ pub fn initialise(
                     .ok_or_else(|| InitialiseError::NoFace {
                         what: what.to_string(),
                     })?;
-            let b0 = auto_b0(model, frame0, &det, &camera).map_err(|source| {
-                InitialiseError::Coarse {
+            let start = detection_start(model, frame0, &det, &camera).map_err(|e| match e {
+                InitialiseError::Coarse { source, .. } => InitialiseError::Coarse {
                     what: what.to_string(),
                     source,
-                }
+                },
+                e => e,
             })?;
             Ok(Initialised {
-                init: Init::from_state(&b0, &[], None),
-                method: if det.eyes.is_some() {
-                    "auto (eyes)"
-                } else {
-                    "auto (face box)"
-                },
+                init: Init::from_state(&start.state, &start.shape_units, None),
+                method: start.method,
                 detection: Some(det),
-                fit_rms_px: None,
+                fit_rms_px: start.fit_rms_px,
             })
         }
     }

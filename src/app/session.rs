@@ -10,8 +10,9 @@
 //!    `tracked`; otherwise the track ends;
 //! 3. without a tracker (lost, after a cut, or never acquired), the face detector
 //!    ([`DetectOptions::reacquire`]: both eyes required, so that a pattern without eyes is
-//!    never taken for a face) searches the frame. A face gives the automatic b0
-//!    ([`auto_b0`]: frontal, the yaw refined by symmetry), the tracker is trained on this
+//!    never taken for a face) searches the frame. A face gives the start of
+//!    [`detection_start`] (its 68 landmarks fitted: pose, shape units, animation; the
+//!    initialisation's `auto`), the tracker is trained on this
 //!    frame at b0 (training takes a fraction of a second), and the frame is `init` (the
 //!    first acquisition) or `reacquired`. No face: the frame is `lost`, with a non-finite
 //!    state (no estimate).
@@ -22,8 +23,8 @@
 
 use serde::Serialize;
 
+use super::initialise::detection_start;
 use super::AppError;
-use crate::fit::auto::auto_b0;
 use crate::frame::FrameView;
 use crate::io::states_csv::Status;
 use crate::model::{Camera, FaceModel, State, N_STATE, N_VERTICES};
@@ -410,14 +411,15 @@ impl Session {
         let Some(det) = det else {
             return Ok(FrameOutcome::lost(n_sfi));
         };
-        let b0 = auto_b0(&self.model, frame, &det, &self.camera)
+        let start = detection_start(&self.model, frame, &det, &self.camera)
             .map_err(|e| AppError::Other(format!("frame {seq}: {e}")))?;
+        let b0 = start.state;
         let started = std::time::Instant::now();
         let mut t = Tracker::train(
             &self.model,
             frame,
             &b0,
-            &[],
+            &start.shape_units,
             self.camera,
             self.config.clone(),
         )?;
@@ -426,6 +428,7 @@ impl Session {
             frame = seq,
             face = ?det.face,
             eyes = det.eyes.is_some(),
+            method = start.method,
             train_ms = started.elapsed().as_secs_f64() * 1e3,
             "face acquired, tracker trained"
         );

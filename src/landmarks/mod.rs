@@ -20,6 +20,7 @@
 pub mod dat;
 
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 
 use thiserror::Error;
 
@@ -41,6 +42,21 @@ pub fn model_path(flag: Option<&Path>) -> PathBuf {
         Some(v) if !v.is_empty() => PathBuf::from(v),
         _ => PathBuf::from(DEFAULT_PATH),
     }
+}
+
+/// The predictor of [`model_path`]`(None)`, loaded once per process and shared (the
+/// initialisation and every re-acquisition use it). A failed load is not remembered: the
+/// next call tries again.
+pub fn shared() -> Result<Arc<ShapePredictor>, LandmarkError> {
+    static LOADED: Mutex<Vec<(PathBuf, Arc<ShapePredictor>)>> = Mutex::new(Vec::new());
+    let path = model_path(None);
+    let mut loaded = LOADED.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some((_, sp)) = loaded.iter().find(|(p, _)| *p == path) {
+        return Ok(sp.clone());
+    }
+    let sp = Arc::new(ShapePredictor::load(&path)?);
+    loaded.push((path, sp.clone()));
+    Ok(sp)
 }
 
 /// Errors of the landmarker.
