@@ -583,3 +583,45 @@ proptest! {
         }
     }
 }
+
+// ---------------------------------------------------------------------------------------
+// Landmark references (eval/ref/*.csv)
+// ---------------------------------------------------------------------------------------
+
+fn reference_text() -> String {
+    std::fs::read_to_string(root().join("eval/ref/single_face.mp4.mediapipe.csv")).unwrap()
+}
+
+proptest! {
+    #![proptest_config(config(128))]
+
+    #[test]
+    fn landmark_reference_never_panics_on_arbitrary_text(text in "(\\PC|\n|#|,|[0-9 .x-]){0,600}") {
+        let _ = facetrack::eval::landmarks::parse_reference(&text, "r.csv");
+    }
+
+    #[test]
+    fn a_mutated_reference_parses_or_names_a_line_in_the_file(
+        at in any::<usize>(),
+        m in mutation(),
+    ) {
+        use facetrack::eval::landmarks::{parse_reference, LandmarksError as E};
+        let text = mutate(&reference_text(), at, &m);
+        match parse_reference(&text, "r.csv") {
+            Ok(_) => {}
+            Err(
+                E::Header { line, .. }
+                | E::FieldCount { line, .. }
+                | E::Field { line, .. }
+                | E::PartialFace { line, .. }
+                | E::Degenerate { line, .. }
+                | E::FrameOrder { line, .. }
+                | E::ImageSize { line, .. },
+            ) => {
+                prop_assert!(line >= 1 && line <= n_lines(&text), "line {} of {}", line, n_lines(&text));
+            }
+            Err(E::Empty { .. }) => prop_assert!(text.lines().all(|l| l.trim().is_empty() || l.trim_start().starts_with('#'))),
+            Err(e) => prop_assert!(false, "unexpected {}", e),
+        }
+    }
+}
