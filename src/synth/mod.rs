@@ -600,6 +600,35 @@ mod tests {
     }
 
     #[test]
+    fn the_hand_covers_about_30_percent_of_the_rendered_face() {
+        let m = model();
+        let t = texture(&m);
+        let opts = SynthOptions::default();
+        let s = scenario("occlusion").unwrap();
+        let b0 = start_state(&m, &t.shape_units, &opts);
+        let cam = Camera::for_image(opts.width, opts.height);
+        let gs = m.shape(&t.shape_units);
+        let mut screen = vec![[0.0; 2]; gs.len()];
+        let mut fracs = Vec::new();
+        for f in [132, 150, 167] {
+            assert_eq!(s.occluder_offset(f), Some(0.0));
+            let b = s.state(&b0, f);
+            let mut face = Frame::filled(opts.width, opts.height, PixelFormat::Bgr8, 0);
+            render_face(&m, &t, &b, &mut face).unwrap();
+            m.project(&gs, &b, &cam, &mut screen);
+            let mut hand = Frame::filled(opts.width, opts.height, PixelFormat::Bgr8, 0);
+            occluder::draw_hand(&mut hand, &screen, 0.0);
+            let on = |fr: &Frame, i: usize| fr.data[3 * i..3 * i + 3].iter().any(|&v| v != 0);
+            let n = opts.width * opts.height;
+            let face_px = (0..n).filter(|&i| on(&face, i)).count();
+            let both = (0..n).filter(|&i| on(&face, i) && on(&hand, i)).count();
+            fracs.push(both as f64 / face_px as f64);
+        }
+        println!("the hand covers {fracs:?} of the face's pixels");
+        assert!(fracs.iter().all(|f| (0.25..0.35).contains(f)), "{fracs:?}");
+    }
+
+    #[test]
     fn texture_still_is_frontal() {
         let m = model();
         let t = texture(&m);

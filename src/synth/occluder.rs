@@ -10,7 +10,7 @@ use crate::frame::Frame;
 /// Skin colour of the hand (B, G, R).
 const SKIN_BGR: [f64; 3] = [112.0, 142.0, 196.0];
 
-/// An ellipse in the hand's own frame (units of the face width; x to the image right, y
+/// An ellipse in the hand's own frame (units of [`SCALE`] face widths; x to the image right, y
 /// down, origin at the palm's centre).
 struct Ellipse {
     centre: [f64; 2],
@@ -51,7 +51,11 @@ fn parts() -> [Ellipse; 5] {
 
 /// Where the hand is on the face: its palm centre relative to the face box (fractions of
 /// the face width from the box centre; image axes).
-const PLACE: [f64; 2] = [0.34, 0.30];
+const PLACE: [f64; 2] = [0.30, 0.27];
+
+/// Size of the hand: its parts are in units of this many face widths (with 1.3 the hand
+/// covers ~30 % of the rendered face's pixels, `synth::tests`).
+const SCALE: f64 = 1.3;
 
 /// A texture value in [−1, 1] at hand-frame point `p`: crease lines across the fingers
 /// and a mottled pattern, fixed to the hand.
@@ -64,7 +68,7 @@ fn texture(p: [f64; 2]) -> f64 {
 
 /// Draws the hand into `frame` (Bgr8) over a face whose projected vertices are `screen`
 /// (their bounding box places and sizes the hand): at `offset` 0 in place over the lower
-/// right of the face, at 1 slid to the right by 1.5 face widths (beside it). Returns the
+/// right of the face, at 1 slid to the right by 1.7 face widths (beside it). Returns the
 /// pixels drawn. Non-finite vertices are ignored; with none finite nothing is drawn.
 pub fn draw_hand(frame: &mut Frame, screen: &[[f64; 2]], offset: f64) -> usize {
     let finite = screen
@@ -80,13 +84,14 @@ pub fn draw_hand(frame: &mut Frame, screen: &[[f64; 2]], offset: f64) -> usize {
     if lo[0] > hi[0] {
         return 0;
     }
-    let width = hi[0] - lo[0];
+    let face_width = hi[0] - lo[0];
     let centre = [
-        (lo[0] + hi[0]) / 2.0 + (PLACE[0] + 1.5 * offset) * width,
-        (lo[1] + hi[1]) / 2.0 + PLACE[1] * width,
+        (lo[0] + hi[0]) / 2.0 + (PLACE[0] + 1.7 * offset) * face_width,
+        (lo[1] + hi[1]) / 2.0 + PLACE[1] * face_width,
     ];
+    let width = SCALE * face_width;
     let parts = parts();
-    // The hand's extent in face widths (fingers reach 0.36 + 0.26 from the palm).
+    // The hand's extent (fingers reach 0.36 + 0.26 from the palm).
     let reach = 0.7 * width;
     let (w, h) = (frame.width as f64, frame.height as f64);
     let x0 = (centre[0] - reach).floor().clamp(0.0, w) as usize;
@@ -141,6 +146,7 @@ mod tests {
             }
         }
         let frac = inside as f64 / (100.0 * 130.0);
+        println!("the hand covers {:.1} % of the face box", 100.0 * frac);
         assert!((0.2..0.4).contains(&frac), "covers {frac} of the box");
         assert!(
             upper * 10 < inside,
