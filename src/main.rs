@@ -65,6 +65,58 @@ enum Cmd {
         #[arg(long)]
         max_frames: Option<usize>,
     },
+    /// Track every video of a manifest (a file, one video per line, or a folder) into
+    /// OUT/NAME/, atomically; rerun to do only the unfinished. Writes OUT/batch.json.
+    Batch {
+        /// The manifest: a text file (one video per line, `#` comments, optional
+        /// ` init=SPEC` at a line's end) or a folder of videos.
+        manifest: PathBuf,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// Videos tracked at once (default: the cores).
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Do shard I of N (0-based): the videos at positions I, I+N, I+2N, ...
+        #[arg(long)]
+        shard: Option<facetrack::app::batch::Shard>,
+        /// Do shard JOB_COMPLETION_INDEX of N (a Kubernetes Indexed Job).
+        #[arg(long)]
+        shards: Option<usize>,
+        #[command(flatten)]
+        track: BatchTrackArgs,
+    },
+    /// Publish every video of a manifest to the NATS JetStream work queue of `worker`.
+    Enqueue {
+        /// The server: nats://HOST:PORT (JetStream on).
+        #[arg(long)]
+        queue: String,
+        /// The manifest (as `batch`'s); its paths are sent absolute.
+        manifest: PathBuf,
+    },
+    /// Track the videos of the NATS JetStream work queue into OUT/NAME/, one at a time,
+    /// as `batch` does; ack each only once its folder is in place.
+    Worker {
+        /// The server: nats://HOST:PORT (JetStream on).
+        #[arg(long)]
+        queue: String,
+        /// Output folder (shared by the workers).
+        #[arg(long)]
+        out: PathBuf,
+        /// Exit after this many seconds without a video (default: never).
+        #[arg(long, value_name = "SECONDS")]
+        idle_exit: Option<f64>,
+        /// Seconds without an ack or a heartbeat after which the server gives a video
+        /// to another worker (set when the first worker creates the consumer).
+        #[arg(long, default_value_t = 30.0, value_name = "SECONDS")]
+        ack_wait: f64,
+        /// Deliveries of a video before it is recorded as failed (set when the first
+        /// worker creates the consumer).
+        #[arg(long, default_value_t = 3)]
+        max_deliver: i64,
+        #[command(flatten)]
+        track: BatchTrackArgs,
+    },
     /// Render a ground-truth synthetic sequence: OUT/video.avi, OUT/gt.csv, OUT/init.ron.
     Synth {
         /// Scenario: yaw-sweep, nod-roll, talk, long.
@@ -207,6 +259,54 @@ enum Cmd {
         #[arg(long)]
         model: Option<PathBuf>,
     },
+}
+
+/// How `batch` and `worker` track each video.
+#[derive(clap::Args, Debug)]
+struct BatchTrackArgs {
+    /// The init of videos without their own `init=`: auto, FILE.ron, FILE.pts or FILE.csv.
+    #[arg(long, default_value = "auto")]
+    init: String,
+    /// Run this pipeline graph in process for each video (its capture's input, CCA
+    /// stages' init and sink's out set per video) instead of the library tracker.
+    #[arg(long)]
+    graph: Option<PathBuf>,
+    /// Candide-3 model file (default: FACETRACK_MODEL, models/, ../shared/models/).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Use raw brightness patches instead of zero-mean/unit-variance.
+    #[arg(long)]
+    raw: bool,
+    /// Do not look for the face again after a loss or a shot cut.
+    #[arg(long)]
+    no_reacquire: bool,
+    /// Also write OUT/NAME/states.jsonl.
+    #[arg(long)]
+    jsonl: bool,
+    /// Stop each video after this many frames.
+    #[arg(long)]
+    max_frames: Option<usize>,
+}
+
+impl BatchTrackArgs {
+    fn settings(self) -> app::batch::VideoSettings {
+        let mut config = TrackerConfig::default();
+        if self.raw {
+            config.normalisation = Normalisation::Raw;
+        }
+        app::batch::VideoSettings {
+            init: app::initialise::InitSource::parse(&self.init),
+            model: self.model,
+            config,
+            session: app::session::SessionOptions {
+                reacquire: !self.no_reacquire,
+                ..Default::default()
+            },
+            jsonl: self.jsonl,
+            max_frames: self.max_frames,
+            graph: self.graph,
+        }
+    }
 }
 
 /// The data sets of `facetrack eval`.
@@ -372,6 +472,71 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 println!("wrote {}", o.display());
             }
         }
+        Cmd::Batch {
+            manifest,
+            out,
+            jobs,
+            shard,
+            shards,
+            track,
+        } => {
+            let env = |k: &str| std::env::var(k).ok();
+            let shard = app::batch::shard::resolve(shard, shards, &env)?;
+            let r = app::batch::run_batch(&app::batch::BatchOptions {
+                manifest,
+                out: out.clone(),
+                jobs: jobs.unwrap_or_else(app::batch::default_jobs),
+                shard,
+                settings: track.settings(),
+            })?;
+            print!("{}", app::batch::format_summary(&r));
+            println!("wrote {}", app::batch::report_path(&out, shard).display());
+            if r.failed > 0 {
+                anyhow::bail!(
+                    "{} of {} videos failed (their errors are above and in the report)",
+                    r.failed,
+                    r.videos.len()
+                );
+            }
+        }
+        Cmd::Enqueue { queue, manifest } => {
+            let n = app::batch::queue::enqueue(&queue, &manifest)?;
+            println!(
+                "enqueued {n} videos on {queue} (stream {}, subject {})",
+                app::batch::queue::STREAM,
+                app::batch::queue::SUBJECT
+            );
+        }
+        Cmd::Worker {
+            queue,
+            out,
+            idle_exit,
+            ack_wait,
+            max_deliver,
+            track,
+        } => {
+            let secs = |what: &str, v: f64| {
+                std::time::Duration::try_from_secs_f64(v)
+                    .map_err(|_| anyhow::anyhow!("{what} {v}: give a number of seconds >= 0"))
+            };
+            let s = app::batch::queue::worker(&app::batch::queue::WorkerOptions {
+                url: queue,
+                out,
+                idle_exit: idle_exit.map(|v| secs("--idle-exit", v)).transpose()?,
+                ack_wait: secs("--ack-wait", ack_wait)?,
+                max_deliver,
+                settings: track.settings(),
+            })?;
+            let count = |st| s.videos.iter().filter(|v| v.status == st).count();
+            use app::batch::Status;
+            println!(
+                "worker: {} done, {} skipped, {} failed deliveries, {} malformed messages",
+                count(Status::Done),
+                count(Status::Skipped),
+                count(Status::Failed),
+                s.malformed
+            );
+        }
         Cmd::Synth {
             scenario,
             out,
@@ -494,22 +659,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         } => {
             let text = std::fs::read_to_string(&graph)
                 .with_context(|| format!("reading {}", graph.display()))?;
-            let parsed = facetrack::graph::parse_syntax(&text, &graph.display().to_string())?;
-            let mut overrides = Vec::new();
-            for s in &parsed.stages {
-                let kind = s.kind.as_deref().unwrap_or("");
-                let shorthand = match kind {
-                    "capture" => input.as_ref().map(|v| ("input", v.display().to_string())),
-                    "sink" => out.as_ref().map(|v| ("out", v.display().to_string())),
-                    k if facetrack::pipeline::stages::sfi_of_kind(k).is_some() => {
-                        init.as_ref().map(|v| ("init", v.clone()))
-                    }
-                    _ => None,
-                };
-                if let Some((param, v)) = shorthand {
-                    overrides.push(format!("{}.{param}={v}", s.name));
-                }
-            }
+            let mut overrides = facetrack::pipeline::shorthand_overrides(
+                &text,
+                &graph.display().to_string(),
+                input.as_deref(),
+                init.as_deref(),
+                out.as_deref(),
+            )?;
             overrides.extend(set);
             let g = facetrack::graph::load_with_overrides(&graph, &overrides)?;
             g.graph.permissions.apply();

@@ -6,6 +6,7 @@
 //! - [`sensitivity`]: the paper's pose-noise experiment.
 //! - [`bench`]: `facetrack bench` — the speed table.
 
+pub mod batch;
 pub mod bench;
 pub mod bench_pipeline;
 pub mod eval_cmd;
@@ -157,6 +158,16 @@ pub fn row(
 /// loss or a shot cut, looks for the face again ([`session`]). Writes OUT/states.csv (one
 /// row per input frame), OUT/events.jsonl and, if asked, the overlay video.
 pub fn track_video(opts: &TrackOptions) -> Result<TrackSummary, AppError> {
+    track_video_with(opts, None)
+}
+
+/// [`track_video`] counting its frames on `progress` (which it neither finishes nor
+/// clears: `facetrack batch` sums every video's frames on one bar) instead of a bar of
+/// its own.
+pub fn track_video_with(
+    opts: &TrackOptions,
+    progress: Option<&indicatif::ProgressBar>,
+) -> Result<TrackSummary, AppError> {
     let model = FaceModel::load_default(opts.model.as_deref())?;
     let mut reader = VideoReader::open(&opts.input)?;
     std::fs::create_dir_all(&opts.out).map_err(io_err(&opts.out))?;
@@ -230,10 +241,15 @@ pub fn track_video(opts: &TrackOptions) -> Result<TrackSummary, AppError> {
     let mut rng = SplitMix(0xa11ce);
     let mut track_time = 0.0;
     let mut tracked_frames = 0usize;
-    let progress = progress_bar(reader.info().frame_count, opts.max_frames);
+    let own_bar = progress
+        .is_none()
+        .then(|| progress_bar(reader.info().frame_count, opts.max_frames));
+    let progress = progress.or(own_bar.as_ref());
     let mut next: Option<Frame> = Some(first.clone());
     while let Some(f) = next.take() {
-        progress.inc(1);
+        if let Some(p) = progress {
+            p.inc(1);
+        }
         let view = f.view().map_err(|e| AppError::Other(e.to_string()))?;
         let t = std::time::Instant::now();
         let out = if frames == 0 {
@@ -276,7 +292,9 @@ pub fn track_video(opts: &TrackOptions) -> Result<TrackSummary, AppError> {
         }
         next = reader.read_gray()?;
     }
-    progress.finish_and_clear();
+    if let Some(b) = &own_bar {
+        b.finish_and_clear();
+    }
     writer.flush()?;
     if let Some(mut w) = jsonl {
         use std::io::Write as _;

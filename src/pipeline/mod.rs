@@ -45,3 +45,30 @@ pub use stages::{
     Capture, CcaStage, FrameRef, Patch, PatchWarp, Person, RefUpdate, ReferenceUpdate, Sink,
     StageError,
 };
+
+/// The overrides `facetrack run --input V --init I --out O` stands for in the graph
+/// `text` (of `file`): the capture's `input`, every CCA stage's `init` and the sink's
+/// `out`, each as `stage.param=value`, for the options given.
+pub fn shorthand_overrides(
+    text: &str,
+    file: &str,
+    input: Option<&std::path::Path>,
+    init: Option<&str>,
+    out: Option<&std::path::Path>,
+) -> Result<Vec<String>, crate::graph::GraphError> {
+    let parsed = crate::graph::parse_syntax(text, file)?;
+    let mut overrides = Vec::new();
+    for s in &parsed.stages {
+        let kind = s.kind.as_deref().unwrap_or("");
+        let shorthand = match kind {
+            "capture" => input.map(|v| ("input", v.display().to_string())),
+            "sink" => out.map(|v| ("out", v.display().to_string())),
+            k if stages::sfi_of_kind(k).is_some() => init.map(|v| ("init", v.to_string())),
+            _ => None,
+        };
+        if let Some((param, v)) = shorthand {
+            overrides.push(format!("{}.{param}={v}", s.name));
+        }
+    }
+    Ok(overrides)
+}
