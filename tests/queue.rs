@@ -77,19 +77,12 @@ fn publish_raw(url: &str, payload: &'static [u8]) {
     });
 }
 
-fn worker(url: &str, out: &Path) -> Command {
+/// A worker with a 2 s ack wait and 2 deliveries per video, idle exit after `idle` s.
+fn worker(url: &str, out: &Path, idle: &str) -> Command {
     let mut c = bin();
-    c.args([
-        "worker",
-        "--queue",
-        url,
-        "--ack-wait",
-        "2",
-        "--max-deliver",
-        "2",
-    ])
-    .args(["--idle-exit", "4", "--out"])
-    .arg(out);
+    c.args(["worker", "--queue", url, "--ack-wait", "2"])
+        .args(["--max-deliver", "2", "--idle-exit", idle, "--out"])
+        .arg(out);
     c
 }
 
@@ -134,7 +127,7 @@ fn a_killed_worker_loses_nothing_and_poison_does_not_loop() {
 
     // Worker A takes the first video and is killed while tracking it.
     let out = dir.join("out");
-    let mut a = worker(&nats.url, &out)
+    let mut a = worker(&nats.url, &out, "4")
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
@@ -153,7 +146,7 @@ fn a_killed_worker_loses_nothing_and_poison_does_not_loop() {
     assert!(!out.join("long").exists(), "killed before it finished");
 
     // Worker B does the rest, the redelivered video too, and exits when idle.
-    let b = worker(&nats.url, &out).output().unwrap();
+    let b = worker(&nats.url, &out, "4").output().unwrap();
     let stdout = String::from_utf8_lossy(&b.stdout);
     let stderr = String::from_utf8_lossy(&b.stderr);
     assert!(b.status.success(), "{stdout}\n{stderr}");
@@ -196,9 +189,7 @@ fn a_killed_worker_loses_nothing_and_poison_does_not_loop() {
         short.join("init.ron").display()
     );
     publish_raw(&nats.url, Box::leak(job.into_boxed_str()).as_bytes());
-    let mut c = worker(&nats.url, &out);
-    c.args(["--idle-exit", "1"]);
-    let text = run_ok(&mut c);
+    let text = run_ok(&mut worker(&nats.url, &out, "1"));
     assert!(text.contains("short skipped"), "{text}");
     assert!(text.contains("0 done, 1 skipped"), "{text}");
 }
