@@ -345,3 +345,37 @@ fn deploy_files_run_commands_that_batch_accepts() {
         .collect();
     assert_eq!(shard_names(&mut c, &report), want);
 }
+
+#[test]
+fn batch_with_a_graph_equals_run_in_process() {
+    let dir = tmp("batch-graph");
+    let syn = dir.join("clip");
+    run_ok(
+        bin()
+            .args(["synth", "--scenario", "talk", "--frames", "30", "--out"])
+            .arg(&syn),
+    );
+    let graph = root().join("pipeline.ron");
+    let ran = dir.join("run");
+    run_ok(
+        bin()
+            .arg("run")
+            .arg(&graph)
+            .arg("--in-process")
+            .arg("--input")
+            .arg(syn.join("video.avi"))
+            .arg("--init")
+            .arg(syn.join("init.ron"))
+            .arg("--out")
+            .arg(&ran),
+    );
+    let manifest = dir.join("list.txt");
+    std::fs::write(&manifest, "clip/video.avi init=clip/init.ron\n").unwrap();
+    let out = dir.join("out");
+    run_ok(batch(&manifest, &out).arg("--graph").arg(&graph));
+    let want = std::fs::read(ran.join("states.csv")).unwrap();
+    let got = std::fs::read(out.join("video").join("states.csv")).unwrap();
+    assert!(got == want, "states.csv differs from `run --in-process`'s");
+    let r = report(&out.join("batch.json"));
+    assert_eq!(r["videos"][0]["frames"].as_u64(), Some(30));
+}

@@ -180,7 +180,7 @@ pub fn run_batch(opts: &BatchOptions) -> Result<BatchReport, BatchError> {
                     bars.suspend(|| {
                         eprintln!(
                             "facetrack batch: {} failed: {}",
-                            e.input.display(),
+                            e.name,
                             v.error.as_deref().unwrap_or("")
                         )
                     });
@@ -223,7 +223,7 @@ pub fn format_summary(r: &BatchReport) -> String {
         "status", "videos", "frames", "seconds", "fps"
     );
     let mut line = |name: &str, n: usize, frames: u64, secs: f64| {
-        let fps = if secs > 0.0 {
+        let fps = if secs > 0.0 && frames > 0 {
             format!("{:.1}", frames as f64 / secs)
         } else {
             "-".into()
@@ -251,11 +251,7 @@ pub fn format_summary(r: &BatchReport) -> String {
     );
     line("wall", r.videos.len(), r.frames, r.seconds);
     for v in of(Status::Failed) {
-        s += &format!(
-            "failed: {}: {}\n",
-            v.input.display(),
-            v.error.as_deref().unwrap_or("")
-        );
+        s += &format!("failed {}: {}\n", v.name, v.error.as_deref().unwrap_or(""));
     }
     s
 }
