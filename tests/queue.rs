@@ -62,7 +62,7 @@ fn start_nats(dir: &Path) -> Nats {
 }
 
 /// Publishes `payload` on the work subject, as a foreign client would.
-fn publish_raw(url: &str, payload: &'static [u8]) {
+fn publish_raw(url: &str, payload: Vec<u8>) {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -123,7 +123,7 @@ fn a_killed_worker_loses_nothing_and_poison_does_not_loop() {
     .unwrap();
     let text = run_ok(bin().args(["enqueue", "--queue", &nats.url]).arg(&manifest));
     assert!(text.contains("enqueued 3 videos"), "{text}");
-    publish_raw(&nats.url, b"{\"video\": 1}");
+    publish_raw(&nats.url, b"{\"video\": 1}".to_vec());
 
     // Worker A takes the first video and is killed while tracking it.
     let out = dir.join("out");
@@ -188,7 +188,7 @@ fn a_killed_worker_loses_nothing_and_poison_does_not_loop() {
         dir.join("short.avi").display(),
         short.join("init.ron").display()
     );
-    publish_raw(&nats.url, Box::leak(job.into_boxed_str()).as_bytes());
+    publish_raw(&nats.url, job.into_bytes());
     let text = run_ok(&mut worker(&nats.url, &out, "1"));
     assert!(text.contains("short skipped"), "{text}");
     assert!(text.contains("0 done, 1 skipped"), "{text}");

@@ -405,3 +405,27 @@ async fn work(opts: &WorkerOptions) -> Result<WorkerSummary, QueueError> {
         idle_since = Instant::now();
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn jobs_are_checked_before_anything_is_written() {
+        let ok = Job::parse(br#"{"input": "/v/a.mp4", "name": "a", "init": null}"#).unwrap();
+        assert_eq!(ok.entry().input, PathBuf::from("/v/a.mp4"));
+        let no_init = Job::parse(br#"{"input": "/v/a.mp4", "name": "a"}"#).unwrap();
+        assert_eq!(no_init.init, None);
+        let e = Job::parse(b"hello").unwrap_err();
+        assert!(e.starts_with("not a facetrack job"), "{e}");
+        let e = Job::parse(br#"{"input": "/v/a.mp4", "name": "a", "x": 1}"#).unwrap_err();
+        assert!(e.contains("unknown field `x`"), "{e}");
+        let e = Job::parse(br#"{"input": "v/a.mp4", "name": "a"}"#).unwrap_err();
+        assert!(e.contains("not an absolute path"), "{e}");
+        for bad in ["../up", "a/b", ".hidden", "x.partial", ""] {
+            let msg = format!(r#"{{"input": "/v/a.mp4", "name": "{bad}"}}"#);
+            let e = Job::parse(msg.as_bytes()).unwrap_err();
+            assert!(e.contains("not a plain output folder name"), "{bad}: {e}");
+        }
+    }
+}
