@@ -1,4 +1,6 @@
-//! The automatic initialisation (Haar face and eyes → frontal b0) against known answers:
+//! The eye-based start (Haar face and eyes → frontal b0, [`auto_b0`]: before the 68-point
+//! landmarks the whole of `--init auto`, now its fallback when the landmark fit fails)
+//! against known answers, and `--init auto` itself (landmarks fitted) where it differs:
 //! - takeo's still against the landmark fit of its 68-point markup;
 //! - frame 0 of the synthetic `talk` and `yaw-sweep` sequences against their ground truth;
 //! - frame 0 of py-feat's single_face.mp4 (no markup): a face with both eyes is found and
@@ -13,13 +15,32 @@
 
 use facetrack::app::initialise::{initialise, InitSource};
 use facetrack::app::rendered_sequence;
-use facetrack::fit::auto::{coarse_b0, Detection};
+use facetrack::fit::auto::{auto_b0, coarse_b0, Detection};
 use facetrack::fit::CORRESPONDENCES;
 use facetrack::frame::FrameView;
 use facetrack::io::pts::read_pts;
 use facetrack::io::samples_dir;
 use facetrack::model::{Camera, FaceModel, State};
+use facetrack::video::detect::FaceDetector;
 use facetrack::video::{read_image, VideoReader};
+
+/// The eye-based start of the largest face in `view`: its state, `auto (eyes)` or
+/// `auto (face box)`, and the detection.
+fn eye_start(m: &FaceModel, view: &FrameView<'_>) -> (State, &'static str, Detection) {
+    let det = FaceDetector::new()
+        .unwrap()
+        .detect(view)
+        .unwrap()
+        .expect("a face");
+    let cam = Camera::for_image(view.width(), view.height());
+    let b = auto_b0(m, view, &det, &cam).unwrap();
+    let method = if det.eyes.is_some() {
+        "auto (eyes)"
+    } else {
+        "auto (face box)"
+    };
+    (b, method, det)
+}
 
 /// RMS distance, pixels, between `pts` and the Candide vertices paired with them at `b`.
 fn reprojection_px(m: &FaceModel, b: &State, su: &[f64], cam: &Camera, pts: &[[f64; 2]]) -> f64 {
@@ -68,16 +89,15 @@ struct Row {
 
 fn compare(name: &str, m: &FaceModel, view: &FrameView<'_>, reference: &State) -> Row {
     let cam = Camera::for_image(view.width(), view.height());
-    let auto = initialise(&InitSource::Auto, m, view, name).unwrap_or_else(|e| panic!("{e}"));
-    let b = auto.init.state();
-    let det: Detection = auto.detection.expect("a detection");
+    let _ = name;
+    let (b, method, det) = eye_start(m, view);
     let box_only = coarse_b0(m, &Detection { eyes: None, ..det }, &cam).unwrap();
     let w = m.face_width();
     let scale = cam.focal / reference[5];
     let [_, y, bw, bh] = det.face;
     Row {
         name: name.to_string(),
-        method: auto.method,
+        method,
         rot_deg: [0, 1, 2].map(|i| (b[i] - reference[i]).to_degrees().abs()),
         trans_pct: [3, 4, 5].map(|i| 100.0 * (b[i] - reference[i]).abs() / w),
         box_only_trans_pct: [3, 4, 5].map(|i| 100.0 * (box_only[i] - reference[i]).abs() / w),
@@ -114,6 +134,7 @@ fn automatic_b0_against_landmarks_and_ground_truth() {
     // The stills, against their landmark fits (printed for all three).
     let mut reproj = Vec::new();
     let mut against_fit = Vec::new();
+    let mut reproj_lm = Vec::new();
     for (name, file) in [
         ("takeo", "takeo.ppm"),
         ("einstein", "einstein.jpg"),
@@ -129,20 +150,19 @@ fn automatic_b0_against_landmarks_and_ground_truth() {
         let fitted = fit.state();
         let row = compare(name, &m, &view, &fitted);
         let cam = Camera::for_image(view.width(), view.height());
-        let auto = initialise(&InitSource::Auto, &m, &view, name).unwrap();
+        let (auto, _, _) = eye_start(&m, &view);
         against_fit.push((
             name,
-            model_distance_px(&m, &auto.init.state(), &fitted, &fit.shape_units, &cam),
+            model_distance_px(&m, &auto, &fitted, &fit.shape_units, &cam),
         ));
-        reproj.push((
+        let markup = read_pts(&pts_path).unwrap();
+        reproj.push((name, reprojection_px(&m, &auto, &[], &cam, &markup)));
+        // `--init auto`: the landmarks fitted, shape units included.
+        let lm = initialise(&InitSource::Auto, &m, &view, name).unwrap();
+        reproj_lm.push((
             name,
-            reprojection_px(
-                &m,
-                &auto.init.state(),
-                &[],
-                &cam,
-                &read_pts(&pts_path).unwrap(),
-            ),
+            lm.method,
+            reprojection_px(&m, &lm.init.state(), &lm.init.shape_units, &cam, &markup),
         ));
         rows.push(row);
     }
@@ -159,6 +179,7 @@ fn automatic_b0_against_landmarks_and_ground_truth() {
     }
     print(&rows);
     println!("RMS reprojection of the 46 points at the automatic b0 (px): {reproj:?}");
+    println!("the same at `--init auto` (landmarks fitted): {reproj_lm:?}");
     println!(
         "mean distance of the 46 model points, automatic b0 to the landmark fit (px): \
          {against_fit:?}"
@@ -174,6 +195,10 @@ fn automatic_b0_against_landmarks_and_ground_truth() {
     assert!(takeo.trans_pct[2] < 8.0, "{takeo:?}");
     assert!(reproj[0].1 < 7.0, "{reproj:?}");
     assert!(against_fit[0].1 < 4.5, "{against_fit:?}");
+    // `--init auto` on takeo: the landmarks fitted, closer to the markup than the eye-based
+    // start.
+    assert_eq!(reproj_lm[0].1, "auto (landmarks)");
+    assert!(reproj_lm[0].2 < reproj[0].1, "{reproj_lm:?} vs {reproj:?}");
     for r in &rows[3..] {
         assert_eq!(r.method, "auto (eyes)", "{r:?}");
         assert!(r.rot_deg.iter().all(|&d| d < 3.0), "{r:?}");
@@ -188,10 +213,11 @@ fn single_face_mp4_frame_0_gets_a_face_with_both_eyes() {
     let mut reader = VideoReader::open(&samples_dir().join("single_face.mp4")).unwrap();
     let frame = reader.read_gray().unwrap().unwrap();
     let view = frame.view().unwrap();
+    let (b, method, det) = eye_start(&m, &view);
+    assert_eq!(method, "auto (eyes)");
     let auto = initialise(&InitSource::Auto, &m, &view, "single_face.mp4").unwrap();
-    assert_eq!(auto.method, "auto (eyes)");
-    let b = auto.init.state();
-    let [x, y, w, h] = auto.detection.unwrap().face;
+    assert_eq!(auto.method, "auto (landmarks)");
+    let [x, y, w, h] = det.face;
     // The model's nose tip (vertex 5, iBUG 30) projects inside the face box.
     let cam = Camera::for_image(view.width(), view.height());
     let gs = m.shape(&[]);
@@ -202,9 +228,8 @@ fn single_face_mp4_frame_0_gets_a_face_with_both_eyes() {
         nose[0] > x && nose[0] < x + w && nose[1] > y && nose[1] < y + h,
         "nose {nose:?} outside the box {x} {y} {w} {h}"
     );
-    println!("single_face.mp4 frame 0: {} b0 {b:?}", auto.method);
+    println!("single_face.mp4 frame 0: {method} b0 {b:?}");
     // What the symmetric yaw search costs (printed, not asserted: see the benchmarks).
-    let det = auto.detection.unwrap();
     let t = std::time::Instant::now();
     let yaw = facetrack::fit::auto::symmetric_yaw(&m, &view, &det, &cam).unwrap();
     println!(
@@ -241,14 +266,11 @@ fn yaw_by_symmetry_against_the_synthetic_truth() {
         let (mut frontal, mut refined, mut answered, mut n) = (0.0, 0.0, 0, 0);
         for f in (0..300).step_by(step) {
             let view = seq.frames[f].view().unwrap();
-            let auto = initialise(&InitSource::Auto, &m, &view, scenario).unwrap();
-            if auto.method != "auto (eyes)" {
+            let (b, method, _) = eye_start(&m, &view);
+            if method != "auto (eyes)" {
                 continue;
             }
-            let (truth, yaw) = (
-                seq.states[f][1].to_degrees(),
-                auto.init.state()[1].to_degrees(),
-            );
+            let (truth, yaw) = (seq.states[f][1].to_degrees(), b[1].to_degrees());
             println!("{scenario} frame {f}: yaw truth {truth:.1}°, automatic {yaw:.1}°");
             n += 1;
             frontal += truth.abs();

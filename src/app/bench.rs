@@ -169,6 +169,53 @@ pub fn run(model_path: Option<&std::path::Path>, runs: usize) -> Result<BenchRep
         train_us,
         Some(PAPER_TRAIN_S * 1e6),
     ));
+    // The 68-point landmarker (the drift correction's call): loading its model, and one
+    // prediction in the box of the tracked face (the square around its projected mesh).
+    let lm_path = crate::landmarks::model_path(None);
+    let load = || {
+        crate::landmarks::ShapePredictor::load(&lm_path).map_err(|e| AppError::Other(e.to_string()))
+    };
+    let mut load_us = Vec::new();
+    for _ in 0..3 {
+        let s = Instant::now();
+        load()?;
+        load_us.push(s.elapsed().as_secs_f64() * 1e6);
+    }
+    lines.push(line(
+        "load the 68-point landmark model (.dat)",
+        load_us,
+        None,
+    ));
+    let sp = load()?;
+    let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+    for p in &pts {
+        (x0, y0, x1, y1) = (x0.min(p[0]), y0.min(p[1]), x1.max(p[0]), y1.max(p[1]));
+    }
+    let side = (x1 - x0).max(y1 - y0);
+    let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+    let bx = crate::landmarks::LandmarkBox {
+        left: cx - side / 2.0,
+        top: cy - side / 2.0,
+        right: cx + side / 2.0,
+        bottom: cy + side / 2.0,
+    };
+    let mut failed = None;
+    let us = time(runs * 10, || {
+        if let Err(e) = sp.predict(&f0, &bx) {
+            failed = Some(e);
+        }
+    });
+    if let Some(e) = failed {
+        return Err(AppError::Other(e.to_string()));
+    }
+    lines.push(line(
+        &format!(
+            "68 landmarks in the tracked box ({:.0} px, 15 levels x 500 trees)",
+            side
+        ),
+        us,
+        None,
+    ));
     Ok(BenchReport {
         lines,
         frame_size: [f0.width(), f0.height()],
