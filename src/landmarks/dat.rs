@@ -346,13 +346,12 @@ pub(super) mod write {
         }
     }
 
+    /// A tree: its splits `(a, b, thresh)` and its leaf vectors.
+    pub type TreeSpec = (Vec<(u64, u64, f32)>, Vec<Vec<f32>>);
+
     /// A model of `mean` (unit box) with one cascade level of the given trees
     /// (`(splits (a, b, thresh), leaves)`) and feature pixels (`anchor`, `delta`).
-    pub fn model(
-        mean: &[f32],
-        trees: &[(Vec<(u64, u64, f32)>, Vec<Vec<f32>>)],
-        pixels: &[(u64, [f32; 2])],
-    ) -> Vec<u8> {
+    pub fn model(mean: &[f32], trees: &[TreeSpec], pixels: &[(u64, [f32; 2])]) -> Vec<u8> {
         let mut out = Vec::new();
         int(&mut out, 1);
         column(&mut out, mean);
