@@ -78,10 +78,6 @@ enum Cmd {
         /// Drift correction: the check of frame n is applied when frame n + K starts (>= 1).
         #[arg(long, default_value_t = facetrack::track::correct::CorrectionConfig::default().delay)]
         correct_delay: u32,
-        /// dlib's 68-point landmark model (default: FACETRACK_LANDMARKS, else Debian's
-        /// libdlib-data file /usr/share/dlib/shape_predictor_68_face_landmarks.dat).
-        #[arg(long)]
-        landmarks: Option<PathBuf>,
     },
     /// Track every video of a manifest (a file, one video per line, or a folder) into
     /// OUT/NAME/, atomically; rerun to do only the unfinished. Writes OUT/batch.json.
@@ -508,7 +504,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             jsonl,
             correct_every,
             correct_delay,
-            landmarks,
         } => {
             let correction = (correct_every > 0).then(|| {
                 facetrack::track::correct::CorrectionConfig {
@@ -541,7 +536,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     ..Default::default()
                 },
                 jsonl,
-                landmarks,
             })?;
             println!(
                 "tracked {} frames ({} lost, {} reacquired, shot cuts at {:?}): training {:.3} s, tracking {:.3} ms/frame",

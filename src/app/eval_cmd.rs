@@ -264,7 +264,6 @@ fn track(
         overlay: None,
         session: super::session::SessionOptions::default(),
         jsonl: false,
-        landmarks: None,
     })?;
     Ok(states_csv::read_states(&s.states)?)
 }

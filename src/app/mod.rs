@@ -113,9 +113,6 @@ pub struct TrackOptions {
     /// the rotations in radians, `residuals`; `null` for a lost frame's values), the
     /// sink's format without the lineage.
     pub jsonl: bool,
-    /// dlib's landmark model for the drift correction (`session.correction`); `None`:
-    /// [`crate::landmarks::model_path`]'s default.
-    pub landmarks: Option<PathBuf>,
 }
 
 /// What a tracking run produced.
@@ -224,10 +221,8 @@ pub fn track_video_with(
     let mut session =
         session::Session::new(&model, camera, opts.config.clone(), opts.session.clone());
     if opts.session.correction.is_some() {
-        let path = crate::landmarks::model_path(opts.landmarks.as_deref());
-        let predictor = crate::landmarks::ShapePredictor::load(&path)
-            .map_err(|e| AppError::Other(e.to_string()))?;
-        session = session.with_landmarker(std::sync::Arc::new(predictor));
+        let predictor = crate::landmarks::shared().map_err(|e| AppError::Other(e.to_string()))?;
+        session = session.with_landmarker(predictor);
     }
     let mut writer = StatesWriter::create(&states_path)?;
     let jsonl_path = opts.out.join("states.jsonl");
@@ -700,7 +695,6 @@ pub fn sensitivity(
             overlay: None,
             session: session::SessionOptions::default(),
             jsonl: false,
-            landmarks: None,
         };
         let s = track_video(&opts)?;
         reports.push(eval_files(
