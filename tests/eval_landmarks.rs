@@ -8,13 +8,13 @@ mod common;
 use common::{bin, root, run_err, run_ok, tmp};
 use facetrack::io::samples_dir;
 
-/// NME against MediaPipe that `track --init auto` (the paper's tracker, no landmark init,
-/// no drift correction) gave on single_face.mp4 when this test was written, percent.
-pub const MEASURED_NME_PCT: f64 = 8.76;
-/// The bound asserted: today's number with a margin for decoder and libm differences.
-/// Lower it when the landmark initialisation and the drift correction land (the issue's
-/// target is 4.5 %).
-pub const NME_BOUND_PCT: f64 = 9.5;
+/// NME against MediaPipe that `track --init auto` gave on single_face.mp4, percent: 8.76
+/// with the eye-based b0 (the paper's tracker), 5.93 with the landmark-fitted
+/// initialisation (default, no drift correction).
+pub const MEASURED_NME_PCT: f64 = 5.93;
+/// The bound asserted: today's number with a margin for decoder and libm differences
+/// (the target is 4.5 %).
+pub const NME_BOUND_PCT: f64 = 6.5;
 /// The model floor against the same reference, measured with the same command (`--floor`):
 /// no tracker can be far below it, so a score under 90 % of it means the scorer is broken.
 pub const FLOOR_NME_PCT: f64 = 3.56;
