@@ -505,13 +505,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             correct_every,
             correct_delay,
         } => {
-            let correction = (correct_every > 0).then(|| {
-                facetrack::track::correct::CorrectionConfig {
+            let correction =
+                (correct_every > 0).then(|| facetrack::track::correct::CorrectionConfig {
                     every: correct_every,
                     delay: correct_delay,
                     ..Default::default()
-                }
-            });
+                });
             if let Some(c) = &correction {
                 c.validate()?;
             }

@@ -613,7 +613,24 @@ impl Ctx<'_> {
     /// the model of this stage, with the camera for frames of `width`×`height`. No
     /// person when the initialisation is `auto`, frame 0 has no face and reference-update
     /// looks for one on the next frames (as `facetrack track` does).
+    ///
+    /// The initialisation (loading the landmark model, detecting, fitting) is not work on
+    /// a message: the stall check (`stall_ms`) does not time it (a stopped stage is still
+    /// found stalled); it times the stage again from the end of it. Under load the first
+    /// frame's initialisation of seven processes at once took over `stall_ms` (10 s), and a
+    /// stage killed then could not take over: frame 0 had gone.
     fn person(&self, frame0: &super::ipc::Frame) -> Result<Frame0Person, ProcessError> {
+        if let Some(b) = &self.beat {
+            b.idle()?;
+        }
+        let person = self.initialise(frame0);
+        if let Some(b) = &self.beat {
+            b.busy()?;
+        }
+        person
+    }
+
+    fn initialise(&self, frame0: &super::ipc::Frame) -> Result<Frame0Person, ProcessError> {
         let mut models = std::collections::HashMap::new();
         let model = stage_model(&self.stage.name, &self.stage.params, &mut models)?;
         let view0 = frame0.checked_view().map_err(StageError::from)?;
