@@ -178,7 +178,7 @@ impl CorrectionConfig {
     /// `pose_residual`, is checked. One function for every runner, so that the library
     /// and the pipeline check the same frames.
     pub fn wants(&self, since: u64, pose_residual: f64) -> bool {
-        (self.every > 0 && since > 0 && since % self.every as u64 == 0)
+        (self.every > 0 && since > 0 && since.is_multiple_of(self.every as u64))
             || self.on_residual.is_some_and(|r| pose_residual > r)
     }
 }
@@ -478,7 +478,11 @@ pub fn decide(config: &CorrectionConfig, obs: &Observation) -> Action {
     match &obs.outcome {
         Outcome::NoFace => Action::Gated,
         Outcome::Untrusted { .. } => Action::Gated,
-        Outcome::Fitted { fit_nme, .. } if !(*fit_nme <= config.max_fit_nme) => Action::Gated,
+        Outcome::Fitted { fit_nme, .. }
+            if !fit_nme.is_finite() || *fit_nme > config.max_fit_nme =>
+        {
+            Action::Gated
+        }
         Outcome::Fitted { disagreement, .. } if *disagreement > config.lost_above => Action::Lost,
         Outcome::Fitted { disagreement, .. } if *disagreement > config.reset_above => Action::Reset,
         Outcome::Fitted { disagreement, .. } if *disagreement > config.dead_band => Action::Blend,
