@@ -18,17 +18,27 @@
 //!    throughputs of three alternating runs each. The table shows the median traced run.
 //! 5. **Idle CPU**: every stage but the capture, ready and waiting for frame 0 for one
 //!    second (percent of one core).
+//! 6. **The library**: the tracker alone ([`Session`], what `facetrack track` runs) in a
+//!    loop over the same frames, decoded into memory first; every graph's throughput is
+//!    printed as a ratio to it (`"transport": "library"` in the JSON `graphs`).
+//! 7. **Waiting**: the seven-process graph once more with `waiting: (spin_us: 0)` (park
+//!    at once on the WaitSet), against the graph's own bounded spin-then-park.
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use serde::Serialize;
 
+use super::initialise::{initialise, InitSource};
+use super::session::{Session, SessionOptions};
 use super::{synth_scenario, AppError, SynthArgs};
+use crate::model::FaceModel;
 use crate::pipeline::bench_ipc::{run_bench, run_bench_cases, BenchCase, BenchRow};
 use crate::pipeline::launcher::{launch, LaunchOptions, LaunchReport};
 use crate::pipeline::profile::{Recorder, RunProfile};
 use crate::pipeline::{run_in_process, RunOptions};
+use crate::track::{Tracker, TrackerConfig};
+use crate::video::VideoReader;
 
 /// Options of [`run`].
 #[derive(Debug, Clone)]
@@ -64,6 +74,8 @@ pub struct GraphRow {
     pub fps: f64,
     /// Median over the State links of their hop latency p50, µs (between processes).
     pub state_hop_p50_us: Option<f64>,
+    /// Throughput as a ratio to the library row's (`None` for the library row).
+    pub vs_library: Option<f64>,
     /// Profiler calls per frame (between processes).
     #[serde(skip)]
     pub profile_calls_per_frame: f64,
@@ -182,6 +194,7 @@ fn ipc_row(graph: &str, r: &LaunchReport) -> GraphRow {
         e2e_p99_us: e2e.p99,
         fps: throughput(&r.profile),
         state_hop_p50_us: state_hop_p50(&r.profile),
+        vs_library: None,
         profile_calls_per_frame: r
             .profile
             .stages
@@ -195,19 +208,107 @@ fn ipc_row(graph: &str, r: &LaunchReport) -> GraphRow {
     }
 }
 
-/// The overrides that point `graph` at the sequence, preloaded, writing under `out`.
-fn sets(
-    root: &Path,
-    graph: &str,
-    video: &Path,
-    init: &Path,
-    out: &Path,
-) -> Result<Vec<String>, AppError> {
-    let path = root.join(graph);
-    let text =
-        std::fs::read_to_string(&path).map_err(|e| app_err(&path.display().to_string(), e))?;
-    let parsed = crate::graph::parse_syntax(&text, &path.display().to_string())
-        .map_err(|e| app_err(graph, e))?;
+/// The library row: the frames of `video` decoded into memory, the tracker trained on
+/// frame 0 from `init`, then [`Session::step`] on frames 1.. in a loop (what the graphs'
+/// stages do between them). Throughput: frames after the first over the loop's time.
+fn library_row(video: &Path, init: &Path) -> Result<GraphRow, AppError> {
+    let model = FaceModel::load_default(None)?;
+    let mut reader = VideoReader::open(video)?;
+    let mut frames = Vec::new();
+    while let Some(f) = reader.read_gray()? {
+        frames.push(f);
+    }
+    let first = frames
+        .first()
+        .ok_or_else(|| app_err(&video.display().to_string(), "the video has no frames"))?;
+    let view0 = first.view().map_err(|e| app_err("frame 0", e))?;
+    let started = initialise(
+        &InitSource::File(init.to_path_buf()),
+        &model,
+        &view0,
+        &video.display().to_string(),
+    )?;
+    let camera = started
+        .init
+        .camera
+        .unwrap_or_else(|| crate::model::Camera::for_image(first.width, first.height));
+    let config = TrackerConfig::default();
+    let tracker = Tracker::train(
+        &model,
+        &view0,
+        &started.init.state(),
+        &started.init.shape_units,
+        camera,
+        config.clone(),
+    )?;
+    let mut session = Session::new(&model, camera, config, SessionOptions::default());
+    session.start(&view0, Some(tracker))?;
+    let mut latencies = Vec::with_capacity(frames.len());
+    let t0 = std::time::Instant::now();
+    for f in &frames[1..] {
+        let t = std::time::Instant::now();
+        let view = f.view().map_err(|e| app_err("frame", e))?;
+        std::hint::black_box(session.step(&view, None)?);
+        latencies.push(t.elapsed().as_secs_f64() * 1e6);
+    }
+    let elapsed = t0.elapsed().as_secs_f64();
+    latencies.sort_by(f64::total_cmp);
+    let pct = |q: f64| {
+        latencies
+            .get(((latencies.len() as f64 - 1.0) * q).round() as usize)
+            .copied()
+            .unwrap_or(0.0)
+    };
+    Ok(GraphRow {
+        graph: "(library: Session::step)".into(),
+        transport: "library".into(),
+        processes: 1,
+        frames: frames.len() as u64,
+        hops_per_frame: 0.0,
+        e2e_p50_us: pct(0.5),
+        e2e_p99_us: pct(0.99),
+        fps: latencies.len() as f64 / elapsed.max(1e-9),
+        state_hop_p50_us: None,
+        vs_library: None,
+        profile_calls_per_frame: 0.0,
+    })
+}
+
+/// A copy of the graph `path` in `work` with `waiting: (spin_us: 0)`: every stage parks
+/// on the WaitSet at once.
+fn spin_zero_copy(path: &Path, work: &Path) -> Result<PathBuf, AppError> {
+    let what = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|e| app_err(&what, e))?;
+    if text.contains("waiting:") {
+        return Err(app_err(
+            &what,
+            "the graph sets `waiting` itself; the benchmark compares it with spin_us 0 and \
+             needs the default there",
+        ));
+    }
+    let edited = text.replacen(
+        "transport: Ipc,",
+        "transport: Ipc,\n    waiting: (spin_us: 0),",
+        1,
+    );
+    if edited == text {
+        return Err(app_err(
+            &what,
+            "no `transport: Ipc,` line to add `waiting` after",
+        ));
+    }
+    std::fs::create_dir_all(work).map_err(|e| app_err(&work.display().to_string(), e))?;
+    let out = work.join("pipeline-spin0.ron");
+    std::fs::write(&out, edited).map_err(|e| app_err(&out.display().to_string(), e))?;
+    Ok(out)
+}
+
+/// The overrides that point the graph `path` at the sequence, preloaded, writing under
+/// `out`.
+fn sets_of(path: &Path, video: &Path, init: &Path, out: &Path) -> Result<Vec<String>, AppError> {
+    let graph = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|e| app_err(&graph, e))?;
+    let parsed = crate::graph::parse_syntax(&text, &graph).map_err(|e| app_err(&graph, e))?;
     let mut v = Vec::new();
     for s in &parsed.stages {
         match s.kind.as_deref() {
@@ -280,30 +381,41 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
     // each (run-to-run noise on 2 cores is larger than the profiling cost), then fused.
     let mut plain = Vec::new();
     let mut traced = Vec::new();
+    let mut parked = Vec::new();
+    let spin0 = spin_zero_copy(&args.root.join("pipeline.ron"), &args.work)?;
+    let spin0_name = "pipeline.ron, spin_us 0";
     let runs = [
         ("pipeline.ron", false),
         ("pipeline.ron", true),
+        (spin0_name, true),
         ("pipeline.ron", false),
         ("pipeline.ron", true),
+        (spin0_name, true),
         ("pipeline.ron", false),
         ("pipeline.ron", true),
+        (spin0_name, true),
         ("pipelines/fused.ron", true),
     ];
     for (i, (graph, trace)) in runs.into_iter().enumerate() {
-        let tag = graph.trim_end_matches(".ron").replace('/', "-");
+        let tag = graph.trim_end_matches(".ron").replace(['/', ',', ' '], "-");
         let out = args.work.join(format!("{tag}-{i}"));
         eprintln!(
             "bench-pipeline: {graph} between processes{}",
             if trace { ", with trace events" } else { "" }
         );
+        let path = if graph == spin0_name {
+            spin0.clone()
+        } else {
+            args.root.join(graph)
+        };
         let opts = LaunchOptions {
-            sets: sets(&args.root, graph, &video, &init, &out)?,
+            sets: sets_of(&path, &video, &init, &out)?,
             profile_dir: trace.then(|| out.join("profile")),
             stage_dir: None,
             verbose: false,
             idle_probe: (i == 0).then(|| Duration::from_secs(1)),
         };
-        let r = launch(&args.root.join(graph), &opts).map_err(|e| app_err(graph, e))?;
+        let r = launch(&path, &opts).map_err(|e| app_err(graph, e))?;
         if !r.idle_cpu.is_empty() {
             idle_cpu_pct = r.idle_cpu.clone();
         }
@@ -311,6 +423,7 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
         match (graph, trace) {
             ("pipeline.ron", false) => plain.push(row),
             ("pipeline.ron", true) => traced.push(row),
+            (g, _) if g == spin0_name => parked.push(row),
             _ => graphs.push(row),
         }
     }
@@ -327,6 +440,10 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
     };
     let seven = median(&mut traced);
     let seven_untraced = median(&mut plain);
+    let seven_parked = median(&mut parked);
+    if let Some(s) = &seven_parked {
+        graphs.insert(0, s.clone());
+    }
     if let Some(s) = &seven {
         graphs.insert(0, s.clone());
     }
@@ -336,7 +453,7 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
         let out = args.work.join(format!("{tag}-threads"));
         let g = crate::graph::load_with_overrides(
             &args.root.join(graph),
-            &sets(&args.root, graph, &video, &init, &out)?,
+            &sets_of(&args.root.join(graph), &video, &init, &out)?,
         )
         .map_err(|e| app_err(graph, e))?;
         let r = run_in_process(&g, RunOptions::default()).map_err(|e| app_err(graph, e))?;
@@ -351,9 +468,16 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
             e2e_p99_us: r.latency_p99_us,
             fps: r.frames_in.saturating_sub(1) as f64 / r.track_s.max(1e-9),
             state_hop_p50_us: None,
+            vs_library: None,
             profile_calls_per_frame: 0.0,
         });
     }
+    eprintln!("bench-pipeline: the library (Session::step in a loop)");
+    let library = library_row(&video, &init)?;
+    for g in &mut graphs {
+        g.vs_library = (library.fps > 0.0).then(|| g.fps / library.fps);
+    }
+    graphs.insert(0, library);
     let hop_ratio = seven
         .as_ref()
         .and_then(|s| s.state_hop_p50_us)
@@ -424,7 +548,7 @@ pub fn format_table(r: &BenchPipelineReport) -> String {
     }
     s += "\ngraphs on a preloaded 720x576 synthetic stream (decode excluded)\n";
     s += &format!(
-        "{:<26} {:<11} {:>5} {:>7} {:>9} {:>11} {:>11} {:>8} {:>12}\n",
+        "{:<26} {:<11} {:>5} {:>7} {:>9} {:>11} {:>11} {:>8} {:>9} {:>12}\n",
         "graph",
         "transport",
         "procs",
@@ -433,11 +557,12 @@ pub fn format_table(r: &BenchPipelineReport) -> String {
         "e2e p50 µs",
         "e2e p99 µs",
         "fps",
+        "x library",
         "State hop µs"
     );
     for g in &r.graphs {
         s += &format!(
-            "{:<26} {:<11} {:>5} {:>7} {:>9.1} {:>11.0} {:>11.0} {:>8.0} {:>12}\n",
+            "{:<26} {:<11} {:>5} {:>7} {:>9.1} {:>11.0} {:>11.0} {:>8.0} {:>9} {:>12}\n",
             g.graph,
             g.transport,
             g.processes,
@@ -446,6 +571,9 @@ pub fn format_table(r: &BenchPipelineReport) -> String {
             g.e2e_p50_us,
             g.e2e_p99_us,
             g.fps,
+            g.vs_library
+                .map(|v| format!("{v:.2}x"))
+                .unwrap_or_else(|| "1.00x".into()),
             g.state_hop_p50_us
                 .map(|v| format!("{v:.1}"))
                 .unwrap_or_else(|| "-".into())

@@ -210,6 +210,12 @@ pub enum Problem {
         /// What is wrong.
         message: String,
     },
+    /// A waiting option out of range.
+    #[error("waiting: {message}")]
+    Waiting {
+        /// What is wrong.
+        message: String,
+    },
     /// A `--set` argument that is not `stage.param=value`.
     #[error("malformed override")]
     MalformedOverride,

@@ -103,6 +103,9 @@
 //!   that are otherwise derived from the graph ([`Limits`]).
 //! - `permissions` (default `User`): [`Permissions`], who may read the files, folders and
 //!   shared memory the run creates: `User` (0600/0700), `Group` or `All`.
+//! - `waiting` (optional): [`Waiting`], `(spin_us: 100)`: how long a stage process polls
+//!   for a patch or patch request before it parks on the WaitSet (0..=10000 µs; 0 parks
+//!   at once).
 //!
 //! # Use
 //!
@@ -154,6 +157,45 @@ pub struct Graph {
     /// Who may read the files and shared memory the run creates (default `User`).
     #[serde(default)]
     pub permissions: Permissions,
+    /// How a stage process waits for its next message (spin, then park).
+    #[serde(default)]
+    pub waiting: Waiting,
+}
+
+/// How a stage process waits, between processes, for a message due within microseconds
+/// (a patch after its request, in a CCA stage; the next request, in patch-warp): it polls
+/// the input for at most `spin_us` microseconds (yielding the core between polls), then
+/// parks on the iceoryx2 WaitSet until woken. A wake-up from the WaitSet costs 10–75 µs
+/// on a 2-core machine, a polled hop a few µs; 15 patch round trips make a frame.
+/// Waits that last about a frame period (the next state, a final state) park at once.
+/// `spin_us: 0` parks at once everywhere. The in-process transport's crossbeam channels
+/// spin briefly before parking by themselves and ignore this.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Waiting {
+    /// The longest a stage polls before it parks, µs (0..=10000, default
+    /// [`Waiting::DEFAULT_SPIN_US`]).
+    pub spin_us: u32,
+}
+
+impl Waiting {
+    /// The default spin, µs (measured with `facetrack bench-pipeline`, docs/pipeline.md).
+    pub const DEFAULT_SPIN_US: u32 = 100;
+    /// The longest spin allowed, µs.
+    pub const MAX_SPIN_US: u32 = 10_000;
+
+    /// The spin as a duration.
+    pub fn spin(&self) -> std::time::Duration {
+        std::time::Duration::from_micros(self.spin_us as u64)
+    }
+}
+
+impl Default for Waiting {
+    fn default() -> Self {
+        Waiting {
+            spin_us: Self::DEFAULT_SPIN_US,
+        }
+    }
 }
 
 /// Who may read what a run creates: output files, folders and shared memory (applied as

@@ -662,6 +662,31 @@ fn profiling_precision_out_of_range() {
 }
 
 #[test]
+fn waiting_spin_defaults_and_range() {
+    let ok = |text: &str| parse(text, "test.ron").expect("valid graph");
+    let g = ok(&edit(
+        "    profiling:",
+        "    waiting: (spin_us: 250),\n    profiling:",
+    ));
+    assert_eq!(g.graph.waiting.spin_us, 250);
+    assert_eq!(
+        ok(DEFAULT).graph.waiting.spin(),
+        std::time::Duration::from_micros(crate::graph::Waiting::DEFAULT_SPIN_US as u64)
+    );
+    let text = edit(
+        "    profiling:",
+        "    waiting: (spin_us: 20000),\n    profiling:",
+    );
+    let e = parse_err(&text);
+    check(
+        &e,
+        line_of(&text, "spin_us: 20000"),
+        "spin_us must be in 0..=10000, found 20000",
+        "polls before it parks",
+    );
+}
+
+#[test]
 fn limit_override_below_what_the_graph_needs() {
     let text = edit(
         "    profiling:",

@@ -196,6 +196,22 @@ pub fn validate(graph: Graph, text: &str, file: &str) -> Result<ValidGraph, Grap
         ));
     }
 
+    let spin = graph.waiting.spin_us;
+    if spin > crate::graph::Waiting::MAX_SPIN_US {
+        return Err(ctx.err(
+            ctx.loc.section_field("waiting", "spin_us"),
+            Problem::Waiting {
+                message: format!(
+                    "spin_us must be in 0..={}, found {spin}",
+                    crate::graph::Waiting::MAX_SPIN_US
+                ),
+            },
+            "spin_us is how long a stage polls before it parks (µs); a long spin takes a \
+             core from the other stages on a small machine, 100 is the default"
+                .into(),
+        ));
+    }
+
     let mut stages = Vec::with_capacity(graph.stages.len());
     let mut seen: HashSet<&str> = HashSet::new();
     for (i, stage) in graph.stages.iter().enumerate() {

@@ -1353,6 +1353,17 @@ impl FrameSubscriber {
         }
     }
 
+    /// Whether a frame is queued, without taking it or consuming its notification (a
+    /// look at the shared memory, for a bounded spin before parking).
+    pub fn has_samples(&self) -> Result<bool, IpcError> {
+        self.subscriber
+            .has_samples()
+            .map_err(|e| IpcError::Receive {
+                service: self.service.clone(),
+                reason: format!("{e:?}"),
+            })
+    }
+
     /// The newest valid queued frame, dropping older ones (`None` when none is queued).
     pub fn latest(&self) -> Result<Option<Frame>, IpcError> {
         let mut last = None;
@@ -1583,6 +1594,17 @@ impl<T: Message> Subscriber<T> {
                 }
             }
         }
+    }
+
+    /// Whether a message is queued, without taking it or consuming its notification (a
+    /// look at the shared memory, for a bounded spin before parking).
+    pub fn has_samples(&self) -> Result<bool, IpcError> {
+        self.subscriber
+            .has_samples()
+            .map_err(|e| IpcError::Receive {
+                service: self.service.clone(),
+                reason: format!("{e:?}"),
+            })
     }
 
     /// The newest queued message, dropping older ones.

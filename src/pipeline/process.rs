@@ -285,6 +285,7 @@ pub fn run_stage(args: &StageArgs, kinds: &[&str]) -> Result<StageProfile, Proce
             )?),
             _ => None,
         },
+        spin: graph.graph.waiting.spin(),
     };
     let t0 = monotonic_ns();
     let rec = match kind.as_str() {
@@ -390,6 +391,8 @@ struct Ctx<'a> {
     resend: RefCell<Vec<Rc<dyn Resend>>>,
     /// Busy or waiting, for the launcher's stall check.
     beat: Option<recovery::Beat>,
+    /// How long a wait polls before it parks (the graph's `waiting`).
+    spin: std::time::Duration,
 }
 
 /// An output whose last messages can be sent again after a peer restarted.
@@ -473,7 +476,27 @@ impl Ctx<'_> {
         waiter: &Waiter,
         what: &str,
     ) -> Result<Option<(I::Item, u64)>, ProcessError> {
-        next_with(input, waiter, what, self.beat.as_ref(), &|| {
+        next_with(
+            input,
+            waiter,
+            what,
+            self.beat.as_ref(),
+            std::time::Duration::ZERO,
+            &|| self.on_recovery(),
+        )
+    }
+
+    /// [`Ctx::next`] for an answer due within microseconds (a patch after its request):
+    /// polls for the graph's `waiting.spin_us` before it parks. The other waits (the next
+    /// frame's state, a final state) last about a frame period and park at once: a spin
+    /// there would only burn the core the working stage needs.
+    fn next_soon<I: Inbound>(
+        &self,
+        input: &I,
+        waiter: &Waiter,
+        what: &str,
+    ) -> Result<Option<(I::Item, u64)>, ProcessError> {
+        next_with(input, waiter, what, self.beat.as_ref(), self.spin, &|| {
             self.on_recovery()
         })
     }
@@ -743,6 +766,9 @@ pub trait Inbound {
     type Item;
     /// The next queued item, or `None`.
     fn take(&self) -> Result<Option<Self::Item>, IpcError>;
+    /// Whether an item is queued (a look at the shared memory: no system call, the
+    /// pending notification is left for [`Inbound::take`] to consume).
+    fn pending(&self) -> Result<bool, IpcError>;
 }
 
 impl<T: Message> Inbound for Subscriber<T> {
@@ -750,12 +776,40 @@ impl<T: Message> Inbound for Subscriber<T> {
     fn take(&self) -> Result<Option<T>, IpcError> {
         self.receive()
     }
+    fn pending(&self) -> Result<bool, IpcError> {
+        self.has_samples()
+    }
 }
 
 impl Inbound for FrameSubscriber {
     type Item = super::ipc::Frame;
     fn take(&self) -> Result<Option<super::ipc::Frame>, IpcError> {
         self.receive()
+    }
+    fn pending(&self) -> Result<bool, IpcError> {
+        self.has_samples()
+    }
+}
+
+/// The bounded spin of spin-then-park ([`crate::graph::Waiting`]): polls `ready` for at
+/// most `budget`, yielding the core between polls (never an unbounded busy-poll: on two
+/// cores the stage that will answer may need this one). `true`: something came.
+pub fn spin(
+    budget: std::time::Duration,
+    ready: impl Fn() -> Result<bool, IpcError>,
+) -> Result<bool, IpcError> {
+    if budget.is_zero() {
+        return Ok(false);
+    }
+    let t = std::time::Instant::now();
+    loop {
+        if ready()? {
+            return Ok(true);
+        }
+        if t.elapsed() >= budget {
+            return Ok(false);
+        }
+        std::thread::yield_now();
     }
 }
 
@@ -768,22 +822,39 @@ pub fn next<I: Inbound>(
     waiter: &Waiter,
     what: &str,
 ) -> Result<Option<(I::Item, u64)>, ProcessError> {
-    next_with(input, waiter, what, None, &|| Ok(()))
+    next_with(
+        input,
+        waiter,
+        what,
+        None,
+        std::time::Duration::ZERO,
+        &|| Ok(()),
+    )
 }
 
 /// [`next`], calling `on_recovery` when the waiter reports the run's recovery event.
-/// While it waits, `beat` says so.
+/// While it waits, `beat` says so. Before it parks it polls the input for `spin`
+/// ([`spin`]).
 fn next_with<I: Inbound>(
     input: &I,
     waiter: &Waiter,
     what: &str,
     beat: Option<&recovery::Beat>,
+    spin_for: std::time::Duration,
     on_recovery: &dyn Fn() -> Result<(), ProcessError>,
 ) -> Result<Option<(I::Item, u64)>, ProcessError> {
     let t = monotonic_ns();
+    let mut spun = false;
     loop {
         if let Some(v) = input.take()? {
             return Ok(Some((v, monotonic_ns().saturating_sub(t))));
+        }
+        // Spin once per call: after a wake-up that brought nothing, park again at once.
+        if !spun {
+            spun = true;
+            if spin(spin_for, || input.pending())? {
+                continue;
+            }
         }
         if let Some(b) = beat {
             b.idle()?;
@@ -1186,6 +1257,17 @@ fn patch_warp(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError
         if any {
             continue;
         }
+        let pending = || {
+            for (_, sub) in &requests {
+                if sub.pending()? {
+                    return Ok(true);
+                }
+            }
+            Ok(false)
+        };
+        if spin(ctx.spin, pending)? {
+            continue;
+        }
         if let Some(b) = &ctx.beat {
             b.idle()?;
         }
@@ -1438,7 +1520,7 @@ fn cca(ctx: &Ctx<'_>, mut rec: Recorder, fused: bool) -> Result<Recorder, Proces
                     .map_err(|e| StageError::Protocol(e.to_string()))?;
                 loop {
                     let got = ctx
-                        .next(patches, &w_patch, "a patch")
+                        .next_soon(patches, &w_patch, "a patch")
                         .map_err(|e| StageError::Protocol(e.to_string()))?;
                     let (p, _) = got.ok_or_else(|| {
                         StageError::Protocol("the run ended while a patch was expected".into())
