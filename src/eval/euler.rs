@@ -33,8 +33,8 @@
 //!
 //! Whether the Flock-of-Birds angles of the BU `.dat` files follow exactly this sign
 //! convention cannot be checked without the data: it is the reading of OpenFace's scripts,
-//! an assumption stated in the README. A sign flip would show in the Figure-2 plots as a
-//! mirrored curve.
+//! an assumption stated in docs/accuracy.md ("The paper's experiments"). A sign flip would
+//! show in the Figure-2 plots as a mirrored curve.
 
 use nalgebra::Matrix3;
 

@@ -94,7 +94,7 @@ impl Landmarker for crate::landmarks::ShapePredictor {
 
 /// When the landmark check runs and what its answer changes (see the module
 /// documentation). The defaults were measured on the sample clips and the synthetic
-/// scenarios (docs/tracking.md, "Drift correction").
+/// scenarios (docs/correction.md).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CorrectionConfig {

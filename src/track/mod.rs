@@ -126,7 +126,8 @@ impl Default for TrackerConfig {
     /// mouth (88x42, upper lip raiser, jaw drop, mouth stretch, lip corner depressor; 200
     /// samples); 5 iterations; α = 0.99; zero-mean/unit-variance patches.
     ///
-    /// Chosen on the synthetic scenarios (`examples/tune.rs`, numbers in the README):
+    /// Chosen on the synthetic scenarios (`examples/tune.rs`, numbers in docs/tracking.md
+    /// and docs/accuracy.md):
     /// training ranges ±6° rotations, ±0.12 tx/ty, ±4 % of tz, ±0.8 for the AUV parameters
     /// except ±0.4 for eyes closed, and ±0.4 for eyeball yaw; triangles seen at a cosine
     /// below 0.2 (back-facing or nearly edge-on) masked out of the residual and of the
