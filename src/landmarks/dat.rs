@@ -25,6 +25,23 @@ use std::path::Path;
 
 use super::{Cascade, LandmarkError, ShapePredictor, Split, Tree};
 
+/// 2^e, exactly: built from its bits where 2^e is a normal f64 (the same value as
+/// `2f64.powi(e)`, which is exact there too, at a fraction of the cost: 2.4 million
+/// floats are read from dlib's model), else `powi`.
+fn pow2(e: i32) -> f64 {
+    // Out of line: inlined, LLVM computes the `powi` for every float and only then picks.
+    #[cold]
+    #[inline(never)]
+    fn far(e: i32) -> f64 {
+        2f64.powi(e)
+    }
+    if (-1022..=1023).contains(&e) {
+        f64::from_bits(((e + 1023) as u64) << 52)
+    } else {
+        far(e)
+    }
+}
+
 /// Reading position in the file's bytes, with the file name for errors.
 struct Reader<'a> {
     bytes: &'a [u8],
@@ -106,7 +123,7 @@ impl<'a> Reader<'a> {
         let mantissa = self.signed(8, what)?;
         let exponent = self.signed(2, what)?;
         // Finite floats have exponents far from dlib's codes for inf/nan (32000..).
-        let v = (mantissa as f64) * 2f64.powi(exponent as i32);
+        let v = (mantissa as f64) * pow2(exponent as i32);
         let v = v as f32;
         if exponent >= 32000 || !v.is_finite() {
             return Err(self.corrupt(at, format!("{what}: a finite float")));
@@ -151,8 +168,69 @@ impl<'a> Reader<'a> {
                 format!("{what}: {nr} floats, more than the {left} bytes to the end of the file"),
             ));
         }
-        (0..nr).map(|_| self.float(what)).collect()
+        let mut out = Vec::with_capacity(nr as usize);
+        for _ in 0..nr {
+            // The fast decoder; on anything unexpected the checked one reads the same bytes
+            // again and says what is wrong.
+            let v = match float_fast(self.bytes, &mut self.pos) {
+                Some(v) => v,
+                None => self.float(what)?,
+            };
+            out.push(v);
+        }
+        Ok(out)
     }
+}
+
+/// The sign and magnitude of one integer at `*pos` of at most `max_bytes` bytes, moving
+/// `*pos` past it; `None` (and `*pos` unchanged) where [`Reader::int_parts`] would err.
+#[inline(always)]
+fn int_fast(bytes: &[u8], pos: &mut usize, max_bytes: usize) -> Option<(bool, u64)> {
+    let at = *pos;
+    let ctrl = *bytes.get(at)?;
+    let size = (ctrl & 0x0F) as usize;
+    if size == 0 || size > max_bytes || ctrl & 0x70 != 0 {
+        return None;
+    }
+    let body = bytes.get(at + 1..at + 1 + size)?;
+    let mag = body.iter().rev().fold(0u64, |v, &b| (v << 8) | b as u64);
+    *pos = at + 1 + size;
+    Some((ctrl & 0x80 != 0, mag))
+}
+
+/// A signed integer of at most `max_bytes` bytes ([`Reader::signed`]'s rules), or `None`.
+#[inline(always)]
+fn signed_fast(bytes: &[u8], pos: &mut usize, max_bytes: usize) -> Option<i64> {
+    let (negative, mag) = int_fast(bytes, pos, max_bytes)?;
+    let limit = 1u64 << (8 * max_bytes - 1);
+    if mag > limit || (!negative && mag == limit) {
+        return None;
+    }
+    Some(if negative {
+        (mag as i64).wrapping_neg()
+    } else {
+        mag as i64
+    })
+}
+
+/// One float as [`Reader::float`] reads it, without building an error: `None` (with
+/// `*pos` unchanged) on anything [`Reader::float`] refuses. 16 million floats make
+/// dlib's model; this is most of its load time.
+#[inline(always)]
+fn float_fast(bytes: &[u8], pos: &mut usize) -> Option<f32> {
+    let at = *pos;
+    if bytes.get(at).is_some_and(|b| b & 0x70 != 0) {
+        return None;
+    }
+    let parsed = signed_fast(bytes, pos, 8).and_then(|m| Some((m, signed_fast(bytes, pos, 2)?)));
+    let v = parsed.and_then(|(mantissa, exponent)| {
+        let v = ((mantissa as f64) * pow2(exponent as i32)) as f32;
+        (exponent < 32000 && v.is_finite()).then_some(v)
+    });
+    if v.is_none() {
+        *pos = at;
+    }
+    v
 }
 
 /// Parses the bytes of a shape predictor file (`path` names it in errors).
@@ -410,6 +488,13 @@ mod tests {
             Err(e @ LandmarkError::Corrupt { .. }) => e.to_string(),
             Err(e) => panic!("not a Corrupt error: {e}"),
             Ok(_) => panic!("parsed"),
+        }
+    }
+
+    #[test]
+    fn pow2_is_powi_bit_for_bit() {
+        for e in -1100..=1100 {
+            assert_eq!(pow2(e).to_bits(), 2f64.powi(e).to_bits(), "2^{e}");
         }
     }
 
