@@ -122,6 +122,8 @@ pub struct SessionOptions {
     /// with a landmarker ([`Session::with_landmarker`]) or checks given from outside
     /// ([`Session::submit_check`]).
     pub correction: Option<CorrectionConfig>,
+    /// Which frames without a face are searched.
+    pub search: SearchSchedule,
 }
 
 impl Default for SessionOptions {
@@ -130,7 +132,41 @@ impl Default for SessionOptions {
             health: HealthConfig::default(),
             reacquire: true,
             correction: None,
+            search: SearchSchedule::default(),
         }
+    }
+}
+
+/// Which frames without a followed face are searched for one. A search (the Haar face
+/// and eye cascades, upright and turned ±15°) costs 70–80 ms on a 640x360 frame here,
+/// a hundred times a tracked frame. Every frame is searched for the first `dense` frames
+/// of a stretch without a face — from the start, a loss or a shot cut; a cut starts a
+/// new stretch, so a face that comes with a cut is still searched for on the cut's own
+/// frame. After that, every `every`-th frame is: a face that comes into view without a
+/// cut is then found at most `every − 1` frames later than with a search on every frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SearchSchedule {
+    /// Frames searched one by one at the start of a stretch (≥ 1).
+    pub dense: u64,
+    /// Then every this many frames (1: every frame).
+    pub every: u64,
+}
+
+impl Default for SearchSchedule {
+    /// `dense` 5, `every` 3 (measured on the public clips, docs/speed.md).
+    fn default() -> Self {
+        Self { dense: 5, every: 3 }
+    }
+}
+
+impl SearchSchedule {
+    /// Searching every frame (the schedule before 2026-12-17).
+    pub const EVERY_FRAME: Self = Self { dense: 1, every: 1 };
+
+    /// Whether the frame `k` frames into a stretch without a face (0: its first) is
+    /// searched.
+    pub fn searches(&self, k: u64) -> bool {
+        k < self.dense || (k - self.dense) % self.every.max(1) == self.every.max(1) - 1
     }
 }
 
@@ -188,6 +224,8 @@ pub struct Session {
     train_s: f64,
     epoch: u32,
     correction: Option<Correction>,
+    /// The first frame of the current stretch without a face ([`SearchSchedule`]).
+    search_from: u64,
 }
 
 /// The part of a [`Session`] that a process taking it over needs besides its tracker
@@ -202,6 +240,8 @@ pub struct SessionSnapshot {
     pub acquired: bool,
     /// Whether a face is followed.
     pub tracking: bool,
+    /// The first frame of the stretch without a face ([`SearchSchedule`]).
+    pub search_from: u64,
     /// The cut detector's last frame.
     pub cut: Option<CutSnapshot>,
 }
@@ -254,6 +294,7 @@ impl Session {
             frames: 0,
             train_s: 0.0,
             epoch: 0,
+            search_from: 0,
         }
     }
 
@@ -344,6 +385,7 @@ impl Session {
                 mean_abs_diff: cut.mean_abs_diff,
                 hist_distance: cut.hist_distance,
             });
+            self.search_from = seq;
             if self.tracker.take().is_some() {
                 self.lose(seq, LossReason::Cut(cut));
             }
@@ -593,6 +635,7 @@ impl Session {
             epoch: self.epoch,
             acquired: self.acquired,
             tracking: self.tracker.is_some(),
+            search_from: self.search_from,
             cut: self.cuts.snapshot(),
         }
     }
@@ -615,6 +658,7 @@ impl Session {
         self.frames = snap.frames;
         self.epoch = snap.epoch;
         self.acquired = snap.acquired;
+        self.search_from = snap.search_from;
         self.tracker = tracker;
         self.cuts.restore(snap.cut);
         Ok(())
@@ -654,6 +698,7 @@ impl Session {
 
     fn lose(&mut self, frame: u64, reason: LossReason) {
         tracing::info!(frame, %reason, "track lost");
+        self.search_from = frame;
         self.events.push(Event::Lost {
             frame,
             reason: reason.to_string(),
@@ -664,6 +709,13 @@ impl Session {
     fn search(&mut self, seq: u64, frame: &FrameView<'_>) -> Result<FrameOutcome, AppError> {
         let n_sfi = self.config.sfis.len();
         if !self.opts.reacquire {
+            return Ok(FrameOutcome::lost(n_sfi));
+        }
+        if !self
+            .opts
+            .search
+            .searches(seq.saturating_sub(self.search_from))
+        {
             return Ok(FrameOutcome::lost(n_sfi));
         }
         if self.detector.is_none() {
@@ -726,5 +778,32 @@ impl Session {
             residuals: vec![0.0; n_sfi],
             pts,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::SearchSchedule;
+
+    #[test]
+    fn the_search_schedule_is_dense_then_every_nth() {
+        let searched = |s: SearchSchedule| (0..14).filter(|&k| s.searches(k)).collect::<Vec<_>>();
+        assert_eq!(
+            searched(SearchSchedule::default()),
+            vec![0, 1, 2, 3, 4, 7, 10, 13]
+        );
+        assert_eq!(
+            searched(SearchSchedule { dense: 2, every: 2 }),
+            vec![0, 1, 3, 5, 7, 9, 11, 13]
+        );
+        assert_eq!(
+            searched(SearchSchedule::EVERY_FRAME),
+            (0..14).collect::<Vec<_>>()
+        );
+        // `every: 0` is read as 1, never a division by zero.
+        assert_eq!(
+            searched(SearchSchedule { dense: 1, every: 0 }),
+            (0..14).collect::<Vec<_>>()
+        );
     }
 }

@@ -491,7 +491,7 @@ impl ReferenceCheckpoint {
             + 2 * patches
             + 4
             + finals * (state + 8 * N_VERTICES)
-            + (8 + 4 + 3)
+            + (8 + 4 + 3 + 8)
             + (4 + 4 + 4 + thumb + 8 * 32)
     }
 
@@ -515,6 +515,7 @@ impl ReferenceCheckpoint {
         e.u32(s.epoch);
         e.u8(s.acquired as u8);
         e.u8(s.tracking as u8);
+        e.u64(s.search_from);
         e.u8(s.cut.is_some() as u8);
         if let Some(c) = &s.cut {
             e.u32(c.size.0 as u32);
@@ -584,6 +585,7 @@ impl ReferenceCheckpoint {
         };
         let acquired = flag(d.u8())?;
         let tracking = flag(d.u8())?;
+        let search_from = d.u64().ok_or_else(short)?;
         let cut = if flag(d.u8())? {
             let w = d.u32().ok_or_else(short)? as usize;
             let h = d.u32().ok_or_else(short)? as usize;
@@ -621,6 +623,7 @@ impl ReferenceCheckpoint {
                 epoch,
                 acquired,
                 tracking,
+                search_from,
                 cut,
             },
         })
@@ -688,6 +691,7 @@ mod tests {
                 epoch: 3,
                 acquired: true,
                 tracking: true,
+                search_from: 17,
                 cut: Some(CutSnapshot {
                     size: (4, 2),
                     thumb: vec![1, 2, 3, 4, 5, 6, 7, 8],
