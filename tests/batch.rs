@@ -6,7 +6,7 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use common::{bin, root, run_err, run_ok, tmp, track_cmd};
+use common::{bin, root, run_err, run_ok, synth_then_track, tmp};
 use serde_json::Value;
 
 /// Two synthetic clips (both `video.avi`, so their stems collide) and a corrupt file,
@@ -22,28 +22,9 @@ fn fixture(name: &str) -> Fixture {
     let dir = tmp(name);
     let mut clips = Vec::new();
     let mut text = String::from("# two clips and a corrupt file\n\n");
-    for (sub, seed) in [("a", "1"), ("b", "2")] {
-        let syn = dir.join(sub);
-        run_ok(
-            bin()
-                .args([
-                    "synth",
-                    "--scenario",
-                    "talk",
-                    "--frames",
-                    "40",
-                    "--seed",
-                    seed,
-                ])
-                .arg("--out")
-                .arg(&syn),
-        );
+    for (sub, seed) in [("a", 1), ("b", 2)] {
         let trk = dir.join(format!("track-{sub}"));
-        run_ok(&mut track_cmd(
-            &syn.join("video.avi"),
-            &syn.join("init.ron"),
-            &trk,
-        ));
+        synth_then_track(&dir.join(sub), &trk, 40, Some(seed));
         text += &format!("{sub}/video.avi init={sub}/init.ron\n");
         clips.push((
             format!("{sub}/video.avi"),

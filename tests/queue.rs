@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{bin, run_err, run_ok, tmp, track_cmd};
+use common::{bin, run_err, run_ok, synth_then_track, tmp};
 
 /// A nats-server of this test, killed when dropped.
 struct Nats {
@@ -88,20 +88,8 @@ fn worker(url: &str, out: &Path, idle: &str) -> Command {
 
 /// A clip of `frames` frames in `dir/sub` and `track`'s states.csv of it.
 fn clip(dir: &Path, sub: &str, frames: usize) -> (PathBuf, Vec<u8>) {
-    let syn = dir.join(sub);
-    run_ok(
-        bin()
-            .args(["synth", "--scenario", "talk", "--frames"])
-            .arg(frames.to_string())
-            .arg("--out")
-            .arg(&syn),
-    );
-    let trk = dir.join(format!("track-{sub}"));
-    run_ok(&mut track_cmd(
-        &syn.join("video.avi"),
-        &syn.join("init.ron"),
-        &trk,
-    ));
+    let (syn, trk) = (dir.join(sub), dir.join(format!("track-{sub}")));
+    synth_then_track(&syn, &trk, frames, None);
     (syn, std::fs::read(trk.join("states.csv")).unwrap())
 }
 

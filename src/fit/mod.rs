@@ -164,6 +164,30 @@ struct Problem<'a> {
     anim: Vec<usize>,
 }
 
+impl<'a> Problem<'a> {
+    /// The problem of fitting `pts`, its residuals normalised at the depth of `start`
+    /// (pixels per percent of the face width there); the parameters not fitted keep
+    /// their value in `base`.
+    fn new(
+        (model, pts, camera, opts): (&'a FaceModel, &'a [[f64; 2]], &'a Camera, &'a FitOptions),
+        start: &State,
+        base: State,
+        fixed_shape: Option<Vec<nalgebra::Vector3<f64>>>,
+        anim: Vec<usize>,
+    ) -> Self {
+        Problem {
+            model,
+            pts,
+            camera,
+            opts,
+            px_per_pct: camera.focal / start[5] * model.face_width() / 100.0,
+            base,
+            fixed_shape,
+            anim,
+        }
+    }
+}
+
 impl Problem<'_> {
     /// Parameter layout: pose (6), then shape (14) if fitted, then the animation
     /// parameters of `anim`.
@@ -349,20 +373,12 @@ pub fn fit_landmarks(
 ) -> Result<Fit, FitError> {
     check_input(pts, camera)?;
     let b0 = initial_pose(model, pts, camera)?;
-    let prob = Problem {
-        model,
-        pts,
-        camera,
-        opts,
-        px_per_pct: camera.focal / b0[5] * model.face_width() / 100.0,
-        base: [0.0; N_STATE],
-        fixed_shape: None,
-        anim: if opts.fit_animation {
-            (0..N_ANIM).collect()
-        } else {
-            Vec::new()
-        },
+    let anim = if opts.fit_animation {
+        (0..N_ANIM).collect()
+    } else {
+        Vec::new()
     };
+    let prob = Problem::new((model, pts, camera, opts), &b0, [0.0; N_STATE], None, anim);
     let n = N_POSE + prob.n_shape() + prob.anim.len();
     let mut p = vec![0.0; n];
     p[..N_POSE].copy_from_slice(&b0[..N_POSE]);
@@ -400,16 +416,13 @@ pub fn fit_to_state(
             "the start state is not finite or lies behind the camera",
         ));
     }
-    let prob = Problem {
-        model,
-        pts,
-        camera,
-        opts,
-        px_per_pct: camera.focal / start[5] * model.face_width() / 100.0,
-        base: *start,
-        fixed_shape: Some(model.shape(shape_units)),
-        anim: anim.iter().copied().filter(|&a| a < N_ANIM).collect(),
-    };
+    let prob = Problem::new(
+        (model, pts, camera, opts),
+        start,
+        *start,
+        Some(model.shape(shape_units)),
+        anim.iter().copied().filter(|&a| a < N_ANIM).collect(),
+    );
     let mut p: Vec<f64> = start[..N_POSE].to_vec();
     p.extend(prob.anim.iter().map(|&a| start[N_POSE + a]));
     let n = p.len();

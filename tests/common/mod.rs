@@ -77,25 +77,34 @@ pub fn reference() -> &'static Reference {
 /// the library tracker's states on it.
 pub fn talk_reference(frames: usize, name: &str) -> Reference {
     let d = tmp(name);
-    let syn = d.join("syn");
-    run_ok(
-        bin()
-            .args(["synth", "--scenario", "talk", "--frames"])
-            .arg(frames.to_string())
-            .arg("--out")
-            .arg(&syn),
-    );
-    let trk = d.join("trk");
-    run_ok(&mut track_cmd(
-        &syn.join("video.avi"),
-        &syn.join("init.ron"),
-        &trk,
-    ));
+    let (syn, trk) = (d.join("syn"), d.join("trk"));
+    synth_then_track(&syn, &trk, frames, None);
     Reference {
         video: syn.join("video.avi"),
         init: syn.join("init.ron"),
         states: read_states(&trk.join("states.csv")).unwrap(),
     }
+}
+
+/// `facetrack synth --scenario talk` of `frames` frames (with `seed`, else the synth's
+/// default) into `syn`, then `facetrack track` of its video from its init file into
+/// `trk` (whose states.csv is the library's answer).
+pub fn synth_then_track(syn: &Path, trk: &Path, frames: usize, seed: Option<u64>) {
+    let mut synth = bin();
+    synth
+        .args(["synth", "--scenario", "talk", "--frames"])
+        .arg(frames.to_string())
+        .arg("--out")
+        .arg(syn);
+    if let Some(seed) = seed {
+        synth.arg("--seed").arg(seed.to_string());
+    }
+    run_ok(&mut synth);
+    run_ok(&mut track_cmd(
+        &syn.join("video.avi"),
+        &syn.join("init.ron"),
+        trk,
+    ));
 }
 
 /// Largest |Δ| over every parameter and residual of every frame; asserts the rows
