@@ -57,7 +57,9 @@ enum Cmd {
         #[arg(long)]
         overlay: Option<PathBuf>,
         /// Do not look for the face again after a loss or a shot cut (every later frame
-        /// is `lost`); by default detection runs on every frame without a tracked face.
+        /// is `lost`); by default the frames without a tracked face are searched: every
+        /// frame for the first 5 of a stretch without a face, then every 3rd (a cut
+        /// starts a stretch).
         #[arg(long)]
         no_reacquire: bool,
         /// Ground truth (a gt.csv, e.g. from `facetrack synth`) drawn beside the estimate

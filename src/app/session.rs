@@ -17,8 +17,10 @@
 //!    first acquisition) or `reacquired`. No face: the frame is `lost`, with a non-finite
 //!    state (no estimate).
 //!
-//! Detection runs on every frame without a tracker, so a face that appears is acquired
-//! on its first frame the detector finds it in. Every frame gets exactly one
+//! Detection runs on the frames without a tracker that the [`SearchSchedule`] names:
+//! every frame for the first few of a stretch without a face (from the start, a loss or
+//! a shot cut), then every few frames, so a face that appears is acquired on the first
+//! searched frame the detector finds it in. Every frame gets exactly one
 //! [`FrameOutcome`], and every change of track an [`Event`].
 //!
 //! With a drift correction ([`SessionOptions::correction`] and a landmarker,

@@ -339,8 +339,8 @@ impl Default for DetectOptions {
 }
 
 impl DetectOptions {
-    /// The search of the re-acquisition after a loss, run on every frame until a face is
-    /// found: a coarser image (longer side 480), upright and ±15°, one pass, both eyes
+    /// The search of the re-acquisition after a loss, run on the frames the session's
+    /// search schedule names until a face is found: a coarser image (longer side 480), upright and ±15°, one pass, both eyes
     /// required.
     pub fn reacquire() -> Self {
         Self {
