@@ -42,7 +42,6 @@
 use std::fmt::Write as _;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::str::FromStr;
 
 use crate::model::{ANIM_NAMES, N_ANIM, N_STATE, N_VERTICES};
 
@@ -69,71 +68,7 @@ const PIXEL_DECIMALS: usize = 4;
 /// Longest field value quoted in an error message, in characters.
 const MAX_QUOTED: usize = 40;
 
-/// Tracking status of one frame.
-///
-/// In the file and in serde formats it is the lowercase word: `init`, `tracked`, `lost`,
-/// `reacquired`, `gt`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Status {
-    /// First frame, where the model was initialised (frame 0).
-    Init,
-    /// Tracked from the previous frame.
-    Tracked,
-    /// Tracking failed on this frame.
-    Lost,
-    /// Tracking was found again after being lost.
-    Reacquired,
-    /// Ground-truth row (`gt.csv`).
-    Gt,
-}
-
-impl Status {
-    /// Every status, in declaration order.
-    pub const ALL: [Status; 5] = [
-        Status::Init,
-        Status::Tracked,
-        Status::Lost,
-        Status::Reacquired,
-        Status::Gt,
-    ];
-
-    /// The word written in the `status` column.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Status::Init => "init",
-            Status::Tracked => "tracked",
-            Status::Lost => "lost",
-            Status::Reacquired => "reacquired",
-            Status::Gt => "gt",
-        }
-    }
-}
-
-impl std::fmt::Display for Status {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-/// Error of [`Status::from_str`]: the word is not a known status.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("unknown status `{0}`: expected {STATUS_EXPECTED}")]
-pub struct ParseStatusError(pub String);
-
-const STATUS_EXPECTED: &str = "one of `init`, `tracked`, `lost`, `reacquired`, `gt`";
-
-impl FromStr for Status {
-    type Err = ParseStatusError;
-
-    /// Parses the exact lowercase word (`tracked`, not `Tracked`).
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Status::ALL
-            .into_iter()
-            .find(|st| st.as_str() == s)
-            .ok_or_else(|| ParseStatusError(s.to_owned()))
-    }
-}
+pub use crate::track::status::{ParseStatusError, Status, STATUS_EXPECTED};
 
 /// One line of `states.csv` / `gt.csv`: the model state of one frame.
 #[derive(Debug, Clone, PartialEq)]

@@ -893,29 +893,10 @@ impl PixelFormat {
     }
 }
 
-/// The iceoryx2 user header of every frame sample. Written by [`FramePublisher`], checked
-/// by every receiver ([`validate_frame`]): never trusted.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-#[repr(C)]
-#[type_name("facetrack::pipeline::ipc::FrameHeader")]
-pub struct FrameHeader {
-    /// The run that produced the frame.
-    pub run_id: u64,
-    /// Sequence number per publisher, from 0.
-    pub seq: u64,
-    /// Capture time, `CLOCK_MONOTONIC` nanoseconds ([`monotonic_ns`]).
-    pub t_capture_ns: u64,
-    /// Width in pixels.
-    pub width: u32,
-    /// Height in pixels.
-    pub height: u32,
-    /// Bytes from one row to the next.
-    pub stride: u32,
-    /// [`PixelFormat`] code.
-    pub format: u32,
-    /// Payload bytes (must equal the sample's slice length).
-    pub payload_len: u64,
-}
+/// The iceoryx2 user header of every frame sample ([`super::messages::FrameHeader`]).
+/// Written by [`FramePublisher`], checked by every receiver ([`validate_frame`]): never
+/// trusted.
+pub use super::messages::FrameHeader;
 
 /// Why a received frame was rejected (or an outgoing one refused).
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]

@@ -188,9 +188,32 @@ pub fn format_from_code(c: u32) -> Option<PixelFormat> {
     }
 }
 
-/// Header of one frame (graph type `Frame`): the iceoryx2 user header of a frame sample,
-/// shared with the in-process transport (defined in [`crate::pipeline::ipc`]).
-pub use crate::pipeline::ipc::FrameHeader;
+/// Header of one frame (graph type `Frame`): the iceoryx2 user header of a frame sample
+/// (written by [`crate::pipeline::ipc::FramePublisher`], checked by every receiver with
+/// [`crate::pipeline::ipc::validate_frame`]: never trusted), shared with the in-process
+/// transport. The type name stays the one it had in `ipc`, so that the services' type
+/// check is unchanged.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("facetrack::pipeline::ipc::FrameHeader")]
+pub struct FrameHeader {
+    /// The run that produced the frame.
+    pub run_id: u64,
+    /// Sequence number per publisher, from 0.
+    pub seq: u64,
+    /// Capture time, `CLOCK_MONOTONIC` nanoseconds ([`monotonic_ns`]).
+    pub t_capture_ns: u64,
+    /// Width in pixels.
+    pub width: u32,
+    /// Height in pixels.
+    pub height: u32,
+    /// Bytes from one row to the next.
+    pub stride: u32,
+    /// Pixel format code ([`FORMAT_GRAY8`], [`FORMAT_BGR8`]).
+    pub format: u32,
+    /// Payload bytes (must equal the sample's slice length).
+    pub payload_len: u64,
+}
 
 /// Checks a frame header against the `payload_len` bytes that actually arrived: known
 /// format, sides in `1..=MAX_FRAME_SIDE`, stride at least one row, the header's

@@ -365,7 +365,7 @@ impl CutDetector {
 mod tests {
     use super::*;
     use crate::frame::{Frame, PixelFormat};
-    use crate::io::states_csv::Status;
+    use crate::track::Status;
 
     fn result(state: State, residuals: Vec<f64>, outside: usize) -> TrackResult {
         TrackResult {

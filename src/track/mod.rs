@@ -13,6 +13,7 @@
 pub mod correct;
 pub mod health;
 pub mod lids;
+pub mod status;
 pub mod store;
 
 use nalgebra::{DMatrix, Vector3};
@@ -21,9 +22,9 @@ use thiserror::Error;
 
 use crate::cca::{self, CcaError, CcaOptions, LinearMap};
 use crate::frame::FrameView;
-use crate::io::states_csv::Status;
 use crate::model::{Camera, FaceModel, State, N_ANIM, N_POSE, N_STATE, N_VERTICES};
 use crate::warp::{Normalisation, SfiSpec, Template, WarpError};
+pub use status::Status;
 
 /// Errors of the tracker.
 #[derive(Debug, Error)]
