@@ -291,7 +291,9 @@ fn validate_stage(
                         kind: kind_name.clone(),
                     },
                     format!(
-                        "valid kinds: {}; or run a program with `exec: \"path\"` and `ports`",
+                        "valid kinds: {}; a kind of your own is registered by the program that \
+                         defines it (facetrack::pipeline::stage::register), which then runs the \
+                         graph; or run a program with `exec: \"path\"` and `ports`",
                         catalogue::kind_names()
                     ),
                 ));

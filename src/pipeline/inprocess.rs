@@ -196,7 +196,7 @@ impl RunReport {
 
 /// What travels on an in-process channel.
 #[derive(Debug, Clone)]
-enum Msg {
+pub(super) enum Msg {
     Frame(FrameRef),
     State(StateMsg),
     Request { sfi: usize, state: StateMsg },
@@ -224,13 +224,18 @@ struct Out {
 
 /// The ports of one stage thread.
 #[derive(Debug, Default)]
-struct Ports {
-    stage: String,
+pub(super) struct Ports {
+    pub(super) stage: String,
     inputs: HashMap<String, Receiver<Msg>>,
     outputs: HashMap<String, Vec<Out>>,
 }
 
 impl Ports {
+    /// The receiving end of input `port`, if linked (taken: once).
+    pub(super) fn take_receiver(&mut self, port: &str) -> Option<Receiver<Msg>> {
+        self.inputs.remove(port)
+    }
+
     fn input(&mut self, port: &str) -> Option<Inbox> {
         self.inputs.remove(port).map(|rx| Inbox {
             stage: self.stage.clone(),
@@ -243,7 +248,7 @@ impl Ports {
     }
 
     /// Sends to every link of `port` (SFI-tagged messages only to their SFI's stage).
-    fn send(&self, port: &str, msg: Msg) -> Result<(), PipelineError> {
+    pub(super) fn send(&self, port: &str, msg: Msg) -> Result<(), PipelineError> {
         let sfi = msg.sfi();
         for o in self.outputs.get(port).map(Vec::as_slice).unwrap_or(&[]) {
             if sfi.is_some() && o.target_sfi.is_some() && sfi != o.target_sfi {
@@ -363,7 +368,7 @@ fn recv_keeping_frames(
 
 /// Counts and service times kept by a stage thread.
 #[derive(Debug, Default)]
-struct Stats {
+pub(super) struct Stats {
     messages: u64,
     service: Vec<Duration>,
     latencies: Vec<u64>,
@@ -372,7 +377,7 @@ struct Stats {
 }
 
 impl Stats {
-    fn record(&mut self, since: Instant) {
+    pub(super) fn record(&mut self, since: Instant) {
         self.messages += 1;
         self.service.push(since.elapsed());
     }
@@ -405,7 +410,7 @@ pub(crate) fn str_param<'a>(params: &'a BTreeMap<String, Value>, name: &str) -> 
 }
 
 /// The body of one stage thread.
-type Body = Box<dyn FnOnce(Ports) -> Result<Stats, PipelineError> + Send>;
+pub(super) type Body = Box<dyn FnOnce(Ports) -> Result<Stats, PipelineError> + Send>;
 
 /// With `done` linked, the capture keeps at most `window` frames ahead of the final
 /// states coming back, as between processes (a decoded frame waits for room; a
@@ -1089,6 +1094,33 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
             run_id,
         };
         bodies[*i] = Some(cca_body(stage, fused, follow, window));
+    }
+    // Stages of the kinds the running program registered, over the stage runtime.
+    for (i, s) in graph.stages.iter().enumerate() {
+        let StageSource::Kind(spec) = &s.source else {
+            continue;
+        };
+        let sctx = super::stage::StageContext::of(graph, s, run_id, 0);
+        if let Some(built) = super::stage::build_registered(s, &sctx) {
+            let built = built.map_err(stage_err(&s.name))?;
+            // Frame 0 was read here, before the capture thread: hand it over first.
+            let from_capture: Vec<&'static str> = spec
+                .ports
+                .iter()
+                .filter(|p| p.direction == crate::graph::Direction::In)
+                .filter(|p| {
+                    graph
+                        .links_to(&s.name, p.name)
+                        .any(|l| l.from.stage == cap_stage.name && l.from.port == "frames")
+                })
+                .map(|p| p.name)
+                .collect();
+            bodies[i] = Some(super::host::thread_body(
+                spec,
+                built,
+                Some((frame0.clone(), from_capture)),
+            ));
+        }
     }
     if let Some(pws) = by_kind.get("patch-warp") {
         for &i in pws {

@@ -276,7 +276,7 @@ fn reader<R: std::io::Read + Send + 'static>(
 }
 
 /// The executable of stage `index`: the built-in kind's next to facetrack (or in
-/// `stage_dir`), or the graph's `exec` program.
+/// `stage_dir`), this program for a kind it registered, or the graph's `exec` program.
 fn stage_program(
     graph: &ValidGraph,
     index: usize,
@@ -284,6 +284,15 @@ fn stage_program(
 ) -> Result<PathBuf, LaunchError> {
     let s = &graph.stages[index];
     Ok(match &s.source {
+        // A kind the running program registered runs in this program itself
+        // (`process::serve_registered`).
+        StageSource::Kind(k) if !crate::graph::catalogue::is_builtin(k.name) => {
+            std::env::current_exe().map_err(|e| LaunchError::Spawn {
+                stage: s.name.clone(),
+                path: PathBuf::from("(this program)"),
+                source: e,
+            })?
+        }
         StageSource::Kind(k) => {
             let p = stage_executable(stage_dir, k.name);
             if !p.is_file() {
@@ -354,6 +363,10 @@ fn stage_command(
     if restarting.restart > 0 {
         cmd.env(recovery::RESTART_ENV, restarting.restart.to_string())
             .env(recovery::RESUME_ENV, restarting.resume_frame.to_string());
+    }
+    // The kinds this program registered: every stage process validates the same graph.
+    if let Some(kinds) = crate::graph::catalogue::export_registered() {
+        cmd.env(crate::graph::catalogue::KINDS_ENV, kinds);
     }
     cmd.env("FACETRACK_RUN_ID", run.to_string())
         .env("FACETRACK_STAGE", &s.name)

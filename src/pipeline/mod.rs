@@ -7,6 +7,9 @@
 //!   the validation that never trusts a size written in a header.
 //! - [`stages`]: the stage logic as plain structs, independent of the transport, thin
 //!   over the tracker ([`crate::track::Tracker`]).
+//! - [`stage`]: the [`stage::Stage`] trait: a stage kind written once, registered by the
+//!   program that defines it ([`stage::register`]), and hosted by the runtime over either
+//!   transport (`host`: a process over iceoryx2, a thread over crossbeam channels).
 //! - [`inprocess`]: [`run_in_process`], one thread per stage over bounded crossbeam
 //!   channels.
 //! - [`ipc`]: the iceoryx2 0.10 shared-memory transport (run-id namespaced services,
@@ -28,6 +31,7 @@
 //! compares them). Frame 0 trains every SFI and is written as the `init` row.
 
 pub mod bench_ipc;
+mod host;
 pub mod inprocess;
 pub mod ipc;
 pub mod launcher;
@@ -35,6 +39,7 @@ pub mod messages;
 pub mod process;
 pub mod profile;
 pub mod recovery;
+pub mod stage;
 pub mod stages;
 
 pub use inprocess::{run_in_process, PipelineError, RunOptions, RunReport, StageReport};

@@ -207,6 +207,18 @@ pub fn stage_main(kinds: &[&str]) -> ExitCode {
     }
 }
 
+/// The main of a program that registered its own stage kinds
+/// ([`super::stage::register`]): when the launcher started this program as one of its
+/// stages (`FACETRACK_STAGE` is set), runs that stage ([`stage_main`] over the registered
+/// kinds) and returns its exit code; otherwise `None`, and the program goes on as itself
+/// (typically launching a graph with [`super::launcher::launch`], which starts this same
+/// program for every stage of a registered kind).
+pub fn serve_registered() -> Option<ExitCode> {
+    std::env::var_os("FACETRACK_STAGE")?;
+    let kinds = super::stage::registered_kinds();
+    Some(stage_main(&kinds))
+}
+
 /// iceoryx2 logs errors only (its warning that no config file was loaded is expected),
 /// unless `IOX2_LOG_LEVEL` says otherwise.
 pub fn quiet_iceoryx2() {
@@ -234,6 +246,7 @@ pub fn service_config(graph: &ValidGraph, stage: &str, port: &str) -> ServiceCon
 
 /// Runs stage `args.stage` of the graph until the run ends; returns its profile.
 pub fn run_stage(args: &StageArgs, kinds: &[&str]) -> Result<StageProfile, ProcessError> {
+    crate::graph::catalogue::register_from_env().map_err(ProcessError::Args)?;
     let graph = crate::graph::load_with_overrides(&args.graph, &args.sets)?;
     graph.graph.permissions.apply();
     let stage = graph
@@ -294,6 +307,12 @@ pub fn run_stage(args: &StageArgs, kinds: &[&str]) -> Result<StageProfile, Proce
         "reference-update" => reference_update(&ctx, rec)?,
         "sink" => sink(&ctx, rec)?,
         k if sfi_of_kind(k).is_some() => cca(&ctx, rec, k.ends_with("-fused"))?,
+        k if super::stage::is_registered(k) => {
+            let sctx = super::stage::StageContext::of(&graph, &stage, args.run.0, ctx.restart);
+            let built = super::stage::build_registered(&stage, &sctx)
+                .ok_or_else(|| ProcessError::Args(format!("kind `{k}` is not registered")))??;
+            super::host::serve_ipc(&ctx, rec, built)?
+        }
         other => {
             return Err(ProcessError::Args(format!(
                 "no built-in process for kind `{other}`"
@@ -320,6 +339,7 @@ impl CustomStage {
     pub fn start() -> Result<Self, ProcessError> {
         quiet_iceoryx2();
         let args = StageArgs::parse(std::env::args().skip(1))?;
+        crate::graph::catalogue::register_from_env().map_err(ProcessError::Args)?;
         let graph = crate::graph::load_with_overrides(&args.graph, &args.sets)?;
         if graph.stage(&args.stage).is_none() {
             return Err(ProcessError::Args(format!(
@@ -378,15 +398,15 @@ impl Frame0Person {
 }
 
 /// What every stage body needs.
-struct Ctx<'a> {
-    graph: &'a ValidGraph,
-    stage: &'a ValidStage,
-    node: &'a IpcNode,
-    run: RunId,
+pub(super) struct Ctx<'a> {
+    pub(super) graph: &'a ValidGraph,
+    pub(super) stage: &'a ValidStage,
+    pub(super) node: &'a IpcNode,
+    pub(super) run: RunId,
     /// The run folder ([`recovery`]), when the run has restartable stages.
-    run_dir: Option<PathBuf>,
+    pub(super) run_dir: Option<PathBuf>,
     /// This process's restart count (0: the first process of the stage).
-    restart: u32,
+    pub(super) restart: u32,
     /// What goes out again when a restarted peer rejoins ([`Wake::Recovery`]).
     resend: RefCell<Vec<Rc<dyn Resend>>>,
     /// Busy or waiting, for the launcher's stall check.
@@ -408,25 +428,25 @@ impl<T: Message> Resend for Publisher<T> {
 }
 
 impl Ctx<'_> {
-    fn name(&self) -> &str {
+    pub(super) fn name(&self) -> &str {
         &self.stage.name
     }
 
     /// Whether this stage may be restarted: it then keeps what its next process needs
     /// in the run folder.
-    fn restartable(&self) -> bool {
+    pub(super) fn restartable(&self) -> bool {
         self.run_dir.is_some() && self.stage.restart.restarts()
     }
 
     /// Whether any stage of the run may be restarted: every stage then keeps its last
     /// messages, to send them again when the restarted one rejoins.
-    fn recovering_run(&self) -> bool {
+    pub(super) fn recovering_run(&self) -> bool {
         self.run_dir.is_some() && self.graph.stages.iter().any(|s| s.restart.restarts())
     }
 
     /// How many final states to keep for sending again: the capture's frames in flight,
     /// plus one.
-    fn keep_finals(&self) -> usize {
+    pub(super) fn keep_finals(&self) -> usize {
         let window = self
             .graph
             .stages
@@ -441,7 +461,7 @@ impl Ctx<'_> {
 
     /// The publisher of output `port`, keeping its last `keep` messages for a restart
     /// of a peer (in a run with restartable stages).
-    fn publisher_keeping<T: Message>(
+    pub(super) fn publisher_keeping<T: Message>(
         &self,
         port: &str,
         keep: usize,
@@ -455,7 +475,7 @@ impl Ctx<'_> {
     }
 
     /// Handles the run's recovery event: sends the kept messages again.
-    fn on_recovery(&self) -> Result<(), ProcessError> {
+    pub(super) fn on_recovery(&self) -> Result<(), ProcessError> {
         if !self.node.take_recovery()? {
             return Ok(());
         }
@@ -467,6 +487,19 @@ impl Ctx<'_> {
         let _ = writeln!(out, "a restarted stage rejoined: sent {n} message(s) again");
         let _ = out.flush();
         Ok(())
+    }
+
+    /// Parks on `waiter` until it wakes, telling the stall check that the stage waits
+    /// meanwhile.
+    pub(super) fn park(&self, waiter: &Waiter) -> Result<Wake, ProcessError> {
+        if let Some(b) = &self.beat {
+            b.idle()?;
+        }
+        let wake = waiter.wait_until(None);
+        if let Some(b) = &self.beat {
+            b.busy()?;
+        }
+        Ok(wake?)
     }
 
     /// [`next`], handling the run's recovery event while waiting.
@@ -600,7 +633,7 @@ impl Ctx<'_> {
         Ok((sub, self.link_name(&from, port)))
     }
 
-    fn frame_subscriber_of(
+    pub(super) fn frame_subscriber_of(
         &self,
         stage: &str,
         port: &str,
@@ -619,7 +652,7 @@ impl Ctx<'_> {
     }
 
     /// The name of link `from -> this.port`, for hop latencies.
-    fn link_name(&self, from: &str, port: &str) -> String {
+    pub(super) fn link_name(&self, from: &str, port: &str) -> String {
         self.graph
             .links_to(&self.stage.name, port)
             .find(|l| l.from.stage == from)
@@ -753,7 +786,7 @@ impl Ctx<'_> {
         c
     }
 
-    fn ready(&self) {
+    pub(super) fn ready(&self) {
         let mut out = std::io::stdout().lock();
         let _ = writeln!(out, "{READY_LINE}");
         let _ = out.flush();
@@ -890,7 +923,7 @@ fn must<T>(v: Option<T>, what: &str) -> Result<T, ProcessError> {
 }
 
 /// The transport latency of a state-like message: now minus its latest lineage stamp.
-fn hop_ns(lineage: &[u64; N_LINEAGE]) -> Option<u64> {
+pub(super) fn hop_ns(lineage: &[u64; N_LINEAGE]) -> Option<u64> {
     let last = lineage.iter().copied().max().unwrap_or(0);
     (last > 0).then(|| monotonic_ns().saturating_sub(last))
 }
@@ -1268,14 +1301,7 @@ fn patch_warp(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError
         if spin(ctx.spin, pending)? {
             continue;
         }
-        if let Some(b) = &ctx.beat {
-            b.idle()?;
-        }
-        let wake = w_req.wait_until(None);
-        if let Some(b) = &ctx.beat {
-            b.busy()?;
-        }
-        match wake? {
+        match ctx.park(&w_req)? {
             Wake::Ready(_) | Wake::Deadline => {}
             Wake::Recovery => ctx.on_recovery()?,
             Wake::Shutdown(ShutdownReason::Requested) => break,

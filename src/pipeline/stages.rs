@@ -131,11 +131,10 @@ pub trait FrameInput {
     }
     /// [`FrameInput::checked_view`] of the frame that `what()` (e.g. "state 12", built
     /// only on a mismatch) needs, which must be frame `seq`.
-    fn view_for(
-        &self,
-        seq: u64,
-        what: impl FnOnce() -> String,
-    ) -> Result<FrameView<'_>, StageError> {
+    fn view_for(&self, seq: u64, what: impl FnOnce() -> String) -> Result<FrameView<'_>, StageError>
+    where
+        Self: Sized,
+    {
         let got = self.frame_header().seq;
         if got != seq {
             return Err(StageError::Protocol(format!(
