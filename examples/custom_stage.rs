@@ -8,7 +8,9 @@
 //! over the last `window` tracked frames, and the frame's mean grey level. It passes every
 //! final state on (`pipelines/custom-stage.ron` links it to the capture's `done`, so the
 //! run ends only when it has seen every frame). It keeps a snapshot, so a restarted
-//! process continues the file where the one before stopped.
+//! process continues the file where the one before stopped; a frame that went with the
+//! killed process (frames are not kept for a restart) has an empty mean grey, and a
+//! warning says so.
 //!
 //! ```text
 //! cargo run --release --example custom_stage -- run pipelines/custom-stage.ron [--in-process] [--set k=v]...
@@ -98,6 +100,7 @@ struct Kept {
     next_row: u64,
     bytes: u64,
     recent: VecDeque<f64>,
+    newest_frame: Option<u64>,
     poses: BTreeMap<u64, Pose>,
     greys: BTreeMap<u64, f64>,
 }
@@ -123,6 +126,12 @@ impl HeadMotion {
             let grey = match self.state.with_frames {
                 true => match self.state.greys.remove(&seq) {
                     Some(g) => format!("{g:.4}"),
+                    // A later frame came, so this one never will: it went with a process
+                    // of this stage that was killed (frames are not kept for a restart).
+                    None if self.state.newest_frame.is_some_and(|n| n > seq) => {
+                        eprintln!("warning: frame {seq} was lost in a restart: no mean grey");
+                        String::new()
+                    }
                     None => break,
                 },
                 false => String::new(),
@@ -192,7 +201,9 @@ impl Stage for HeadMotion {
                     }
                 }
                 let n = (v.width() * v.height()).max(1) as f64;
-                self.state.greys.insert(f.frame_header().seq, sum / n);
+                let seq = f.frame_header().seq;
+                self.state.greys.insert(seq, sum / n);
+                self.state.newest_frame = Some(self.state.newest_frame.map_or(seq, |s| s.max(seq)));
             }
             ("final", Message::Final(f)) => {
                 let s: &StateMsg = &f.state;

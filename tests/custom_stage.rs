@@ -3,13 +3,13 @@
 //! (`pipelines/custom-stage.ron`) and run both ways: one process per stage over iceoryx2,
 //! and one process over crossbeam channels. Its file is checked against known answers
 //! (the sink's states.csv and the video decoded here), and a SIGKILLed head-motion
-//! process is restarted from its snapshot without a row lost or written twice.
+//! process is restarted from its snapshot without a row lost or written twice (a frame
+//! that went with the killed process has no mean grey, and a warning names it).
 
 mod common;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::time::{Duration, Instant};
 
 use common::{max_delta, reference, root, run_ok, tmp, Reference, FRAMES};
 use facetrack::io::states_csv::read_states;
@@ -80,7 +80,12 @@ fn rows(path: &Path) -> Vec<Row> {
                 status: f[1].parse().unwrap(),
                 yaw: f[2].parse().unwrap(),
                 smoothed: f[3].parse().unwrap(),
-                grey: f[4].parse().unwrap(),
+                // Empty: the frame went with a killed process.
+                grey: if f[4].is_empty() {
+                    f64::NAN
+                } else {
+                    f[4].parse().unwrap()
+                },
             }
         })
         .collect()
@@ -104,7 +109,7 @@ fn mean_greys(video: &Path) -> Vec<f64> {
 }
 
 /// Checks head-motion.csv of `out` against the sink's states.csv there and the video.
-fn check_against_known_answers(r: &Reference, out: &Path) -> Vec<Row> {
+fn check_against_known_answers(r: &Reference, out: &Path, lost_greys: bool) -> Vec<Row> {
     let got = rows(&out.join("head-motion.csv"));
     let states = read_states(&out.join("states.csv")).unwrap();
     // The tracking chain is undisturbed by the extra stage: the library's states.
@@ -135,7 +140,7 @@ fn check_against_known_answers(r: &Reference, out: &Path) -> Vec<Row> {
             row.smoothed
         );
         assert!(
-            (row.grey - greys[i]).abs() < 1e-3,
+            (row.grey - greys[i]).abs() < 1e-3 || (lost_greys && row.grey.is_nan()),
             "frame {i}: grey {} vs {}",
             row.grey,
             greys[i]
@@ -158,8 +163,8 @@ fn a_kind_defined_outside_facetrack_runs_over_both_transports() {
         text.contains(&format!("in process: {FRAMES} frames")),
         "{text}"
     );
-    let a = check_against_known_answers(r, &ipc);
-    let b = check_against_known_answers(r, &threads);
+    let a = check_against_known_answers(r, &ipc, false);
+    let b = check_against_known_answers(r, &threads, false);
     assert_eq!(a, b, "the same file both ways");
 }
 
@@ -182,64 +187,50 @@ fn facetrack_itself_names_the_unregistered_kind() {
     );
 }
 
-/// The pid of the process of stage `stage` whose command line names `dir` (its run's
-/// `--set` overrides do).
-fn process_of(stage: &str, dir: &Path) -> Option<i32> {
-    let dir = dir.display().to_string();
-    for e in std::fs::read_dir("/proc").ok()?.flatten() {
-        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
-            continue;
-        };
-        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else {
-            continue;
-        };
-        let args: Vec<String> = cmd
-            .split(|&b| b == 0)
-            .map(|a| String::from_utf8_lossy(a).into_owned())
-            .collect();
-        let is_stage = args.windows(2).any(|w| w[0] == "--stage" && w[1] == stage);
-        if is_stage && args.iter().any(|a| a.contains(&dir)) {
-            return Some(pid);
-        }
-    }
-    None
-}
-
 #[test]
 fn a_killed_custom_stage_continues_from_its_snapshot() {
     // Long enough to be killed in the middle (as tests/fault_injection.rs).
     let r = &common::talk_reference(150, "custom-clip");
     let (clean, killed) = (tmp("custom-clean"), tmp("custom-killed"));
     run_ok(&mut run_cmd(r, &clean, false));
-    let mut cmd = run_cmd(r, &killed, false);
-    let mut child = cmd
-        .stderr(std::process::Stdio::piped())
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let stderr = child.stderr.take().unwrap();
-    let collect = std::thread::spawn(move || {
-        use std::io::Read;
-        let mut all = String::new();
-        let _ = std::io::BufReader::new(stderr).read_to_string(&mut all);
-        all
-    });
-    // Kill head-motion once it has written some rows.
+    // Kill head-motion once it has written a third of the rows.
     let csv = killed.join("head-motion.csv");
-    let t = Instant::now();
-    while common::rows_written(&csv) < 50 && t.elapsed() < Duration::from_secs(60) {
-        std::thread::sleep(Duration::from_millis(2));
-    }
-    let pid = process_of("head-motion", &killed).expect("head-motion's process");
-    // SAFETY: kill(2) on a pid we just read; no memory is involved.
-    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
-    let status = child.wait().unwrap();
-    let text = collect.join().unwrap();
+    let (status, text) = common::run_killing(
+        &mut run_cmd(r, &killed, false),
+        &csv,
+        50,
+        "head-motion",
+        &killed,
+    );
     assert!(status.success(), "{text}");
     assert!(
         text.contains("stage `head-motion` failed (signal: 9 (SIGKILL))"),
         "{text}"
     );
-    let a = check_against_known_answers(r, &killed);
-    assert_eq!(a, rows(&clean.join("head-motion.csv")));
+    // Every row once, in order, equal to the uninterrupted run's; the frames that went
+    // with the killed process (at most the two in flight) have no grey, and are named.
+    let a = check_against_known_answers(r, &killed, true);
+    let b = check_against_known_answers(r, &clean, false);
+    let lost: Vec<u64> = a
+        .iter()
+        .filter(|x| x.grey.is_nan())
+        .map(|x| x.frame)
+        .collect();
+    assert!(lost.len() <= 2, "{lost:?}");
+    for f in &lost {
+        assert!(
+            text.contains(&format!("frame {f} was lost in a restart")),
+            "{text}"
+        );
+    }
+    for (x, y) in a.iter().zip(&b) {
+        if !x.grey.is_nan() {
+            assert_eq!(x, y);
+        } else {
+            assert_eq!(
+                (x.frame, x.status, x.yaw, x.smoothed),
+                (y.frame, y.status, y.yaw, y.smoothed)
+            );
+        }
+    }
 }

@@ -76,6 +76,10 @@ pub struct GraphRow {
     pub state_hop_p50_us: Option<f64>,
     /// Throughput as a ratio to the library row's (`None` for the library row).
     pub vs_library: Option<f64>,
+    /// With a `landmarks` stage: its time per message, p50 µs (a check, or a frame copied).
+    pub landmarks_p50_us: Option<f64>,
+    /// With a `landmarks` stage: its time per message, max µs (a check).
+    pub landmarks_max_us: Option<f64>,
     /// Profiler calls per frame (between processes).
     #[serde(skip)]
     pub profile_calls_per_frame: f64,
@@ -182,6 +186,10 @@ fn state_hop_p50(p: &RunProfile) -> Option<f64> {
     Some(v[v.len() / 2])
 }
 
+fn landmarks_stage(r: &LaunchReport) -> Option<&crate::pipeline::profile::StageProfile> {
+    r.profile.stages.iter().find(|s| s.kind == "landmarks")
+}
+
 fn ipc_row(graph: &str, r: &LaunchReport) -> GraphRow {
     let e2e = r.profile.e2e().copied().unwrap_or_default();
     GraphRow {
@@ -195,6 +203,8 @@ fn ipc_row(graph: &str, r: &LaunchReport) -> GraphRow {
         fps: throughput(&r.profile),
         state_hop_p50_us: state_hop_p50(&r.profile),
         vs_library: None,
+        landmarks_p50_us: landmarks_stage(r).map(|s| s.service_us.p50),
+        landmarks_max_us: landmarks_stage(r).map(|s| s.service_us.max),
         profile_calls_per_frame: r
             .profile
             .stages
@@ -270,6 +280,8 @@ fn library_row(video: &Path, init: &Path) -> Result<GraphRow, AppError> {
         fps: latencies.len() as f64 / elapsed.max(1e-9),
         state_hop_p50_us: None,
         vs_library: None,
+        landmarks_p50_us: None,
+        landmarks_max_us: None,
         profile_calls_per_frame: 0.0,
     })
 }
@@ -395,6 +407,8 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
         ("pipeline.ron", true),
         (spin0_name, true),
         ("pipelines/fused.ron", true),
+        // The drift correction's landmarks stage beside the seven (its checks' cost).
+        ("pipelines/landmarks.ron", true),
     ];
     for (i, (graph, trace)) in runs.into_iter().enumerate() {
         let tag = graph.trim_end_matches(".ron").replace(['/', ',', ' '], "-");
@@ -469,6 +483,8 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
             fps: r.frames_in.saturating_sub(1) as f64 / r.track_s.max(1e-9),
             state_hop_p50_us: None,
             vs_library: None,
+            landmarks_p50_us: None,
+            landmarks_max_us: None,
             profile_calls_per_frame: 0.0,
         });
     }
@@ -577,6 +593,14 @@ pub fn format_table(r: &BenchPipelineReport) -> String {
             g.state_hop_p50_us
                 .map(|v| format!("{v:.1}"))
                 .unwrap_or_else(|| "-".into())
+        );
+    }
+    for g in r.graphs.iter().filter(|g| g.landmarks_p50_us.is_some()) {
+        s += &format!(
+            "{}: the landmarks stage's time per message p50 {:.1} µs (a frame copied), max {:.0} µs (a check)\n",
+            g.graph,
+            g.landmarks_p50_us.unwrap_or(f64::NAN),
+            g.landmarks_max_us.unwrap_or(f64::NAN)
         );
     }
     s += &format!(

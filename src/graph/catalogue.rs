@@ -9,7 +9,8 @@
 //! | `patch-warp` | `frames: Frame`, `requests: State` (many) | `patches: Patch` | `model` Path |
 //! | `pose-cca`, `upper-face-cca`, `mouth-cca` | `state: State`, `patches: Patch`, `reference: RefUpdate` (optional) | `state: State`, `requests: State` | `model` Path, `init` Path (`auto`), `trained` Path, `iterations` Int (5) |
 //! | `pose-cca-fused`, `upper-face-cca-fused`, `mouth-cca-fused` | `state: State`, `frames: Frame`, `reference: RefUpdate` (optional) | `state: State` | as the unfused kinds |
-//! | `reference-update` | `state: State`, `frames: Frame` | `state: State`, `final: FinalState`, `reference: RefUpdate` | `model` Path, `alpha` Float (0.99), `reacquire` Bool (true) |
+//! | `reference-update` | `state: State`, `frames: Frame`, `observations: Observation` (optional) | `state: State`, `final: FinalState`, `reference: RefUpdate`, `checks: Check` | `model` Path, `alpha` Float (0.99), `reacquire` Bool (true) |
+//! | `landmarks` | `frames: Frame`, `checks: Check` | `observations: Observation` | `model`, `landmarks` Path, `every` Int (5), `delay` Int (3), `on_residual`, `gain` (0.5), `dead_band` (0.03), `reset_above` (0.08), `lost_above` (0.25), `max_fit_nme` (0.12) Float |
 //! | `sink` | `final: FinalState`, `frames: Frame` (optional, for the overlay) | `final: FinalState` | `out` Path (required), `jsonl` Bool (false), `overlay` Bool (false) |
 
 use serde::{Deserialize, Serialize};
@@ -33,16 +34,24 @@ pub enum MessageType {
     /// The final state of a frame: a `State` plus the wall-clock latency breakdown,
     /// what sinks and external subscribers receive.
     FinalState,
+    /// A frame the drift correction checks: its tracked state and the person (shape
+    /// units, camera), sent by `reference-update` to `landmarks`.
+    Check,
+    /// The answer of a check: the landmarks fitted (or none found), sent by `landmarks`
+    /// back to `reference-update`.
+    Observation,
 }
 
 impl MessageType {
     /// Every message type, in declaration order.
-    pub const ALL: [MessageType; 5] = [
+    pub const ALL: [MessageType; 7] = [
         MessageType::Frame,
         MessageType::State,
         MessageType::Patch,
         MessageType::RefUpdate,
         MessageType::FinalState,
+        MessageType::Check,
+        MessageType::Observation,
     ];
 
     /// The name as written in graph files (`Frame`, `State`, ...).
@@ -53,6 +62,8 @@ impl MessageType {
             MessageType::Patch => "Patch",
             MessageType::RefUpdate => "RefUpdate",
             MessageType::FinalState => "FinalState",
+            MessageType::Check => "Check",
+            MessageType::Observation => "Observation",
         }
     }
 }
@@ -509,6 +520,20 @@ pub static KINDS: &[KindSpec] = &[
                 MessageType::RefUpdate,
                 "the updated reference patches, for the CCA stages",
             ),
+            PortSpec {
+                required: false,
+                ..input(
+                    "observations",
+                    MessageType::Observation,
+                    "the landmark checks' answers (link landmarks.observations here): the \
+                     drift correction, with the schedule of the `landmarks` stage",
+                )
+            },
+            output(
+                "checks",
+                MessageType::Check,
+                "the frames the drift correction checks, for the `landmarks` stage",
+            ),
         ],
         params: &[
             MODEL,
@@ -527,6 +552,113 @@ pub static KINDS: &[KindSpec] = &[
                 ParamDefault::Bool(true),
                 "after a loss or a shot cut (and from frame 0 when it has no face), search \
                  every frame for a face and track it (false: the first loss ends tracking)",
+            ),
+        ],
+    },
+    KindSpec {
+        name: "landmarks",
+        doc: "the drift correction's checks: dlib's 68 landmarks in the box of the tracked \
+              state, fitted from it (off the chain: reference-update applies the answer of \
+              frame n when frame n + delay starts)",
+        ports: &[
+            input(
+                "frames",
+                MessageType::Frame,
+                "the frames (copied while a check of them may come)",
+            ),
+            input(
+                "checks",
+                MessageType::Check,
+                "the frames to check, from reference-update",
+            ),
+            output(
+                "observations",
+                MessageType::Observation,
+                "each check's answer, to reference-update",
+            ),
+        ],
+        params: &[
+            MODEL,
+            param(
+                "landmarks",
+                ParamType::Path,
+                ParamDefault::Optional,
+                "dlib's 68-point model; when absent: $FACETRACK_LANDMARKS, \
+                 /usr/share/dlib/shape_predictor_68_face_landmarks.dat (libdlib-data)",
+            ),
+            param(
+                "every",
+                ParamType::Int {
+                    min: Some(0),
+                    max: Some(100_000),
+                },
+                ParamDefault::Int(5),
+                "check every this many tracked frames from the acquisition (0: only on \
+                 the residual trigger)",
+            ),
+            param(
+                "delay",
+                ParamType::Int {
+                    min: Some(2),
+                    max: Some(1000),
+                },
+                ParamDefault::Int(3),
+                "the check of frame n is applied when frame n + delay starts (the stage \
+                 has delay - 1 frames to answer; reference-update waits for a late answer)",
+            ),
+            param(
+                "on_residual",
+                ParamType::Float {
+                    min: Some(0.0),
+                    max: None,
+                },
+                ParamDefault::Optional,
+                "also check a tracked frame whose pose residual is above this",
+            ),
+            param(
+                "gain",
+                ParamType::Float {
+                    min: Some(0.0),
+                    max: Some(1.0),
+                },
+                ParamDefault::Float(0.5),
+                "the part of the disagreement beyond the dead band a blend removes",
+            ),
+            param(
+                "dead_band",
+                ParamType::Float {
+                    min: Some(0.0),
+                    max: None,
+                },
+                ParamDefault::Float(0.03),
+                "disagreement (over the eye distance) left alone",
+            ),
+            param(
+                "reset_above",
+                ParamType::Float {
+                    min: Some(0.0),
+                    max: None,
+                },
+                ParamDefault::Float(0.08),
+                "disagreement above which the state and the references are reset",
+            ),
+            param(
+                "lost_above",
+                ParamType::Float {
+                    min: Some(0.0),
+                    max: None,
+                },
+                ParamDefault::Float(0.25),
+                "disagreement above which the track is judged lost",
+            ),
+            param(
+                "max_fit_nme",
+                ParamType::Float {
+                    min: Some(0.0),
+                    max: None,
+                },
+                ParamDefault::Float(0.12),
+                "the landmark fit's error above which its answer is not trusted",
             ),
         ],
     },

@@ -110,6 +110,9 @@ pub(crate) fn derive(
                 // Every CCA stage sees the updates of all three SFIs of a frame.
                 MessageType::RefUpdate => (1, 3, 1),
                 MessageType::FinalState => (1, 8, 1),
+                // At most delay / every + 1 checks are outstanding; 16 is room for delays
+                // of a few frames at every frame.
+                MessageType::Check | MessageType::Observation => (1, 16, 0),
             };
             let max_slice_len = match (&stage.source, port.message) {
                 (StageSource::Kind(k), MessageType::Frame) if k.name == "capture" => {

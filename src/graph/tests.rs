@@ -855,7 +855,9 @@ fn limits_of_the_default_graph() {
     assert_eq!(svc("sink", "final").buffer, 8);
     // Unconnected outputs still get a service.
     assert_eq!(svc("mouth-cca", "requests").subscribers, 1);
-    assert_eq!(l.services.len(), 12);
+    // reference-update's `checks` (for a landmarks stage) is unlinked here.
+    assert_eq!(svc("reference-update", "checks").subscribers, 0);
+    assert_eq!(l.services.len(), 13);
     assert_eq!(l.max_subscribers(), 6);
     assert_eq!(l.max_publishers(), 2);
     assert_eq!(l.max_nodes, 7 + 2 + 1);

@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use super::inprocess::{Body, Msg, PipelineError, Ports, Stats};
 use super::ipc::{FrameSubscriber, Publisher, ShutdownReason, Subscriber, Waiter, Wake};
-use super::messages::{monotonic_ns, FinalStateMsg, StateMsg};
+use super::messages::{monotonic_ns, CheckMsg, FinalStateMsg, ObservationMsg, StateMsg};
 use super::process::{Ctx, ProcessError};
 use super::profile::Recorder;
 use super::recovery::{self, Checkpoint};
@@ -18,6 +18,10 @@ use super::stage::{
 };
 use super::stages::StageError;
 use crate::graph::catalogue::{Direction, KindSpec, MessageType};
+
+/// The `Check` and `Observation` messages an output keeps for a peer's restart: the
+/// services' queue (`graph::limits`).
+pub(super) const CHECKS_KEPT: usize = 16;
 
 /// The kind's spec of a validated stage of a registered kind.
 fn spec_of(stage: &crate::graph::ValidStage) -> Result<&'static KindSpec, StageError> {
@@ -33,8 +37,8 @@ fn spec_of(stage: &crate::graph::ValidStage) -> Result<&'static KindSpec, StageE
 
 fn unsupported(spec: &KindSpec, port: &str, dir: Direction, m: MessageType) -> StageError {
     StageError::Protocol(format!(
-        "kind `{}`: {dir} `{port}` carries {m}; a hosted stage's inputs carry Frame, State or \
-         FinalState and its outputs State or FinalState",
+        "kind `{}`: {dir} `{port}` carries {m}; a hosted stage's ports carry Frame (inputs \
+         only), State, FinalState, Check or Observation",
         spec.name
     ))
 }
@@ -48,6 +52,8 @@ enum Sub {
     Frames(FrameSubscriber),
     State(Subscriber<StateMsg>),
     Final(Subscriber<FinalStateMsg>),
+    Check(Subscriber<CheckMsg>),
+    Observation(Subscriber<ObservationMsg>),
 }
 
 struct Link {
@@ -57,22 +63,50 @@ struct Link {
     last: Option<u64>,
 }
 
-/// The outputs of a hosted process.
+/// One output of a hosted process.
+enum Pub {
+    State(Rc<Publisher<StateMsg>>),
+    Final(Rc<Publisher<FinalStateMsg>>),
+    Check(Rc<Publisher<CheckMsg>>),
+    Observation(Rc<Publisher<ObservationMsg>>),
+}
+
+/// The outputs of a hosted process (the linked ones). What a message makes the stage send
+/// is held until the checkpoint after it is written ([`IpcOutputs::flush`]): a process
+/// killed in between has sent nothing its successor will not send again.
 struct IpcOutputs {
-    states: HashMap<&'static str, Rc<Publisher<StateMsg>>>,
-    finals: HashMap<&'static str, Rc<Publisher<FinalStateMsg>>>,
+    pubs: HashMap<&'static str, Pub>,
+    held: Vec<(&'static str, Outbound)>,
 }
 
 impl Emit for IpcOutputs {
     fn emit(&mut self, port: &'static str, msg: Outbound) -> Result<(), StageError> {
-        let sent = match msg {
-            Outbound::State(s) => self.states.get(port).map(|p| p.send(s)),
-            Outbound::Final(f) => self.finals.get(port).map(|p| p.send(*f)),
-        };
-        match sent {
-            Some(r) => r.map_err(|e| StageError::Protocol(format!("output `{port}`: {e}"))),
-            None => Ok(()), // the spec checked the port; an unlinked output has no publisher
+        self.held.push((port, msg));
+        Ok(())
+    }
+}
+
+impl IpcOutputs {
+    /// Sends what is held.
+    fn flush(&mut self) -> Result<(), StageError> {
+        for (port, msg) in self.held.drain(..) {
+            let sent = match (self.pubs.get(port), msg) {
+                // The spec checked the port; an unlinked output has no publisher.
+                (None, _) => Ok(()),
+                (Some(Pub::State(p)), Outbound::State(m)) => p.send(m),
+                (Some(Pub::Final(p)), Outbound::Final(m)) => p.send(*m),
+                (Some(Pub::Check(p)), Outbound::Check(m)) => p.send(m),
+                (Some(Pub::Observation(p)), Outbound::Observation(m)) => p.send(m),
+                (Some(_), m) => {
+                    return Err(StageError::Protocol(format!(
+                        "output `{port}`: a {} message on a port of another type",
+                        m.message_type()
+                    )))
+                }
+            };
+            sent.map_err(|e| StageError::Protocol(format!("output `{port}`: {e}")))?;
         }
+        Ok(())
     }
 }
 
@@ -99,6 +133,12 @@ pub(super) fn serve_ipc(
                 MessageType::FinalState => {
                     Sub::Final(ctx.node.subscriber(&l.from.stage, &l.from.port, &cfg)?)
                 }
+                MessageType::Check => {
+                    Sub::Check(ctx.node.subscriber(&l.from.stage, &l.from.port, &cfg)?)
+                }
+                MessageType::Observation => {
+                    Sub::Observation(ctx.node.subscriber(&l.from.stage, &l.from.port, &cfg)?)
+                }
                 m => return Err(unsupported(spec, p.name, Direction::In, m).into()),
             };
             subs.push(sub);
@@ -110,25 +150,25 @@ pub(super) fn serve_ipc(
         }
     }
     let mut outs = IpcOutputs {
-        states: HashMap::new(),
-        finals: HashMap::new(),
+        pubs: HashMap::new(),
+        held: Vec::new(),
     };
     let keep = ctx.keep_finals();
     for p in spec.ports.iter().filter(|p| p.direction == Direction::Out) {
         if ctx.graph.links_from(ctx.name(), p.name).next().is_none() {
             continue;
         }
-        match p.message {
-            MessageType::State => {
-                outs.states
-                    .insert(p.name, ctx.publisher_keeping(p.name, keep)?);
-            }
-            MessageType::FinalState => {
-                outs.finals
-                    .insert(p.name, ctx.publisher_keeping(p.name, keep)?);
+        let publisher = match p.message {
+            MessageType::State => Pub::State(ctx.publisher_keeping(p.name, keep)?),
+            MessageType::FinalState => Pub::Final(ctx.publisher_keeping(p.name, keep)?),
+            // Checks and answers can be outstanding for `delay` frames: keep a queue's worth.
+            MessageType::Check => Pub::Check(ctx.publisher_keeping(p.name, CHECKS_KEPT)?),
+            MessageType::Observation => {
+                Pub::Observation(ctx.publisher_keeping(p.name, CHECKS_KEPT)?)
             }
             m => return Err(unsupported(spec, p.name, Direction::Out, m).into()),
-        }
+        };
+        outs.pubs.insert(p.name, publisher);
     }
 
     // A restarted process takes the last checkpoint back.
@@ -168,6 +208,8 @@ pub(super) fn serve_ipc(
             Sub::Frames(s) => w.watch(s)?,
             Sub::State(s) => w.watch(s)?,
             Sub::Final(s) => w.watch(s)?,
+            Sub::Check(s) => w.watch(s)?,
+            Sub::Observation(s) => w.watch(s)?,
         });
     }
     let _shutdown = w.watch_shutdown(ctx.node)?;
@@ -197,11 +239,13 @@ pub(super) fn serve_ipc(
             got = true;
             written += 1;
             waited = monotonic_ns();
-            // The state after this message, for a process that takes over.
+            // The state after this message, for a process that takes over; then what it
+            // made the stage send.
             if let Some(c) = ckpt.as_mut() {
                 let last: Vec<Option<u64>> = links.iter().map(|l| l.last).collect();
                 c.write(written, &encode_checkpoint(&last, &stage.snapshot()))?;
             }
+            outs.flush()?;
         }
         if got {
             continue;
@@ -307,6 +351,27 @@ fn take_one(
             }
             m.state.seq
         }
+        Sub::Check(s) => {
+            let Some(m) = s.receive()? else {
+                return Ok(None);
+            };
+            rec.count_received(1);
+            m.validate(run).map_err(StageError::from)?;
+            if fresh(l.last, m.seq) {
+                deliver(Message::Check(&m), rec)?;
+            }
+            m.seq
+        }
+        Sub::Observation(s) => {
+            let Some(m) = s.receive()? else {
+                return Ok(None);
+            };
+            rec.count_received(1);
+            if fresh(l.last, m.seq) {
+                deliver(Message::Observation(&m), rec)?;
+            }
+            m.seq
+        }
     };
     l.last = Some(l.last.map_or(seq, |s| s.max(seq)));
     Ok(Some(seq))
@@ -319,7 +384,6 @@ fn take_one(
 /// The outputs of a hosted thread.
 struct ThreadOutputs<'p> {
     ports: &'p Ports,
-    error: Option<PipelineError>,
 }
 
 impl Emit for ThreadOutputs<'_> {
@@ -327,12 +391,13 @@ impl Emit for ThreadOutputs<'_> {
         let m = match msg {
             Outbound::State(s) => Msg::State(s),
             Outbound::Final(f) => Msg::Final(f),
+            Outbound::Check(c) => Msg::Check(c),
+            Outbound::Observation(o) => Msg::Observation(o),
         };
-        self.ports.send(port, m).map_err(|e| {
-            let text = e.to_string();
-            self.error = Some(e);
-            StageError::Protocol(text)
-        })
+        // A receiving stage that has ended takes nothing (the answer of a check never
+        // due, at the end of the run), as between processes.
+        self.ports.send_to_live(port, m);
+        Ok(())
     }
 }
 
@@ -356,10 +421,7 @@ pub(super) fn thread_body(
         if let Some((f, inputs)) = &frame0 {
             for port in inputs {
                 let t = Instant::now();
-                let mut emit = ThreadOutputs {
-                    ports: &ports,
-                    error: None,
-                };
+                let mut emit = ThreadOutputs { ports: &ports };
                 let r = stage.on_message(
                     Inbound {
                         port,
@@ -367,19 +429,13 @@ pub(super) fn thread_body(
                     },
                     &mut Outputs::new(spec, &mut emit),
                 );
-                if let Some(e) = emit.error.take() {
-                    return Err(e);
-                }
                 r.map_err(|e| stage_err(&ports.stage, e))?;
                 st.record(t);
             }
         }
         let mut inputs: Vec<(&'static str, crossbeam_channel::Receiver<Msg>)> = Vec::new();
         for p in spec.ports.iter().filter(|p| p.direction == Direction::In) {
-            if !matches!(
-                p.message,
-                MessageType::Frame | MessageType::State | MessageType::FinalState
-            ) {
+            if matches!(p.message, MessageType::Patch | MessageType::RefUpdate) {
                 return Err(PipelineError::Stage {
                     stage: ports.stage.clone(),
                     source: unsupported(spec, p.name, Direction::In, p.message),
@@ -405,6 +461,8 @@ pub(super) fn thread_body(
                 Msg::Frame(f) => Message::Frame(f),
                 Msg::State(s) => Message::State(s),
                 Msg::Final(f) => Message::Final(f),
+                Msg::Check(c) => Message::Check(c),
+                Msg::Observation(o) => Message::Observation(o),
                 other => {
                     return Err(stage_err(
                         &ports.stage,
@@ -412,10 +470,7 @@ pub(super) fn thread_body(
                     ))
                 }
             };
-            let mut emit = ThreadOutputs {
-                ports: &ports,
-                error: None,
-            };
+            let mut emit = ThreadOutputs { ports: &ports };
             let r = {
                 let mut out = Outputs::new(spec, &mut emit);
                 stage.on_message(
@@ -426,9 +481,6 @@ pub(super) fn thread_body(
                     &mut out,
                 )
             };
-            if let Some(e) = emit.error.take() {
-                return Err(e);
-            }
             r.map_err(|e| stage_err(&ports.stage, e))?;
             st.record(t);
         }

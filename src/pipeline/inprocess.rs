@@ -203,6 +203,8 @@ pub(super) enum Msg {
     Patch(Patch),
     Ref(RefUpdate),
     Final(Box<FinalStateMsg>),
+    Check(super::messages::CheckMsg),
+    Observation(super::messages::ObservationMsg),
 }
 
 impl Msg {
@@ -264,6 +266,21 @@ impl Ports {
     }
 }
 
+impl Ports {
+    /// [`Ports::send`] to every link whose receiving stage has not ended (the hosted
+    /// stages' outputs: between processes a message no subscriber takes is not an error
+    /// either).
+    pub(super) fn send_to_live(&self, port: &str, msg: Msg) {
+        let sfi = msg.sfi();
+        for o in self.outputs.get(port).map(Vec::as_slice).unwrap_or(&[]) {
+            if sfi.is_some() && o.target_sfi.is_some() && sfi != o.target_sfi {
+                continue;
+            }
+            let _ = o.tx.send(msg.clone());
+        }
+    }
+}
+
 /// A receiving end; for frames it keeps the last `keep` received.
 struct Inbox {
     stage: String,
@@ -293,6 +310,11 @@ impl Inbox {
     /// The next message; `None` when every sender is gone.
     fn recv(&self) -> Option<Msg> {
         self.rx.recv().ok()
+    }
+
+    /// The next message if one is queued.
+    fn try_recv(&self) -> Option<Msg> {
+        self.rx.try_recv().ok()
     }
 
     /// Keeps frame `f`, dropping the oldest beyond `keep`.
@@ -621,10 +643,14 @@ fn reference_update_body(
         let mut st = Stats::default();
         let states = required_input(&mut ports, "state")?;
         let mut frames = required_input(&mut ports, "frames")?;
+        let observations = ports.input("observations");
         let close = |out: super::stages::FrameOutputs,
                      st: &mut Stats,
                      ports: &Ports|
          -> Result<(), PipelineError> {
+            if let Some(c) = out.check {
+                ports.send("checks", Msg::Check(c))?;
+            }
             for r in out.references {
                 ports.send("reference", Msg::Ref(r))?;
             }
@@ -654,6 +680,28 @@ fn reference_update_body(
                         Some(other) => return Err(states.protocol(format!("unexpected {other:?}"))),
                         None => return Err(states.closed()),
                     };
+                    // The landmark checks' answers that came, then those whose
+                    // correction applies to the next frame, waited for.
+                    if let Some(obs) = &observations {
+                        while let Some(msg) = obs.try_recv() {
+                            let Msg::Observation(m) = msg else {
+                                return Err(obs.protocol(format!("unexpected {msg:?}")));
+                            };
+                            ru.on_observation(&m).map_err(stage_err(&ports.stage))?;
+                        }
+                    }
+                    while let (Some(_), Some(obs)) = (ru.due_check(frame.header.seq), &observations)
+                    {
+                        match obs.recv() {
+                            Some(Msg::Observation(m)) => {
+                                ru.on_observation(&m).map_err(stage_err(&ports.stage))?
+                            }
+                            Some(other) => {
+                                return Err(obs.protocol(format!("unexpected {other:?}")))
+                            }
+                            None => return Err(obs.closed()),
+                        }
+                    }
                     let t = Instant::now();
                     let out = ru
                         .on_state(state, &frame)
@@ -1058,16 +1106,16 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
     if sink_overlay(graph, sink_stage).map_err(stage_err(&sink_stage.name))? {
         sink = sink.with_overlay(capture_fps(graph), ref_model.faces());
     }
-    let ru = ReferenceUpdate::new(
-        &ref_model,
-        camera,
-        ref_config,
-        SessionOptions {
-            reacquire,
-            ..SessionOptions::default()
-        },
-        run_id,
-    )
+    let ru_opts = SessionOptions {
+        reacquire,
+        ..SessionOptions::default()
+    };
+    let ru = match super::landmarks::correction_of(graph, &ref_stage.name)
+        .map_err(stage_err(&ref_stage.name))?
+    {
+        None => ReferenceUpdate::new(&ref_model, camera, ref_config, ru_opts, run_id),
+        Some(c) => ReferenceUpdate::with_checks(&ref_model, camera, ref_config, ru_opts, c, run_id),
+    }
     .with_acquisitions(acquisitions.clone());
 
     let mut bodies: Vec<Option<Body>> = (0..graph.stages.len()).map(|_| None).collect();

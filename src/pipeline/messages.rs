@@ -17,6 +17,8 @@
 //! | [`PatchHeader`] | `Patch` | run, seq, SFI, iteration, length, outside samples | patch (`f32`) | patch-warp → the requesting CCA stage |
 //! | [`RefUpdateHeader`] | `RefUpdate` | run, seq, SFI, length, α | new `x_ref` (`f32`) | reference-update → the CCA stage of that SFI |
 //! | [`FinalStateMsg`] | `FinalState` | a [`StateMsg`] + the 113 projected vertices | – | reference-update → sink → custom subscribers |
+//! | [`CheckMsg`] | `Check` | run, frame, track, `b[15]`, the person's 14 shape units and camera | – | reference-update → landmarks (a frame the drift correction checks) |
+//! | [`ObservationMsg`] | `Observation` | run, frame, track, outcome, tracked and fitted `b[15]`, disagreement, fit error | – | landmarks → reference-update (the check's answer) |
 //!
 //! # Sequence numbers and frame 0
 //!
@@ -124,6 +126,22 @@ pub enum MessageError {
         seq: u64,
         /// The header's SFI index.
         sfi: u32,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A check request is malformed.
+    #[error("check of frame {seq}: {reason}")]
+    Check {
+        /// The frame.
+        seq: u64,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A check's answer is malformed.
+    #[error("observation of frame {seq}: {reason}")]
+    Observation {
+        /// The frame.
+        seq: u64,
         /// What is wrong.
         reason: String,
     },
@@ -451,6 +469,166 @@ impl FinalStateMsg {
     /// Checks the message of run `run_id` (see [`StateMsg::validate`]).
     pub fn validate(&self, run_id: u64) -> Result<Status, MessageError> {
         self.state.validate(run_id)
+    }
+}
+
+/// Shape units of the Candide-3 person a [`CheckMsg`] carries.
+pub const N_SHAPE_UNITS: usize = 14;
+
+/// A frame the drift correction checks (graph type `Check`): reference-update asks the
+/// `landmarks` stage to fit 68 landmarks of frame `seq` from the tracked state `b`, for
+/// the person of `shape_units` seen by the camera `camera` (focal, cx, cy, pixels).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("facetrack::CheckMsg")]
+pub struct CheckMsg {
+    /// Run identifier.
+    pub run_id: u64,
+    /// The frame checked.
+    pub seq: u64,
+    /// The session's track the check belongs to (answers of an ended track are void).
+    pub track: u64,
+    /// The tracked state of frame `seq`.
+    pub b: [f64; N_STATE],
+    /// The person's shape units.
+    pub shape_units: [f64; N_SHAPE_UNITS],
+    /// The camera: focal length, principal point x, y (pixels).
+    pub camera: [f64; 3],
+    /// `CLOCK_MONOTONIC` ns when it was sent.
+    pub sent_ns: u64,
+}
+
+impl CheckMsg {
+    /// Checks the message of run `run_id`: same run, finite state, shape and camera.
+    pub fn validate(&self, run_id: u64) -> Result<(), MessageError> {
+        let bad = |reason: String| {
+            Err(MessageError::Check {
+                seq: self.seq,
+                reason,
+            })
+        };
+        if self.run_id != run_id {
+            return bad(format!("run {:#x}, expected {run_id:#x}", self.run_id));
+        }
+        let finite = self
+            .b
+            .iter()
+            .chain(&self.shape_units)
+            .chain(&self.camera)
+            .all(|v| v.is_finite());
+        if !finite || self.camera[0] <= 0.0 {
+            return bad("a non-finite state, shape or camera, or a focal length ≤ 0".into());
+        }
+        Ok(())
+    }
+}
+
+/// The wire code of a check's outcome in an [`ObservationMsg`].
+pub const OUTCOME_NO_FACE: u32 = 0;
+/// The landmarks were found but the model does not fit them.
+pub const OUTCOME_UNTRUSTED: u32 = 1;
+/// The landmarks were found and fitted.
+pub const OUTCOME_FITTED: u32 = 2;
+
+/// The answer of a check (graph type `Observation`): what
+/// [`crate::track::correct::observe`] found on the frame.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("facetrack::ObservationMsg")]
+pub struct ObservationMsg {
+    /// Run identifier.
+    pub run_id: u64,
+    /// The frame checked.
+    pub seq: u64,
+    /// The track of the check ([`CheckMsg::track`]).
+    pub track: u64,
+    /// [`OUTCOME_NO_FACE`], [`OUTCOME_UNTRUSTED`] or [`OUTCOME_FITTED`].
+    pub outcome: u32,
+    /// Explicit padding, zero.
+    pub _pad: u32,
+    /// The tracked state the fit started from.
+    pub tracked: [f64; N_STATE],
+    /// The fitted state (NaN unless fitted).
+    pub fitted: [f64; N_STATE],
+    /// The disagreement (NaN unless fitted).
+    pub disagreement: f64,
+    /// The fit's normalised mean point error (NaN when no face was found).
+    pub fit_nme: f64,
+    /// `CLOCK_MONOTONIC` ns when it was sent.
+    pub sent_ns: u64,
+}
+
+impl ObservationMsg {
+    /// The message of `obs`, for the check `check`.
+    pub fn of(obs: &crate::track::correct::Observation, check: &CheckMsg) -> Self {
+        use crate::track::correct::Outcome;
+        let (outcome, fitted, disagreement, fit_nme) = match &obs.outcome {
+            Outcome::NoFace => (OUTCOME_NO_FACE, [f64::NAN; N_STATE], f64::NAN, f64::NAN),
+            Outcome::Untrusted { fit_nme } => {
+                (OUTCOME_UNTRUSTED, [f64::NAN; N_STATE], f64::NAN, *fit_nme)
+            }
+            Outcome::Fitted {
+                fitted,
+                disagreement,
+                fit_nme,
+            } => (OUTCOME_FITTED, *fitted, *disagreement, *fit_nme),
+        };
+        Self {
+            run_id: check.run_id,
+            seq: obs.frame,
+            track: check.track,
+            outcome,
+            _pad: 0,
+            tracked: obs.tracked,
+            fitted,
+            disagreement,
+            fit_nme,
+            sent_ns: monotonic_ns(),
+        }
+    }
+
+    /// The observation, checked: same run, a known outcome, finite values where the
+    /// outcome has them.
+    pub fn observation(
+        &self,
+        run_id: u64,
+    ) -> Result<crate::track::correct::Observation, MessageError> {
+        use crate::track::correct::{Observation, Outcome};
+        let bad = |reason: String| MessageError::Observation {
+            seq: self.seq,
+            reason,
+        };
+        if self.run_id != run_id {
+            return Err(bad(format!("run {:#x}, expected {run_id:#x}", self.run_id)));
+        }
+        if !self.tracked.iter().all(|v| v.is_finite()) {
+            return Err(bad("a non-finite tracked state".into()));
+        }
+        let outcome = match self.outcome {
+            OUTCOME_NO_FACE => Outcome::NoFace,
+            OUTCOME_UNTRUSTED => Outcome::Untrusted {
+                fit_nme: self.fit_nme,
+            },
+            OUTCOME_FITTED => {
+                if !(self.fitted.iter().all(|v| v.is_finite())
+                    && self.disagreement.is_finite()
+                    && self.disagreement >= 0.0)
+                {
+                    return Err(bad("a fitted outcome with non-finite values".into()));
+                }
+                Outcome::Fitted {
+                    fitted: self.fitted,
+                    disagreement: self.disagreement,
+                    fit_nme: self.fit_nme,
+                }
+            }
+            c => return Err(bad(format!("unknown outcome code {c}"))),
+        };
+        Ok(Observation {
+            frame: self.seq,
+            tracked: self.tracked,
+            outcome,
+        })
     }
 }
 

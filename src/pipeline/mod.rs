@@ -34,6 +34,7 @@ pub mod bench_ipc;
 mod host;
 pub mod inprocess;
 pub mod ipc;
+pub mod landmarks;
 pub mod launcher;
 pub mod messages;
 pub mod process;

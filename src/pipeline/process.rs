@@ -1590,6 +1590,19 @@ fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, Proces
     let seeds = ctx.publisher_keeping::<StateMsg>("state", 1)?;
     let finals = ctx.publisher_keeping::<FinalStateMsg>("final", keep)?;
     let refs = ctx.publisher_keeping::<RefUpdateMsg>("reference", super::messages::N_SFI)?;
+    // The drift correction, its checks made by a `landmarks` stage.
+    let correction = super::landmarks::correction_of(ctx.graph, ctx.name())?;
+    let checks = match &correction {
+        Some(_) => Some(
+            ctx.publisher_keeping::<super::messages::CheckMsg>("checks", super::host::CHECKS_KEPT)?,
+        ),
+        None => None,
+    };
+    let observations = ctx.subscriber::<super::messages::ObservationMsg>("observations")?;
+    let w_obs = Waiter::new()?;
+    let _o1 = observations.as_ref().map(|o| w_obs.watch(o)).transpose()?;
+    let _o2 = w_obs.watch_shutdown(ctx.node)?;
+    let _o3 = w_obs.watch_recovery(ctx.node)?;
     let w_frames = Waiter::new()?;
     let _f1 = w_frames.watch(&frames)?;
     let _f2 = w_frames.watch_shutdown(ctx.node)?;
@@ -1621,13 +1634,23 @@ fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, Proces
         ..SessionOptions::default()
     };
     let new_ru = |f0: &Frame0Person| {
-        let mut ru = ReferenceUpdate::new(
-            &f0.model,
-            f0.camera(),
-            config.clone(),
-            opts.clone(),
-            ctx.run.0,
-        );
+        let mut ru = match &correction {
+            None => ReferenceUpdate::new(
+                &f0.model,
+                f0.camera(),
+                config.clone(),
+                opts.clone(),
+                ctx.run.0,
+            ),
+            Some(c) => ReferenceUpdate::with_checks(
+                &f0.model,
+                f0.camera(),
+                config.clone(),
+                opts.clone(),
+                c.clone(),
+                ctx.run.0,
+            ),
+        };
         if let Some(a) = &acquisitions {
             ru = ru.with_acquisitions(a.clone());
         }
@@ -1808,13 +1831,36 @@ fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, Proces
                         break (s, w);
                     }
                 };
+                // The landmark checks' answers that came (taken at once: the queue stays
+                // short whatever the delay), then those whose correction applies to the
+                // next frame, waited for.
+                if let Some(obs) = &observations {
+                    while let Some(m) = obs.receive()? {
+                        rec.count_received(1);
+                        ru.on_observation(&m)?;
+                    }
+                }
+                let mut check_wait_ns = 0;
+                while let (Some(n), Some(obs)) = (ru.due_check(frame.seq()), &observations) {
+                    let (m, w) = must(
+                        ctx.next(obs, &w_obs, &format!("the landmark check of frame {n}"))?,
+                        "a landmark check",
+                    )?;
+                    rec.count_received(1);
+                    check_wait_ns += w;
+                    ru.on_observation(&m)?;
+                }
                 // Service time: closing the frame (the CCA stages' work before is waited
                 // for).
                 let start = monotonic_ns();
                 if let Some(h) = hop_ns(&state.lineage) {
                     rec.record_hop(&state_link, h);
                 }
-                (ru.on_state(state, &frame)?, start, wait_ns + state_wait_ns)
+                (
+                    ru.on_state(state, &frame)?,
+                    start,
+                    wait_ns + state_wait_ns + check_wait_ns,
+                )
             }
             // No face followed: the frame was searched here.
             FrameStep::Closed(out) => (out, step_start, wait_ns),
@@ -1830,6 +1876,9 @@ fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, Proces
                 ru.last_seq(),
                 &ru.checkpoint(recent.iter().copied().collect()).encode(),
             )?;
+        }
+        if let (Some(c), Some(p)) = (out.check, &checks) {
+            p.send(c)?;
         }
         send_refs(&out.references, &mut msg)?;
         finals.send(out.final_state)?;

@@ -71,9 +71,9 @@
 //!   input link; messages of different inputs interleave as they arrive (a stage that
 //!   needs a frame and its final state pairs them by `seq`). Frames are lent for the call
 //!   (zero-copy between processes): keep what you compute from them, not the frame.
-//! - A stage's inputs may carry `Frame`, `State` and `FinalState`; its outputs `State` and
-//!   `FinalState` (the chain's `Patch` and `RefUpdate` links are internal to the built-in
-//!   CCA stages).
+//! - A stage's ports may carry `Frame` (inputs only), `State`, `FinalState`, `Check` and
+//!   `Observation` (the chain's `Patch` and `RefUpdate` links are internal to the
+//!   built-in CCA stages).
 //! - Between processes, a stage with [`Stage::snapshot_room`] > 0 and a restart policy
 //!   gets its last [`Stage::snapshot`] back in [`Stage::restore`] after a crash, and the
 //!   messages its peers send again on rejoining are dropped by frame number when its
@@ -86,7 +86,7 @@ use std::sync::RwLock;
 
 use serde::de::DeserializeOwned;
 
-use super::messages::{FinalStateMsg, StateMsg};
+use super::messages::{CheckMsg, FinalStateMsg, ObservationMsg, StateMsg};
 use super::stages::{FrameInput, StageError};
 use crate::graph::catalogue::{self, KindSpec, MessageType, RegisterError};
 use crate::graph::{ValidStage, Value};
@@ -146,6 +146,10 @@ pub enum Message<'a> {
     State(&'a StateMsg),
     /// A final state, validated.
     Final(&'a FinalStateMsg),
+    /// A frame to check, validated.
+    Check(&'a CheckMsg),
+    /// A check's answer (checked when it is read: [`ObservationMsg::observation`]).
+    Observation(&'a ObservationMsg),
 }
 
 impl Message<'_> {
@@ -155,6 +159,8 @@ impl Message<'_> {
             Message::Frame(f) => f.frame_header().seq,
             Message::State(s) => s.seq,
             Message::Final(f) => f.state.seq,
+            Message::Check(c) => c.seq,
+            Message::Observation(o) => o.seq,
         }
     }
 
@@ -164,6 +170,8 @@ impl Message<'_> {
             Message::Frame(_) => MessageType::Frame,
             Message::State(_) => MessageType::State,
             Message::Final(_) => MessageType::FinalState,
+            Message::Check(_) => MessageType::Check,
+            Message::Observation(_) => MessageType::Observation,
         }
     }
 }
@@ -191,6 +199,10 @@ pub enum Outbound {
     State(StateMsg),
     /// On a `FinalState` output.
     Final(Box<FinalStateMsg>),
+    /// On a `Check` output.
+    Check(CheckMsg),
+    /// On an `Observation` output.
+    Observation(ObservationMsg),
 }
 
 impl Outbound {
@@ -199,6 +211,8 @@ impl Outbound {
         match self {
             Outbound::State(_) => MessageType::State,
             Outbound::Final(_) => MessageType::FinalState,
+            Outbound::Check(_) => MessageType::Check,
+            Outbound::Observation(_) => MessageType::Observation,
         }
     }
 }
@@ -397,16 +411,27 @@ pub fn params_of<P: DeserializeOwned>(stage: &ValidStage) -> Result<P, StageErro
     })
 }
 
-/// Whether `kind` was registered with [`register`] (and so is hosted by the runtime).
-pub fn is_registered(kind: &str) -> bool {
-    BUILDERS
-        .read()
-        .unwrap_or_else(|e| e.into_inner())
-        .iter()
-        .any(|(n, _)| *n == kind)
+/// The built-in kinds written on the [`Stage`] trait (the others have their loops in
+/// `process.rs` and `inprocess.rs`).
+fn builtin(kind: &str) -> Option<Build> {
+    match kind {
+        "landmarks" => Some(build::<super::landmarks::Landmarks>),
+        _ => None,
+    }
 }
 
-/// The names of the registered kinds.
+/// Whether `kind` is hosted by the stage runtime: a built-in kind written on [`Stage`],
+/// or one registered with [`register`].
+pub fn is_registered(kind: &str) -> bool {
+    builtin(kind).is_some()
+        || BUILDERS
+            .read()
+            .unwrap_or_else(|e| e.into_inner())
+            .iter()
+            .any(|(n, _)| *n == kind)
+}
+
+/// The names of the kinds registered with [`register`].
 pub fn registered_kinds() -> Vec<&'static str> {
     BUILDERS
         .read()
@@ -416,11 +441,15 @@ pub fn registered_kinds() -> Vec<&'static str> {
         .collect()
 }
 
-/// Builds stage `stage` of a registered kind; `None` for any other kind.
+/// Builds stage `stage` of a kind the runtime hosts ([`is_registered`]); `None` for any
+/// other kind.
 pub fn build_registered(
     stage: &ValidStage,
     ctx: &StageContext,
 ) -> Option<Result<BoxedStage, StageError>> {
+    if let Some(f) = builtin(stage.kind_name()) {
+        return Some(f(stage, ctx));
+    }
     let b: HashMap<&str, Build> = BUILDERS
         .read()
         .unwrap_or_else(|e| e.into_inner())

@@ -72,6 +72,12 @@ pub enum StageError {
     /// Messages arrived out of the protocol's order.
     #[error("protocol: {0}")]
     Protocol(String),
+    /// The 68-point landmark model could not be loaded (names the file and the package).
+    #[error(transparent)]
+    Landmarks(#[from] crate::landmarks::LandmarkError),
+    /// A landmark check failed.
+    #[error(transparent)]
+    Correct(#[from] crate::track::correct::CorrectError),
     /// The session (loss judgement, face search, training on a found face) failed.
     #[error(transparent)]
     Session(Box<crate::app::AppError>),
@@ -1026,6 +1032,9 @@ pub struct FrameOutputs {
     pub references: Vec<RefUpdate>,
     /// The frame's final state.
     pub final_state: FinalStateMsg,
+    /// With a drift correction by a `landmarks` stage: the check of this frame, when the
+    /// correction's schedule names it.
+    pub check: Option<super::messages::CheckMsg>,
 }
 
 /// What reference-update does with a new frame ([`ReferenceUpdate::on_frame`]).
@@ -1055,6 +1064,8 @@ pub struct ReferenceUpdate {
     published: u32,
     alpha: f32,
     acquisitions: Option<Arc<dyn Acquisitions>>,
+    /// The correction's delay, when its checks are made by a `landmarks` stage.
+    delay: Option<u64>,
 }
 
 impl std::fmt::Debug for ReferenceUpdate {
@@ -1083,7 +1094,52 @@ impl ReferenceUpdate {
             last_seq: 0,
             published: 0,
             acquisitions: None,
+            delay: None,
         }
+    }
+
+    /// A stage whose session corrects the drift with `correction`, its checks made by a
+    /// `landmarks` stage ([`FrameOutputs::check`], [`ReferenceUpdate::due_check`],
+    /// [`ReferenceUpdate::on_observation`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn with_checks(
+        model: &FaceModel,
+        camera: Camera,
+        config: TrackerConfig,
+        mut opts: SessionOptions,
+        correction: crate::track::correct::CorrectionConfig,
+        run_id: u64,
+    ) -> Self {
+        let delay = correction.delay as u64;
+        opts.correction = Some(correction);
+        Self {
+            delay: Some(delay),
+            ..Self::new(model, camera, config, opts, run_id)
+        }
+    }
+
+    /// The oldest check whose answer must be given ([`ReferenceUpdate::on_observation`])
+    /// before frame `seq` is closed: its correction applies when frame `seq + 1` starts.
+    pub fn due_check(&self, seq: u64) -> Option<u64> {
+        let delay = self.delay?;
+        self.session
+            .requested_checks()
+            .iter()
+            .copied()
+            .find(|n| n + delay <= seq + 1)
+    }
+
+    /// The answer of a check, from the `landmarks` stage. An answer for a frame the
+    /// session no longer waits for (its track ended) is dropped.
+    pub fn on_observation(
+        &mut self,
+        m: &super::messages::ObservationMsg,
+    ) -> Result<(), StageError> {
+        let obs = m.observation(self.run_id)?;
+        if self.session.requested_checks().contains(&obs.frame) {
+            self.session.submit_check(obs).map_err(session_err)?;
+        }
+        Ok(())
     }
 
     /// Publishes re-acquired trackers to `acquisitions` (without, a re-acquisition
@@ -1233,9 +1289,30 @@ impl ReferenceUpdate {
             *o = [p[0] as f32, p[1] as f32];
         }
         self.last_seq = seq;
+        // The check of this frame, when the session just asked for one.
+        let check = match (self.delay, self.session.tracker()) {
+            (Some(_), Some(t)) if self.session.requested_checks().last() == Some(&seq) => {
+                let mut shape_units = [0.0; super::messages::N_SHAPE_UNITS];
+                for (o, v) in shape_units.iter_mut().zip(t.shape_units()) {
+                    *o = *v;
+                }
+                let c = t.camera();
+                Some(super::messages::CheckMsg {
+                    run_id: self.run_id,
+                    seq,
+                    track: u64::from(epoch),
+                    b: outcome.state,
+                    shape_units,
+                    camera: [c.focal, c.cx, c.cy],
+                    sent_ns: super::messages::monotonic_ns(),
+                })
+            }
+            _ => None,
+        };
         Ok(FrameOutputs {
             references,
             final_state: FinalStateMsg { state, vertices },
+            check,
         })
     }
 

@@ -305,6 +305,17 @@ impl Subject {
         }
     }
 
+    /// The person of `shape_units` of `model`, seen by `camera` (what a check sent to
+    /// another process carries).
+    pub fn new(model: &FaceModel, shape_units: &[f64], camera: Camera) -> Self {
+        Self {
+            model: model.clone(),
+            shape_units: shape_units.to_vec(),
+            gs: model.shape(shape_units),
+            camera,
+        }
+    }
+
     /// The 113 projected vertices at `b`.
     pub fn project(&self, b: &State) -> Vec<[f64; 2]> {
         let mut out = vec![[0.0; 2]; self.gs.len()];

@@ -223,3 +223,66 @@ pub fn rows_written(states: &Path) -> usize {
         .map(|b| b.iter().filter(|&&c| c == b'\n').count().saturating_sub(1))
         .unwrap_or(0)
 }
+
+/// The pid of the process of stage `stage` whose command line names `dir` (the run's
+/// `--set` overrides, passed to every stage, do): for runs whose launcher announces no
+/// run id.
+pub fn stage_pid_in(stage: &str, dir: &Path) -> Option<i32> {
+    let dir = dir.display().to_string();
+    for e in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else {
+            continue;
+        };
+        let args: Vec<String> = cmd
+            .split(|&b| b == 0)
+            .map(|a| String::from_utf8_lossy(a).into_owned())
+            .collect();
+        let is_stage = args.windows(2).any(|w| w[0] == "--stage" && w[1] == stage);
+        if is_stage && args.iter().any(|a| a.contains(&dir)) {
+            return Some(pid);
+        }
+    }
+    None
+}
+
+/// Runs `cmd` (a run whose launcher announces no run id), and once `file` has `rows`
+/// rows SIGKILLs the process of stage `stage` (found by [`stage_pid_in`] `dir`); returns
+/// the launcher's exit status and its whole stderr.
+pub fn run_killing(
+    cmd: &mut Command,
+    file: &Path,
+    rows: usize,
+    stage: &str,
+    dir: &Path,
+) -> (std::process::ExitStatus, String) {
+    use std::io::Read;
+    use std::time::{Duration, Instant};
+    let mut child = cmd
+        .stderr(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let collect = std::thread::spawn(move || {
+        let mut all = String::new();
+        let _ = std::io::BufReader::new(stderr).read_to_string(&mut all);
+        all
+    });
+    let t = Instant::now();
+    while rows_written(file) < rows {
+        assert!(
+            t.elapsed() < Duration::from_secs(120),
+            "{} did not reach {rows} rows",
+            file.display()
+        );
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let pid = stage_pid_in(stage, dir).unwrap_or_else(|| panic!("no process for {stage}"));
+    // SAFETY: kill(2) on a pid just read; no memory is involved.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0, "kill {pid}");
+    let status = child.wait().unwrap();
+    (status, collect.join().unwrap())
+}

@@ -1,0 +1,232 @@
+//! The `landmarks` stage: the drift correction's checks off the tracking chain, on the
+//! stage runtime ([`super::stage::Stage`]: one implementation, a process over iceoryx2 or
+//! a thread in process).
+//!
+//! Reference-update runs the clip's [`crate::app::session::Session`] with a
+//! [`CorrectionConfig`] (this stage's parameters) and no landmarker of its own: after
+//! closing a tracked frame `n` that the schedule names, it sends a [`CheckMsg`] (frame,
+//! tracked state, the person's shape units and camera) on its `checks` output. This stage
+//! keeps a copy of the last [`KEEP_FRAMES`] frames, runs
+//! [`crate::track::correct::observe`] — dlib's 68 points in the box of the tracked state,
+//! the model fitted from it with the person's shape held — on frame `n`, and sends the
+//! answer back ([`ObservationMsg`]). Reference-update gives it to the session
+//! ([`Session::submit_check`](crate::app::session::Session::submit_check)), which applies
+//! it when frame `n + delay` starts, exactly as `facetrack track --correct-every E
+//! --correct-delay D` does with its worker thread: the states are the library's. The
+//! chain does not wait for a check unless its answer is due and late (then
+//! reference-update waits on `observations`).
+
+use std::collections::VecDeque;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use serde::Deserialize;
+
+use super::messages::{CheckMsg, ObservationMsg};
+use super::stage::{Inbound, Message, Outputs, Stage, StageContext};
+use super::stages::StageError;
+use crate::frame::Frame;
+use crate::graph::catalogue::{self, KindSpec};
+use crate::landmarks::ShapePredictor;
+use crate::model::{Camera, FaceModel};
+use crate::track::correct::{observe, CorrectionConfig, Subject};
+
+/// Frames kept for the checks to come: a check of frame `n` comes once reference-update
+/// closed it, while the capture is at most `max_in_flight` frames ahead.
+pub const KEEP_FRAMES: usize = 8;
+
+/// The stage's parameters (the `landmarks` kind of [`catalogue::KINDS`]): the model files,
+/// and the correction's [`CorrectionConfig`] (its fields, by the same names).
+#[derive(Debug, Clone)]
+pub struct LandmarksParams {
+    /// The Candide-3 model file (default: the usual search).
+    pub model: Option<PathBuf>,
+    /// dlib's 68-point model file (default: [`crate::landmarks::model_path`]).
+    pub landmarks: Option<PathBuf>,
+    /// When to check and what an answer changes.
+    pub correction: CorrectionConfig,
+}
+
+impl<'de> Deserialize<'de> for LandmarksParams {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        use serde::de::Error;
+        let mut m = serde_json::Map::<String, serde_json::Value>::deserialize(d)?;
+        let mut path = |k: &str| {
+            m.remove(k)
+                .map(serde_json::from_value::<PathBuf>)
+                .transpose()
+                .map_err(D::Error::custom)
+        };
+        let (model, landmarks) = (path("model")?, path("landmarks")?);
+        let correction =
+            serde_json::from_value(serde_json::Value::Object(m)).map_err(D::Error::custom)?;
+        Ok(Self {
+            model,
+            landmarks,
+            correction,
+        })
+    }
+}
+
+impl LandmarksParams {
+    /// The correction, validated (an unusable combination is an error naming the stage).
+    pub fn correction(&self, stage: &str) -> Result<CorrectionConfig, StageError> {
+        self.correction
+            .validate()
+            .map_err(|e| StageError::Protocol(format!("the parameters of stage `{stage}`: {e}")))?;
+        Ok(self.correction.clone())
+    }
+}
+
+/// The correction of reference-update `ru` in `graph`: that of the `landmarks` stage
+/// linked to its `observations` input, `None` without one. Both `checks` and
+/// `observations` must be linked, or neither.
+pub fn correction_of(
+    graph: &crate::graph::ValidGraph,
+    ru: &str,
+) -> Result<Option<CorrectionConfig>, StageError> {
+    let obs = graph.links_to(ru, "observations").next();
+    let checks = graph.links_from(ru, "checks").next();
+    let (obs, _) = match (obs, checks) {
+        (None, None) => return Ok(None),
+        (Some(o), Some(c)) => (o, c),
+        _ => {
+            return Err(StageError::Protocol(format!(
+                "stage `{ru}`: link both its `checks` output and its `observations` input \
+                 (to and from a `landmarks` stage), or neither"
+            )))
+        }
+    };
+    let stage = graph.stage(&obs.from.stage).ok_or_else(|| {
+        StageError::Protocol(format!("stage `{}` is not in the graph", obs.from.stage))
+    })?;
+    let params: LandmarksParams = super::stage::params_of(stage)?;
+    params.correction(&stage.name).map(Some)
+}
+
+/// The stage (module documentation).
+pub struct Landmarks {
+    model: FaceModel,
+    landmarker: Arc<ShapePredictor>,
+    /// Copies of the last frames, oldest first.
+    frames: VecDeque<(u64, Frame)>,
+    /// Checks whose frame has not come yet.
+    waiting: Vec<CheckMsg>,
+    /// The person of the last check (the same for every check of a track).
+    subject: Option<(Vec<f64>, [f64; 3], Arc<Subject>)>,
+}
+
+impl Landmarks {
+    fn subject(&mut self, c: &CheckMsg) -> Arc<Subject> {
+        if let Some((su, cam, s)) = &self.subject {
+            if su.as_slice() == c.shape_units.as_slice() && *cam == c.camera {
+                return s.clone();
+            }
+        }
+        let camera = Camera {
+            focal: c.camera[0],
+            cx: c.camera[1],
+            cy: c.camera[2],
+        };
+        let s = Arc::new(Subject::new(&self.model, &c.shape_units, camera));
+        self.subject = Some((c.shape_units.to_vec(), c.camera, s.clone()));
+        s
+    }
+
+    /// Answers check `c` on its frame.
+    fn answer(&mut self, c: &CheckMsg, out: &mut Outputs<'_>) -> Result<(), StageError> {
+        let subject = self.subject(c);
+        let Some((_, frame)) = self.frames.iter().find(|(s, _)| *s == c.seq) else {
+            // Only after a restart of this stage, or with more than KEEP_FRAMES frames in
+            // flight: the check is answered "no face", so nothing is corrected, and said.
+            eprintln!(
+                "warning: frame {} is no longer kept (the last {KEEP_FRAMES} frames are): \
+                 not checked, no correction",
+                c.seq
+            );
+            let obs = crate::track::correct::Observation {
+                frame: c.seq,
+                tracked: c.b,
+                outcome: crate::track::correct::Outcome::NoFace,
+            };
+            return out.send(
+                "observations",
+                super::stage::Outbound::Observation(ObservationMsg::of(&obs, c)),
+            );
+        };
+        let view = frame
+            .view()
+            .map_err(|e| StageError::Protocol(format!("frame {}: {e}", c.seq)))?;
+        let obs = observe(self.landmarker.as_ref(), &subject, &view, c.seq, &c.b)?;
+        out.send(
+            "observations",
+            super::stage::Outbound::Observation(ObservationMsg::of(&obs, c)),
+        )
+    }
+}
+
+impl Stage for Landmarks {
+    type Params = LandmarksParams;
+
+    fn spec() -> &'static KindSpec {
+        catalogue::kind("landmarks").expect("a built-in kind")
+    }
+
+    fn new(p: LandmarksParams, ctx: &StageContext) -> Result<Self, StageError> {
+        p.correction(&ctx.name)?;
+        let model = FaceModel::load_default(p.model.as_deref())?;
+        let landmarker = match &p.landmarks {
+            Some(path) => ShapePredictor::load(path).map(Arc::new),
+            None => crate::landmarks::shared(),
+        }?;
+        Ok(Self {
+            model,
+            landmarker,
+            frames: VecDeque::with_capacity(KEEP_FRAMES + 1),
+            waiting: Vec::new(),
+            subject: None,
+        })
+    }
+
+    fn on_message(&mut self, m: Inbound<'_>, out: &mut Outputs<'_>) -> Result<(), StageError> {
+        match m.message {
+            Message::Frame(f) => {
+                let seq = f.frame_header().seq;
+                let copy = f.checked_view()?.to_owned_frame();
+                self.frames.push_back((seq, copy));
+                while self.frames.len() > KEEP_FRAMES {
+                    self.frames.pop_front();
+                }
+                // Checks of this frame, and of older ones that never came (they went
+                // with a killed process of this stage: answered "not checked").
+                let (due, rest): (Vec<CheckMsg>, Vec<CheckMsg>) =
+                    self.waiting.drain(..).partition(|c| c.seq <= seq);
+                self.waiting = rest;
+                for c in &due {
+                    self.answer(c, out)?;
+                }
+                Ok(())
+            }
+            Message::Check(c) => {
+                let newest = self.frames.back().map(|(s, _)| *s);
+                if newest.is_some_and(|n| n >= c.seq) {
+                    self.answer(c, out)
+                } else {
+                    self.waiting.push(*c);
+                    Ok(())
+                }
+            }
+            other => Err(StageError::Protocol(format!("{other:?} on `{}`", m.port))),
+        }
+    }
+
+    fn finish(&mut self) -> Result<(), StageError> {
+        match self.waiting.first() {
+            None => Ok(()),
+            Some(c) => Err(StageError::Protocol(format!(
+                "the run ended before frame {} came, which was to be checked",
+                c.seq
+            ))),
+        }
+    }
+}

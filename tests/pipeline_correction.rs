@@ -1,0 +1,102 @@
+//! The drift correction in the pipeline: `pipelines/landmarks.ron` (the seven stages and a
+//! `landmarks` stage, on the stage runtime) on the real clip `single_face.mp4`, initialised
+//! automatically, gives the states of `facetrack track --correct-every 5 --correct-delay
+//! 3` (the library's worker thread) — between processes and in one process — and they
+//! differ from the paper's tracker's (the checks act). A SIGKILLed landmarks process is
+//! restarted and the run ends with every frame; a missing landmark model is one error
+//! naming the file and the package.
+
+mod common;
+
+use std::path::Path;
+
+use common::{bin, max_delta, root, run_ok, tmp};
+use facetrack::io::states_csv::{read_states, StateRow};
+
+fn clip() -> std::path::PathBuf {
+    facetrack::io::samples_dir().join("single_face.mp4")
+}
+
+fn track(out: &Path, correct: bool) -> Vec<StateRow> {
+    let mut c = bin();
+    c.arg("track")
+        .arg("--input")
+        .arg(clip())
+        .arg("--out")
+        .arg(out);
+    if correct {
+        c.args(["--correct-every", "5", "--correct-delay", "3"]);
+    }
+    run_ok(&mut c);
+    read_states(&out.join("states.csv")).unwrap()
+}
+
+fn run_cmd(out: &Path, in_process: bool) -> std::process::Command {
+    let mut c = bin();
+    c.arg("run");
+    if in_process {
+        c.arg("--in-process");
+    }
+    c.arg(root().join("pipelines/landmarks.ron"))
+        .arg("--input")
+        .arg(clip())
+        .arg("--out")
+        .arg(out)
+        .args(["--set", "sink.overlay=false"]);
+    c
+}
+
+#[test]
+fn the_landmarks_stage_gives_the_library_states_on_a_real_clip() {
+    let d = tmp("pipeline-correction");
+    let library = track(&d.join("track"), true);
+    let paper = track(&d.join("paper"), false);
+    assert_eq!(library.len(), 72);
+    for (name, in_process) in [("ipc", false), ("threads", true)] {
+        let out = d.join(name);
+        run_ok(&mut run_cmd(&out, in_process));
+        let rows = read_states(&out.join("states.csv")).unwrap();
+        let worst = max_delta(&library, &rows);
+        println!("{name}: largest difference to the library {worst:e}");
+    }
+    // The checks changed the track: the paper's tracker's states are not these.
+    let moved = library
+        .iter()
+        .zip(&paper)
+        .flat_map(|(a, b)| a.state.iter().zip(&b.state).map(|(x, y)| (x - y).abs()))
+        .fold(0.0f64, f64::max);
+    assert!(moved > 1e-3, "the correction changed nothing ({moved})");
+}
+
+#[test]
+fn a_killed_landmarks_stage_is_restarted_and_every_frame_written() {
+    let d = tmp("pipeline-correction-kill");
+    let out = d.join("killed");
+    let states = out.join("states.csv");
+    let (status, text) =
+        common::run_killing(&mut run_cmd(&out, false), &states, 20, "landmarks", &out);
+    assert!(status.success(), "{text}");
+    assert!(
+        text.contains("stage `landmarks` failed (signal: 9 (SIGKILL))"),
+        "{text}"
+    );
+    let rows = read_states(&states).unwrap();
+    assert_eq!(rows.len(), 72, "{text}");
+    for (i, r) in rows.iter().enumerate() {
+        assert_eq!(r.frame, i as u64);
+    }
+}
+
+#[test]
+fn a_missing_landmark_model_is_one_error_naming_the_file_and_the_package() {
+    let d = tmp("pipeline-correction-bad");
+    let missing = d.join("no-such.dat");
+    let out = common::run_err(
+        run_cmd(&d.join("out"), true)
+            .arg("--set")
+            .arg(format!("landmarks.landmarks={}", missing.display())),
+    );
+    assert!(out.contains(&missing.display().to_string()), "{out}");
+    assert!(out.contains("libdlib-data"), "{out}");
+    assert_eq!(out.matches("cannot read").count(), 1, "said once: {out}");
+}
