@@ -77,7 +77,13 @@
 //! - Between processes, a stage with [`Stage::snapshot_room`] > 0 and a restart policy
 //!   gets its last [`Stage::snapshot`] back in [`Stage::restore`] after a crash, and the
 //!   messages its peers send again on rejoining are dropped by frame number when its
-//!   snapshot had them: nothing is handled twice.
+//!   snapshot had them: nothing is handled twice. What a message makes the stage send
+//!   goes out only after the checkpoint that follows it is written. Frames are not kept
+//!   for a restart: a frame the killed process had taken is gone (the capture sends again
+//!   only the frames still in flight), so a stage should not pass a frame's final state
+//!   on before it is done with that frame.
+//! - A message sent to a stage that has ended is dropped, in process as between
+//!   processes (where nobody takes it): the answer to a check never due, at the end.
 //! - [`Stage::finish`] is called once when every input has ended (threads) or the run's
 //!   shutdown came (processes).
 
