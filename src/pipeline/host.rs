@@ -277,7 +277,16 @@ pub(super) fn serve_ipc(
     Ok(rec)
 }
 
-/// Takes and handles one message of link `l`; `Some(seq)` when one was handled.
+/// A message taken off a link, owned (a frame: the shared-memory sample itself).
+enum Got {
+    Frame(super::ipc::Frame),
+    State(StateMsg),
+    Final(Box<FinalStateMsg>),
+    Check(CheckMsg),
+    Observation(ObservationMsg),
+}
+
+/// Takes and handles one message of link `l`; `Some(seq)` when one was taken.
 #[allow(clippy::too_many_arguments)]
 fn take_one(
     ctx: &Ctx<'_>,
@@ -290,89 +299,58 @@ fn take_one(
     rec: &mut Recorder,
     waited: u64,
 ) -> Result<Option<u64>, ProcessError> {
+    // Take the next message of the link; check it (the frame subscriber checks frame
+    // headers itself; an observation is checked where it is read).
+    let got = match sub {
+        Sub::Frames(s) => s.receive()?.map(Got::Frame),
+        Sub::State(s) => s.receive()?.map(Got::State),
+        Sub::Final(s) => s.receive()?.map(|m| Got::Final(Box::new(m))),
+        Sub::Check(s) => s.receive()?.map(Got::Check),
+        Sub::Observation(s) => s.receive()?.map(Got::Observation),
+    };
+    let Some(got) = got else {
+        return Ok(None);
+    };
+    rec.count_received(1);
     let run = ctx.run.0;
-    let fresh = |last: Option<u64>, seq: u64| !(dedupe && last.is_some_and(|s| seq <= s));
-    let mut deliver = |msg: Message<'_>, rec: &mut Recorder| -> Result<(), ProcessError> {
+    let (msg, lineage) = match &got {
+        Got::Frame(f) => (Message::Frame(f), None),
+        Got::State(m) => {
+            m.validate(run).map_err(StageError::from)?;
+            (Message::State(m), Some(&m.lineage))
+        }
+        Got::Final(m) => {
+            m.validate(run).map_err(StageError::from)?;
+            (Message::Final(m), Some(&m.state.lineage))
+        }
+        Got::Check(m) => {
+            m.validate(run).map_err(StageError::from)?;
+            (Message::Check(m), None)
+        }
+        Got::Observation(m) => (Message::Observation(m), None),
+    };
+    if let Some(h) = lineage.and_then(super::process::hop_ns) {
+        rec.record_hop(&l.name, h);
+    }
+    let seq = msg.seq();
+    // Sent again by a peer that rejoined, and handled already: dropped.
+    if !(dedupe && l.last.is_some_and(|s| seq <= s)) {
         let start = monotonic_ns();
-        let mut out = Outputs::new(spec, outs);
         stage.on_message(
             Inbound {
                 port: l.port,
                 message: msg,
             },
-            &mut out,
+            &mut Outputs::new(spec, outs),
         )?;
         rec.record(
             l.port,
-            msg.seq(),
+            seq,
             start.saturating_sub(waited),
             start,
             monotonic_ns(),
         );
-        Ok(())
-    };
-    let seq = match sub {
-        Sub::Frames(s) => {
-            let Some(f) = s.receive()? else {
-                return Ok(None);
-            };
-            rec.count_received(1);
-            let seq = f.seq();
-            if fresh(l.last, seq) {
-                deliver(Message::Frame(&f), rec)?;
-            }
-            seq
-        }
-        Sub::State(s) => {
-            let Some(m) = s.receive()? else {
-                return Ok(None);
-            };
-            rec.count_received(1);
-            m.validate(run).map_err(StageError::from)?;
-            if let Some(h) = super::process::hop_ns(&m.lineage) {
-                rec.record_hop(&l.name, h);
-            }
-            if fresh(l.last, m.seq) {
-                deliver(Message::State(&m), rec)?;
-            }
-            m.seq
-        }
-        Sub::Final(s) => {
-            let Some(m) = s.receive()? else {
-                return Ok(None);
-            };
-            rec.count_received(1);
-            m.validate(run).map_err(StageError::from)?;
-            if let Some(h) = super::process::hop_ns(&m.state.lineage) {
-                rec.record_hop(&l.name, h);
-            }
-            if fresh(l.last, m.state.seq) {
-                deliver(Message::Final(&m), rec)?;
-            }
-            m.state.seq
-        }
-        Sub::Check(s) => {
-            let Some(m) = s.receive()? else {
-                return Ok(None);
-            };
-            rec.count_received(1);
-            m.validate(run).map_err(StageError::from)?;
-            if fresh(l.last, m.seq) {
-                deliver(Message::Check(&m), rec)?;
-            }
-            m.seq
-        }
-        Sub::Observation(s) => {
-            let Some(m) = s.receive()? else {
-                return Ok(None);
-            };
-            rec.count_received(1);
-            if fresh(l.last, m.seq) {
-                deliver(Message::Observation(&m), rec)?;
-            }
-            m.seq
-        }
-    };
+    }
     l.last = Some(l.last.map_or(seq, |s| s.max(seq)));
     Ok(Some(seq))
 }
@@ -418,19 +396,22 @@ pub(super) fn thread_body(
             stage: name.to_string(),
             source,
         };
+        // One message to the stage, its outputs onto the channels.
+        let mut handle = |ports: &Ports, port: &'static str, message: Message<'_>| {
+            let t = Instant::now();
+            let mut emit = ThreadOutputs { ports };
+            stage
+                .on_message(
+                    Inbound { port, message },
+                    &mut Outputs::new(spec, &mut emit),
+                )
+                .map_err(|e| stage_err(&ports.stage, e))?;
+            st.record(t);
+            Ok::<(), PipelineError>(())
+        };
         if let Some((f, inputs)) = &frame0 {
             for port in inputs {
-                let t = Instant::now();
-                let mut emit = ThreadOutputs { ports: &ports };
-                let r = stage.on_message(
-                    Inbound {
-                        port,
-                        message: Message::Frame(f),
-                    },
-                    &mut Outputs::new(spec, &mut emit),
-                );
-                r.map_err(|e| stage_err(&ports.stage, e))?;
-                st.record(t);
+                handle(&ports, port, Message::Frame(f))?;
             }
         }
         let mut inputs: Vec<(&'static str, crossbeam_channel::Receiver<Msg>)> = Vec::new();
@@ -456,7 +437,6 @@ pub(super) fn thread_body(
                 inputs.swap_remove(i);
                 continue;
             };
-            let t = Instant::now();
             let message = match &msg {
                 Msg::Frame(f) => Message::Frame(f),
                 Msg::State(s) => Message::State(s),
@@ -470,19 +450,7 @@ pub(super) fn thread_body(
                     ))
                 }
             };
-            let mut emit = ThreadOutputs { ports: &ports };
-            let r = {
-                let mut out = Outputs::new(spec, &mut emit);
-                stage.on_message(
-                    Inbound {
-                        port: inputs[i].0,
-                        message,
-                    },
-                    &mut out,
-                )
-            };
-            r.map_err(|e| stage_err(&ports.stage, e))?;
-            st.record(t);
+            handle(&ports, inputs[i].0, message)?;
         }
         stage.finish().map_err(|e| stage_err(&ports.stage, e))?;
         Ok(st)

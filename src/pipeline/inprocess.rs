@@ -249,13 +249,21 @@ impl Ports {
         })
     }
 
+    /// The links `msg` goes to from output `port` (SFI-tagged messages only to their
+    /// SFI's stage).
+    fn links_for<'a>(&'a self, port: &str, msg: &Msg) -> impl Iterator<Item = &'a Out> + 'a {
+        let sfi = msg.sfi();
+        self.outputs
+            .get(port)
+            .map(Vec::as_slice)
+            .unwrap_or(&[])
+            .iter()
+            .filter(move |o| sfi.is_none() || o.target_sfi.is_none() || sfi == o.target_sfi)
+    }
+
     /// Sends to every link of `port` (SFI-tagged messages only to their SFI's stage).
     pub(super) fn send(&self, port: &str, msg: Msg) -> Result<(), PipelineError> {
-        let sfi = msg.sfi();
-        for o in self.outputs.get(port).map(Vec::as_slice).unwrap_or(&[]) {
-            if sfi.is_some() && o.target_sfi.is_some() && sfi != o.target_sfi {
-                continue;
-            }
+        for o in self.links_for(port, &msg) {
             o.tx.send(msg.clone())
                 .map_err(|_| PipelineError::Disconnected {
                     stage: self.stage.clone(),
@@ -264,18 +272,12 @@ impl Ports {
         }
         Ok(())
     }
-}
 
-impl Ports {
     /// [`Ports::send`] to every link whose receiving stage has not ended (the hosted
     /// stages' outputs: between processes a message no subscriber takes is not an error
     /// either).
     pub(super) fn send_to_live(&self, port: &str, msg: Msg) {
-        let sfi = msg.sfi();
-        for o in self.outputs.get(port).map(Vec::as_slice).unwrap_or(&[]) {
-            if sfi.is_some() && o.target_sfi.is_some() && sfi != o.target_sfi {
-                continue;
-            }
+        for o in self.links_for(port, &msg) {
             let _ = o.tx.send(msg.clone());
         }
     }

@@ -115,6 +115,14 @@ pub fn monotonic_ns() -> u64 {
         .wrapping_add(ts.tv_nsec as u64)
 }
 
+/// The error of a failed receive (or look) on `service`.
+fn receive_error(service: &str, e: impl fmt::Debug) -> IpcError {
+    IpcError::Receive {
+        service: service.to_string(),
+        reason: format!("{e:?}"),
+    }
+}
+
 fn check_segment(what: &'static str, s: &str) -> Result<(), IpcError> {
     let bad = |reason: &str| IpcError::InvalidName {
         what,
@@ -652,10 +660,7 @@ impl IpcNode {
         let mut any = false;
         self.recovery_listener
             .try_wait(|_| any = true)
-            .map_err(|e| IpcError::Receive {
-                service: self.recovery_service.clone(),
-                reason: format!("{e:?}"),
-            })?;
+            .map_err(|e| receive_error(&self.recovery_service, e))?;
         Ok(any)
     }
 
@@ -1308,10 +1313,10 @@ impl FrameSubscriber {
     pub fn receive(&self) -> Result<Option<Frame>, IpcError> {
         let mut drained = false;
         loop {
-            let sample = self.subscriber.receive().map_err(|e| IpcError::Receive {
-                service: self.service.clone(),
-                reason: format!("{e:?}"),
-            })?;
+            let sample = self
+                .subscriber
+                .receive()
+                .map_err(|e| receive_error(&self.service, e))?;
             match sample {
                 Some(sample) => {
                     match validate_frame(sample.user_header(), sample.payload().len(), self.run) {
@@ -1339,10 +1344,7 @@ impl FrameSubscriber {
     pub fn has_samples(&self) -> Result<bool, IpcError> {
         self.subscriber
             .has_samples()
-            .map_err(|e| IpcError::Receive {
-                service: self.service.clone(),
-                reason: format!("{e:?}"),
-            })
+            .map_err(|e| receive_error(&self.service, e))
     }
 
     /// The newest valid queued frame, dropping older ones (`None` when none is queued).
@@ -1369,10 +1371,7 @@ fn drain(listener: &Listener<ipc::Service>, service: &str) -> Result<(), IpcErro
     listener
         .try_wait(|_| {})
         .map(|_| ())
-        .map_err(|e| IpcError::Receive {
-            service: service.to_string(),
-            reason: format!("{e:?}"),
-        })
+        .map_err(|e| receive_error(service, e))
 }
 
 /// A received, validated frame: a borrowed view of the shared memory (no copy). Dropping
@@ -1562,10 +1561,10 @@ impl<T: Message> Subscriber<T> {
     pub fn receive(&self) -> Result<Option<T>, IpcError> {
         let mut drained = false;
         loop {
-            let sample = self.subscriber.receive().map_err(|e| IpcError::Receive {
-                service: self.service.clone(),
-                reason: format!("{e:?}"),
-            })?;
+            let sample = self
+                .subscriber
+                .receive()
+                .map_err(|e| receive_error(&self.service, e))?;
             match sample {
                 Some(s) => return Ok(Some(*s.payload())),
                 None if drained => return Ok(None),
@@ -1582,10 +1581,7 @@ impl<T: Message> Subscriber<T> {
     pub fn has_samples(&self) -> Result<bool, IpcError> {
         self.subscriber
             .has_samples()
-            .map_err(|e| IpcError::Receive {
-                service: self.service.clone(),
-                reason: format!("{e:?}"),
-            })
+            .map_err(|e| receive_error(&self.service, e))
     }
 
     /// The newest queued message, dropping older ones.
