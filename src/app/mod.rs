@@ -159,6 +159,27 @@ pub fn row(
     }
 }
 
+/// How many decoded frames [`decode_ahead`] keeps ready.
+const DECODE_AHEAD: usize = 4;
+
+/// Decodes `reader`'s next frames on a thread of `scope`, at most [`DECODE_AHEAD`] ahead
+/// of the receiver: frames in order, then `Ok(None)` at the end or the error that ended
+/// the decoding. Dropping the receiver stops the thread after the frame it is decoding.
+fn decode_ahead<'s, 'r: 's>(
+    scope: &'s std::thread::Scope<'s, '_>,
+    reader: &'r mut VideoReader,
+) -> std::sync::mpsc::Receiver<Result<Option<Frame>, VideoError>> {
+    let (tx, rx) = std::sync::mpsc::sync_channel(DECODE_AHEAD);
+    scope.spawn(move || loop {
+        let next = reader.read_gray();
+        let last = !matches!(next, Ok(Some(_)));
+        if tx.send(next).is_err() || last {
+            break;
+        }
+    });
+    rx
+}
+
 /// `facetrack track`: initialises on frame 0, trains there and tracks every frame; on a
 /// loss or a shot cut, looks for the face again ([`session`]). Writes OUT/states.csv (one
 /// row per input frame), OUT/events.jsonl and, if asked, the overlay video.
@@ -173,6 +194,11 @@ pub fn track_video_with(
     opts: &TrackOptions,
     progress: Option<&indicatif::ProgressBar>,
 ) -> Result<TrackSummary, AppError> {
+    if opts.init == initialise::InitSource::Auto && opts.load_model.is_none() {
+        // The landmark initialisation needs dlib's model: read it while the video opens
+        // and frame 0 is searched (docs/speed.md).
+        crate::landmarks::prefetch();
+    }
     let model = FaceModel::load_default(opts.model.as_deref())?;
     let mut reader = VideoReader::open(&opts.input)?;
     std::fs::create_dir_all(&opts.out).map_err(io_err(&opts.out))?;
@@ -255,52 +281,58 @@ pub fn track_video_with(
         .then(|| progress_bar(reader.info().frame_count, opts.max_frames));
     let progress = progress.or(own_bar.as_ref());
     let mut next: Option<Frame> = Some(first.clone());
-    while let Some(f) = next.take() {
-        if let Some(p) = progress {
-            p.inc(1);
+    // The next frames are decoded on a thread of their own while this one tracks.
+    std::thread::scope(|scope| -> Result<(), AppError> {
+        let ahead = decode_ahead(scope, &mut reader);
+        while let Some(f) = next.take() {
+            if let Some(p) = progress {
+                p.inc(1);
+            }
+            let view = f.view().map_err(|e| AppError::Other(e.to_string()))?;
+            let t = std::time::Instant::now();
+            let out = if frames == 0 {
+                session.start(&view, tracker.clone())?
+            } else {
+                session.step(&view, opts.pose_noise.map(|n| (&mut rng, n)))?
+            };
+            if out.status == Status::Tracked {
+                track_time += t.elapsed().as_secs_f64();
+                tracked_frames += 1;
+            }
+            match out.status {
+                Status::Lost => lost += 1,
+                Status::Reacquired => reacquired += 1,
+                _ => {}
+            }
+            writer.write(&row(
+                frames as u64,
+                out.status,
+                &out.state,
+                &out.residuals,
+                &out.pts,
+            ))?;
+            if let Some(w) = jsonl.as_mut() {
+                use std::io::Write as _;
+                let line = serde_json::json!({
+                    "frame": frames,
+                    "status": out.status.as_str(),
+                    "b": out.state.to_vec(),
+                    "residuals": out.residuals,
+                });
+                writeln!(w, "{line}").map_err(io_err(&jsonl_path))?;
+            }
+            if let Some(o) = overlay.as_mut() {
+                o.write(&view, &out.pts, out.status, frames as u64)?;
+            }
+            frames += 1;
+            if opts.max_frames.is_some_and(|m| frames >= m) {
+                break;
+            }
+            // A closed channel: the decoder thread ended after sending the end or an error.
+            next = ahead.recv().unwrap_or(Ok(None))?;
         }
-        let view = f.view().map_err(|e| AppError::Other(e.to_string()))?;
-        let t = std::time::Instant::now();
-        let out = if frames == 0 {
-            session.start(&view, tracker.clone())?
-        } else {
-            session.step(&view, opts.pose_noise.map(|n| (&mut rng, n)))?
-        };
-        if out.status == Status::Tracked {
-            track_time += t.elapsed().as_secs_f64();
-            tracked_frames += 1;
-        }
-        match out.status {
-            Status::Lost => lost += 1,
-            Status::Reacquired => reacquired += 1,
-            _ => {}
-        }
-        writer.write(&row(
-            frames as u64,
-            out.status,
-            &out.state,
-            &out.residuals,
-            &out.pts,
-        ))?;
-        if let Some(w) = jsonl.as_mut() {
-            use std::io::Write as _;
-            let line = serde_json::json!({
-                "frame": frames,
-                "status": out.status.as_str(),
-                "b": out.state.to_vec(),
-                "residuals": out.residuals,
-            });
-            writeln!(w, "{line}").map_err(io_err(&jsonl_path))?;
-        }
-        if let Some(o) = overlay.as_mut() {
-            o.write(&view, &out.pts, out.status, frames as u64)?;
-        }
-        frames += 1;
-        if opts.max_frames.is_some_and(|m| frames >= m) {
-            break;
-        }
-        next = reader.read_gray()?;
-    }
+        Ok(())
+    })?;
     if let Some(b) = &own_bar {
         b.finish_and_clear();
     }

@@ -59,6 +59,17 @@ pub fn shared() -> Result<Arc<ShapePredictor>, LandmarkError> {
     Ok(sp)
 }
 
+/// Starts loading [`shared`]'s predictor on a background thread, so that reading the
+/// 99.7 MB model (~0.15 s here) overlaps with what the caller does meanwhile (opening
+/// the video, decoding frame 0, its face search); the next [`shared`] call waits for it
+/// and then returns the same predictor. A failed load is not kept: that call loads again
+/// and reports the error.
+pub fn prefetch() {
+    std::thread::spawn(|| {
+        let _ = shared();
+    });
+}
+
 /// Errors of the landmarker.
 #[derive(Debug, Error)]
 pub enum LandmarkError {

@@ -392,10 +392,27 @@ impl Tracker {
         config.validate()?;
         check_b0(b0)?;
         let mut t = Self::untrained(model, shape_units, camera, config, *b0)?;
-        let mut sfis = Vec::with_capacity(t.config.sfis.len());
-        for k in 0..t.config.sfis.len() {
-            sfis.push(t.train_one(k, frame0, b0)?);
-        }
+        // The SFIs are trained independently (each has its own perturbations and
+        // seeds), so on threads of their own: the same matrices as one after the other
+        // ([`Tracker::train_sfi`]), in less time on more than one core.
+        let sfis = std::thread::scope(|s| {
+            let handles: Vec<_> = (1..t.config.sfis.len())
+                .map(|k| {
+                    let config = t.config.clone();
+                    s.spawn(move || {
+                        Self::train_sfi(model, frame0, b0, shape_units, camera, config, k)
+                    })
+                })
+                .collect();
+            let mut sfis = vec![t.train_one(0, frame0, b0)];
+            for h in handles {
+                sfis.push(
+                    h.join()
+                        .unwrap_or_else(|panic| std::panic::resume_unwind(panic)),
+                );
+            }
+            sfis.into_iter().collect::<Result<Vec<_>, _>>()
+        })?;
         t.install(sfis);
         Ok(t)
     }
