@@ -159,17 +159,19 @@ pub fn row(
     }
 }
 
-/// How many decoded frames [`decode_ahead`] keeps ready.
+/// How many decoded frames of a file [`decode_ahead`] keeps ready.
 const DECODE_AHEAD: usize = 4;
 
 /// Decodes `reader`'s next frames on a thread of `scope`, at most [`DECODE_AHEAD`] ahead
-/// of the receiver: frames in order, then `Ok(None)` at the end or the error that ended
+/// of the receiver (a camera: only the frame in hand, so that no frame waits in a queue
+/// and grows old): frames in order, then `Ok(None)` at the end or the error that ended
 /// the decoding. Dropping the receiver stops the thread after the frame it is decoding.
 fn decode_ahead<'s, 'r: 's>(
     scope: &'s std::thread::Scope<'s, '_>,
     reader: &'r mut VideoReader,
 ) -> std::sync::mpsc::Receiver<Result<Option<Frame>, VideoError>> {
-    let (tx, rx) = std::sync::mpsc::sync_channel(DECODE_AHEAD);
+    let depth = if reader.is_camera() { 0 } else { DECODE_AHEAD };
+    let (tx, rx) = std::sync::mpsc::sync_channel(depth);
     scope.spawn(move || loop {
         let next = reader.read_gray();
         let last = !matches!(next, Ok(Some(_)));
