@@ -200,3 +200,35 @@ fn trained_models_round_trip_and_bad_files_are_refused() {
     assert!(e.contains("SHA-256") && e.contains("retrain"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `Tracker::train` trains its SFIs on threads of their own: each SFI's map and
+/// reference are exactly those of training that SFI alone (`Tracker::train_sfi`, what a
+/// pipeline stage does), bit for bit, and two trainings give the same tracker.
+#[test]
+fn threaded_training_equals_training_each_sfi_alone() {
+    let (model, tex, bg, b0) = setup();
+    let (f0, tracker) = trained(&model, &tex, &bg, &b0);
+    let cam = Camera::for_image(640, 480);
+    let config = TrackerConfig::default();
+    assert_eq!(tracker.sfis().len(), config.sfis.len());
+    for (k, got) in tracker.sfis().iter().enumerate() {
+        let alone = Tracker::train_sfi(
+            &model,
+            &f0.view().unwrap(),
+            &b0,
+            &tex.shape_units,
+            cam,
+            config.clone(),
+            k,
+        )
+        .unwrap();
+        assert_eq!(got.params, alone.params, "SFI {k}");
+        assert_eq!(got.g, alone.g, "SFI {k}: G");
+        assert_eq!(got.x_ref, alone.x_ref, "SFI {k}: reference");
+        assert!(got.g.rank > 0, "SFI {k}: an empty map");
+    }
+    let (_, again) = trained(&model, &tex, &bg, &b0);
+    for (a, b) in tracker.sfis().iter().zip(again.sfis()) {
+        assert_eq!(a.g, b.g);
+    }
+}
