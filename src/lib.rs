@@ -26,6 +26,7 @@ pub mod model;
 #[cfg(feature = "video")]
 pub mod pipeline;
 pub mod plot;
+pub mod rng;
 pub mod synth;
 pub mod track;
 #[cfg(feature = "video")]

@@ -112,18 +112,10 @@ fn video() -> PathBuf {
     v.canonicalize().unwrap()
 }
 
-/// A fixed pseudo-random byte sequence (SplitMix64).
+/// A fixed pseudo-random byte sequence (the crate's generator).
 fn noise(n: usize) -> Vec<u8> {
-    let mut s = 0x5eed_u64;
-    (0..n)
-        .map(|_| {
-            s = s.wrapping_add(0x9e37_79b9_7f4a_7c15);
-            let mut z = s;
-            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-            (z ^ (z >> 31)) as u8
-        })
-        .collect()
+    let mut g = facetrack::rng::SplitMix64::new(0x5eed);
+    (0..n).map(|_| g.next_u64() as u8).collect()
 }
 
 const MAGIC: &[u8] = b"facetrack-trained-model\n";

@@ -23,7 +23,7 @@ use crate::frame::{Frame, FrameView};
 use crate::io::init::{Init, InitError};
 use crate::io::states_csv::{self, CsvError, StateRow, StatesWriter, Status};
 use crate::model::{Camera, FaceModel, ModelError, State};
-use crate::track::{store, PoseNoise, SplitMix, TrackError, Tracker, TrackerConfig};
+use crate::track::{store, PoseNoise, SplitMix64, TrackError, Tracker, TrackerConfig};
 use crate::video::{Codec, VideoError, VideoReader, VideoWriter};
 
 /// Errors of the commands.
@@ -275,7 +275,7 @@ pub fn track_video_with(
     };
     let mut frames = 0usize;
     let (mut lost, mut reacquired) = (0usize, 0usize);
-    let mut rng = SplitMix(0xa11ce);
+    let mut rng = SplitMix64::new(0xa11ce);
     let mut track_time = 0.0;
     let mut tracked_frames = 0usize;
     let own_bar = progress

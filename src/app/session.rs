@@ -40,7 +40,7 @@ use crate::track::correct::{
     self, Action, CheckWorker, CorrectionConfig, Landmarker, Observation, Outcome, Subject,
 };
 use crate::track::health::{judge, CutDetector, CutSnapshot, HealthConfig, LossReason};
-use crate::track::{PoseNoise, SplitMix, Tracker, TrackerConfig};
+use crate::track::{PoseNoise, SplitMix64, Tracker, TrackerConfig};
 use crate::video::detect::{DetectOptions, FaceDetector};
 use crate::warp::Normalisation;
 
@@ -356,7 +356,7 @@ impl Session {
     pub fn step(
         &mut self,
         frame: &FrameView<'_>,
-        pose_noise: Option<(&mut SplitMix, PoseNoise)>,
+        pose_noise: Option<(&mut SplitMix64, PoseNoise)>,
     ) -> Result<FrameOutcome, AppError> {
         match self.begin(frame) {
             Some(t) => {

@@ -1076,27 +1076,16 @@ fn fit_svd_reference_f64(
 mod tests {
     use super::*;
 
-    /// splitmix64, with uniform and Box–Muller Gaussian draws.
-    struct Rng(u64);
+    /// The crate's generator, with Gaussian matrices.
+    struct Rng(crate::rng::SplitMix64);
 
     impl Rng {
-        fn next_u64(&mut self) -> u64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^ (z >> 31)
-        }
-
-        /// Uniform in [0, 1).
-        fn uniform(&mut self) -> f64 {
-            (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+        fn seeded(seed: u64) -> Self {
+            Self(crate::rng::SplitMix64::new(seed))
         }
 
         fn gauss(&mut self) -> f64 {
-            let u1 = 1.0 - self.uniform();
-            let u2 = self.uniform();
-            (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+            self.0.gauss()
         }
 
         fn matrix(&mut self, rows: usize, cols: usize) -> DMatrix<f64> {
@@ -1142,7 +1131,7 @@ mod tests {
     // 1. A known linear relation is recovered, on the training set and on held-out data.
     #[test]
     fn known_linear_relation_is_recovered() {
-        let mut rng = Rng(1);
+        let mut rng = Rng::seeded(1);
         let (m, n, p, r) = (120, 400, 4, 30);
         let rr = rng.matrix(r, n);
         let b = rr.transpose() * rng.matrix(r, p); // in Q1's row space
@@ -1216,7 +1205,7 @@ mod tests {
     // 2. The Gram route and the literal SVD formula give the same G.
     #[test]
     fn gram_route_matches_svd_reference() {
-        let mut rng = Rng(2);
+        let mut rng = Rng::seeded(2);
         // Full rank, m < n.
         let mut q1 = rng.matrix(60, 200);
         add_offset(&mut q1, &mut rng, 5.0);
@@ -1310,7 +1299,7 @@ mod tests {
     // 4. Canonical correlations.
     #[test]
     fn correlations_are_one_for_linear_and_small_for_independent_data() {
-        let mut rng = Rng(4);
+        let mut rng = Rng::seeded(4);
         // Exact linear relation, more samples than pixels.
         let q1 = rng.matrix(100, 30);
         let q2 = &q1 * rng.matrix(30, 4);
@@ -1365,7 +1354,7 @@ mod tests {
     // 5. Truncation.
     #[test]
     fn negligible_directions_are_truncated() {
-        let mut rng = Rng(5);
+        let mut rng = Rng::seeded(5);
         let (m, n, r) = (50, 80, 20);
         let l = rng.matrix(m, r);
         let rr = rng.matrix(r, n);
@@ -1406,7 +1395,7 @@ mod tests {
 
     #[test]
     fn max_rank_and_energy_reduce_rank() {
-        let mut rng = Rng(6);
+        let mut rng = Rng::seeded(6);
         let q1 = rng.matrix(60, 200);
         let q2 = rng.matrix(60, 5);
         let sv = centred_singular_values(&q1);
@@ -1449,7 +1438,7 @@ mod tests {
 
     #[test]
     fn extreme_scales_do_not_overflow() {
-        let mut rng = Rng(7);
+        let mut rng = Rng::seeded(7);
         let q1 = rng.matrix(40, 90);
         let q2 = rng.matrix(40, 4);
         let base = fit_f64(&q1, &q2, &opts()).expect("fit");
@@ -1464,7 +1453,7 @@ mod tests {
     // 6. Errors.
     #[test]
     fn bad_inputs_are_reported() {
-        let mut rng = Rng(8);
+        let mut rng = Rng::seeded(8);
         for route in [fit, fit_svd_reference] {
             let e = route(&rng.matrix(5, 3), &rng.matrix(4, 2), &opts()).unwrap_err();
             assert!(
@@ -1579,7 +1568,7 @@ mod tests {
 
     #[test]
     fn apply_checks_lengths() {
-        let mut rng = Rng(9);
+        let mut rng = Rng::seeded(9);
         let map = fit(&rng.matrix(20, 30), &rng.matrix(20, 3), &opts()).expect("fit");
         let mut out = [0.0; 3];
         let e = map.apply(&[0.0; 29], &mut out).unwrap_err();
@@ -1634,7 +1623,7 @@ mod tests {
     // 7. apply, apply_unchecked and a naive f64 loop agree.
     #[test]
     fn apply_matches_naive_loop() {
-        let mut rng = Rng(10);
+        let mut rng = Rng::seeded(10);
         for &(n, p) in &[
             (1, 1),
             (7, 4),
@@ -1699,7 +1688,7 @@ mod tests {
 
     #[test]
     fn map_reproduces_f64_fit() {
-        let mut rng = Rng(11);
+        let mut rng = Rng::seeded(11);
         let q1 = rng.matrix(40, 70);
         let q2 = rng.matrix(40, 5);
         let fit = fit_f64(&q1, &q2, &opts()).expect("fit");
@@ -1719,7 +1708,7 @@ mod tests {
 
     #[test]
     fn tridiagonal_ql_diagonalises() {
-        let mut rng = Rng(12);
+        let mut rng = Rng::seeded(12);
         let n = 60;
         let mut d: Vec<f64> = (0..n).map(|_| rng.gauss()).collect();
         let mut off: Vec<f64> = (0..n - 1).map(|_| rng.gauss()).collect();
@@ -1766,7 +1755,7 @@ mod tests {
 
     #[test]
     fn tridiagonal_ql_handles_rank_deficient_gram_matrices() {
-        let mut rng = Rng(13);
+        let mut rng = Rng::seeded(13);
         // Tridiagonalised Gram matrices with clusters of eigenvalues at the noise level
         // (the case a purely relative deflation test cannot finish), plus a graded one.
         let mut cases = Vec::new();
@@ -1814,7 +1803,7 @@ mod tests {
 
     #[test]
     fn strided_products_are_right_for_small_and_large_shapes() {
-        let mut rng = Rng(14);
+        let mut rng = Rng::seeded(14);
         for &(r, c) in &[
             (1usize, 1usize),
             (2, 7),

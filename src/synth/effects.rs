@@ -1,43 +1,8 @@
-//! Deterministic image effects: seeded PRNG, sensor noise, blur, illumination gain.
+//! Deterministic image effects: sensor noise, blur, illumination gain (seeded with the
+//! crate's generator, [`SplitMix64`]).
 
 use crate::frame::Frame;
-
-/// The splitmix64 generator (Steele, Lea, Flood 2014): tiny, fast, fully deterministic.
-#[derive(Debug, Clone)]
-pub struct SplitMix64 {
-    state: u64,
-}
-
-impl SplitMix64 {
-    /// A generator seeded with `seed`.
-    pub fn new(seed: u64) -> Self {
-        Self { state: seed }
-    }
-
-    /// A generator for one stream (`stream`, e.g. a frame index) of a seed: streams of the
-    /// same seed are independent and each is reproducible on its own.
-    pub fn for_stream(seed: u64, stream: u64) -> Self {
-        let mut g = Self::new(seed ^ stream.wrapping_add(1).wrapping_mul(0xD1B5_4A32_D192_ED03));
-        g.next_u64();
-        g
-    }
-
-    /// The next 64 random bits.
-    #[inline]
-    pub fn next_u64(&mut self) -> u64 {
-        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in [0, 1).
-    #[inline]
-    pub fn next_f64(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
-    }
-}
+pub use crate::rng::SplitMix64;
 
 #[allow(clippy::excessive_precision)] // Acklam's published coefficients, kept verbatim.
 /// The standard normal quantile function (Acklam's rational approximation, relative error
@@ -184,21 +149,6 @@ pub fn gain_and_noise(
 mod tests {
     use super::*;
     use crate::frame::PixelFormat;
-
-    #[test]
-    fn splitmix_known_values_and_uniform() {
-        // Reference values of splitmix64 seeded with 0.
-        let mut g = SplitMix64::new(0);
-        assert_eq!(g.next_u64(), 0xE220_A839_7B1D_CDAF);
-        assert_eq!(g.next_u64(), 0x6E78_9E6A_A1B9_65F4);
-        let mut g = SplitMix64::new(7);
-        let m = (0..100_000).map(|_| g.next_f64()).sum::<f64>() / 1e5;
-        assert!((m - 0.5).abs() < 0.01);
-        assert_ne!(
-            SplitMix64::for_stream(1, 0).next_u64(),
-            SplitMix64::for_stream(1, 1).next_u64()
-        );
-    }
 
     #[test]
     fn gaussian_table_moments() {

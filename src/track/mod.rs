@@ -236,28 +236,7 @@ impl TrackerConfig {
     }
 }
 
-/// A small deterministic PRNG (splitmix64).
-#[derive(Debug, Clone)]
-pub struct SplitMix(pub u64);
-
-impl SplitMix {
-    /// Next 64 random bits.
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-    /// Uniform in [0, 1).
-    pub fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
-    /// Uniform integer in 0..n.
-    pub fn below(&mut self, n: usize) -> usize {
-        (self.uniform() * n as f64) as usize % n.max(1)
-    }
-}
+pub use crate::rng::SplitMix64;
 
 /// The training perturbations of one SFI: `count` rows of `scale.len()` values on a
 /// symmetric non-regular grid. Row 0 is zero; then every parameter alone at every level
@@ -279,7 +258,7 @@ pub fn perturbations(scale: &[f64], levels: &[f64], count: usize, seed: u64) -> 
             }
         }
     }
-    let mut rng = SplitMix(seed);
+    let mut rng = SplitMix64::new(seed);
     while rows.len() + 1 < count {
         let k = if p < 2 {
             1
@@ -544,7 +523,7 @@ impl Tracker {
         let mut q1 = DMatrix::<f64>::zeros(m, n);
         let mut q2 = DMatrix::<f64>::zeros(m, p);
         let mut x = vec![0.0f32; n];
-        let mut rng = SplitMix(self.config.seed.wrapping_add(1000 + k as u64));
+        let mut rng = SplitMix64::new(self.config.seed.wrapping_add(1000 + k as u64));
         let eyes = if sc.mask_lids {
             lids::EyePixels::new(&self.model, &self.gs, &template)
         } else {
@@ -559,7 +538,7 @@ impl Tracker {
                     } else {
                         self.config.ranges[i]
                     };
-                    b[i] += sc.nuisance * r * (2.0 * rng.uniform() - 1.0);
+                    b[i] += sc.nuisance * r * (2.0 * rng.next_f64() - 1.0);
                 }
             }
             for (j, &i) in sc.params.iter().enumerate() {
@@ -713,7 +692,7 @@ impl Tracker {
     pub fn track_with(
         &mut self,
         frame: &FrameView<'_>,
-        pose_noise: Option<(&mut SplitMix, PoseNoise)>,
+        pose_noise: Option<(&mut SplitMix64, PoseNoise)>,
     ) -> Result<TrackResult, TrackError> {
         let prev = self.state;
         let mut b = self.state;
@@ -728,7 +707,7 @@ impl Tracker {
         &mut self,
         frame: &FrameView<'_>,
         b: &mut State,
-        mut pose_noise: Option<(&mut SplitMix, PoseNoise)>,
+        mut pose_noise: Option<(&mut SplitMix64, PoseNoise)>,
     ) -> Result<(), TrackError> {
         let mut clean_pose: Option<[f64; N_POSE]> = None;
         let n_sfi = self.sfis.len();
@@ -741,7 +720,7 @@ impl Tracker {
                     clean_pose = Some(pose);
                     for (i, v) in b[..N_POSE].iter_mut().enumerate() {
                         let amp = if i < 3 { n.rot } else { n.trans };
-                        *v += amp * (2.0 * rng.uniform() - 1.0);
+                        *v += amp * (2.0 * rng.next_f64() - 1.0);
                     }
                 }
             }
