@@ -246,6 +246,28 @@ pub struct SessionSnapshot {
     pub search_from: u64,
     /// The cut detector's last frame.
     pub cut: Option<CutSnapshot>,
+    /// The drift correction's checks in flight (`None` without a correction).
+    pub correction: Option<CorrectionSnapshot>,
+}
+
+/// The drift correction's part of a [`SessionSnapshot`]: the checks asked for and not yet
+/// answered, and the answers not yet applied, so that a process taking the session over
+/// applies them where the one before would have.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CorrectionSnapshot {
+    /// The current track's number (answers of an earlier track's checks are void).
+    pub track: u64,
+    /// Frame of the current track's acquisition (the schedule counts from it).
+    pub acquired_at: u64,
+    /// Frames checked whose answer has not come yet, oldest first.
+    pub requested: Vec<u64>,
+    /// Answers not yet applied, each with the frame it applies at.
+    pub pending: Vec<(u64, Observation)>,
+    /// A loss a check judged, taking effect when frame `.0` begins: the frame checked,
+    /// the disagreement and its limit (`LossReason::Landmarks`).
+    pub lose_at: Option<(u64, u64, f64, f64)>,
+    /// The counts so far.
+    pub counts: CorrectionCounts,
 }
 
 impl std::fmt::Debug for Session {
@@ -639,6 +661,24 @@ impl Session {
             tracking: self.tracker.is_some(),
             search_from: self.search_from,
             cut: self.cuts.snapshot(),
+            correction: self.correction.as_ref().map(|c| CorrectionSnapshot {
+                track: c.track,
+                acquired_at: c.acquired_at,
+                requested: c.requested.clone(),
+                pending: c.pending.iter().map(|(at, o)| (*at, o.clone())).collect(),
+                lose_at: match &c.lose_at {
+                    Some((
+                        at,
+                        LossReason::Landmarks {
+                            frame,
+                            disagreement,
+                            limit,
+                        },
+                    )) => Some((*at, *frame, *disagreement, *limit)),
+                    _ => None,
+                },
+                counts: c.counts,
+            }),
         }
     }
 
@@ -663,6 +703,36 @@ impl Session {
         self.search_from = snap.search_from;
         self.tracker = tracker;
         self.cuts.restore(snap.cut);
+        match (self.correction.as_mut(), snap.correction) {
+            (Some(c), Some(k)) => {
+                c.track = k.track;
+                c.acquired_at = k.acquired_at;
+                c.requested = k.requested;
+                c.pending = k.pending.into_iter().collect();
+                c.lose_at = k.lose_at.map(|(at, frame, disagreement, limit)| {
+                    (
+                        at,
+                        LossReason::Landmarks {
+                            frame,
+                            disagreement,
+                            limit,
+                        },
+                    )
+                });
+                c.counts = k.counts;
+                c.subject = None;
+            }
+            (None, None) => {}
+            (mine, theirs) => {
+                return Err(AppError::Other(format!(
+                    "resuming after frame {}: the snapshot was taken {} a drift correction, \
+                     this session runs {} one",
+                    snap.frames.saturating_sub(1),
+                    if theirs.is_some() { "with" } else { "without" },
+                    if mine.is_some() { "with" } else { "without" },
+                )))
+            }
+        }
         Ok(())
     }
 

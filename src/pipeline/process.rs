@@ -1666,9 +1666,12 @@ fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, Proces
                 let thumb =
                     crate::track::health::CutDetector::new(SessionOptions::default().health.cut)
                         .thumb_len(f0.width, f0.height);
+                let checks = correction
+                    .as_ref()
+                    .map(|c| recovery::ReferenceCheckpoint::checks_in_flight(c.delay));
                 Ok(Checkpoint::create(
                     path,
-                    recovery::ReferenceCheckpoint::max_len(&lens, keep, thumb),
+                    recovery::ReferenceCheckpoint::max_len(&lens, keep, thumb, checks),
                 )?)
             })
             .transpose()
@@ -1867,6 +1870,13 @@ fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, Proces
         };
         events = log_events(&ru, events, &mut rec);
         health(&mut rec, &out.final_state);
+        // The check goes out before the checkpoint that says it was asked for: a process
+        // killed in between leaves a successor that closes the frame again and asks again
+        // (the landmarks stage drops the repeat; its answer, sent again, is taken early).
+        // The other way round, a successor would wait for the answer to a check never sent.
+        if let (Some(c), Some(p)) = (out.check, &checks) {
+            p.send(c)?;
+        }
         if let Some(c) = ckpt.as_mut() {
             if recent.len() == keep {
                 recent.pop_front();
@@ -1876,9 +1886,6 @@ fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, Proces
                 ru.last_seq(),
                 &ru.checkpoint(recent.iter().copied().collect()).encode(),
             )?;
-        }
-        if let (Some(c), Some(p)) = (out.check, &checks) {
-            p.send(c)?;
         }
         send_refs(&out.references, &mut msg)?;
         finals.send(out.final_state)?;

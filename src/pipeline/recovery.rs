@@ -32,9 +32,10 @@ use thiserror::Error;
 
 use super::ipc::RunId;
 use super::messages::{FinalStateMsg, StateMsg, N_LINEAGE, N_SFI};
-use crate::app::session::SessionSnapshot;
+use crate::app::session::{CorrectionCounts, CorrectionSnapshot, SessionSnapshot};
 use crate::io::init::Init;
 use crate::model::{N_STATE, N_VERTICES};
+use crate::track::correct::{Observation, Outcome};
 use crate::track::health::CutSnapshot;
 
 /// The run folder of a run with restartable stages (set by the launcher).
@@ -420,6 +421,57 @@ impl Enc {
             r.iter().for_each(|v| self.f32(*v));
         }
     }
+    fn observation(&mut self, o: &Observation) {
+        self.u64(o.frame);
+        o.tracked.iter().for_each(|v| self.f64(*v));
+        match &o.outcome {
+            Outcome::NoFace => self.u8(0),
+            Outcome::Untrusted { fit_nme } => {
+                self.u8(1);
+                self.f64(*fit_nme);
+            }
+            Outcome::Fitted {
+                fitted,
+                disagreement,
+                fit_nme,
+            } => {
+                self.u8(2);
+                fitted.iter().for_each(|v| self.f64(*v));
+                self.f64(*disagreement);
+                self.f64(*fit_nme);
+            }
+        }
+    }
+    fn correction(&mut self, c: &Option<CorrectionSnapshot>) {
+        let Some(c) = c else {
+            self.u8(0);
+            return;
+        };
+        self.u8(1);
+        self.u64(c.track);
+        self.u64(c.acquired_at);
+        self.u32(c.requested.len() as u32);
+        c.requested.iter().for_each(|v| self.u64(*v));
+        self.u32(c.pending.len() as u32);
+        for (at, o) in &c.pending {
+            self.u64(*at);
+            self.observation(o);
+        }
+        match c.lose_at {
+            None => self.u8(0),
+            Some((at, frame, disagreement, limit)) => {
+                self.u8(1);
+                self.u64(at);
+                self.u64(frame);
+                self.f64(disagreement);
+                self.f64(limit);
+            }
+        }
+        let n = &c.counts;
+        for v in [n.checked, n.gated, n.agreed, n.blend, n.reset, n.lost] {
+            self.u64(v);
+        }
+    }
     fn state(&mut self, s: &StateMsg) {
         self.u64(s.run_id);
         self.u64(s.seq);
@@ -458,6 +510,35 @@ impl Dec<'_> {
     fn u8(&mut self) -> Option<u8> {
         self.take::<1>().map(|b| b[0])
     }
+    fn array(&mut self) -> Option<[f64; N_STATE]> {
+        let mut b = [0.0; N_STATE];
+        for v in &mut b {
+            *v = self.f64()?;
+        }
+        Some(b)
+    }
+    /// An observation; `Err` names what is wrong with a well-formed but bad one.
+    fn observation(&mut self) -> Option<Result<Observation, String>> {
+        let frame = self.u64()?;
+        let tracked = self.array()?;
+        let outcome = match self.u8()? {
+            0 => Outcome::NoFace,
+            1 => Outcome::Untrusted {
+                fit_nme: self.f64()?,
+            },
+            2 => Outcome::Fitted {
+                fitted: self.array()?,
+                disagreement: self.f64()?,
+                fit_nme: self.f64()?,
+            },
+            t => return Some(Err(format!("a landmark check's outcome of tag {t}"))),
+        };
+        Some(Ok(Observation {
+            frame,
+            tracked,
+            outcome,
+        }))
+    }
     fn state(&mut self) -> Option<StateMsg> {
         let run_id = self.u64()?;
         let seq = self.u64()?;
@@ -483,8 +564,14 @@ impl Dec<'_> {
 
 impl ReferenceCheckpoint {
     /// The largest payload of a checkpoint with references (and anchors) of `lens`
-    /// values, at most `finals` final states and a cut-detector frame of `thumb` samples.
-    pub fn max_len(lens: &[usize], finals: usize, thumb: usize) -> usize {
+    /// values, at most `finals` final states, a cut-detector frame of `thumb` samples
+    /// and, with a drift correction, at most `checks` checks in flight
+    /// ([`ReferenceCheckpoint::checks_in_flight`]; `None`: no correction).
+    pub fn max_len(lens: &[usize], finals: usize, thumb: usize, checks: Option<usize>) -> usize {
+        let observation = 8 + 8 * N_STATE + 1 + 8 * N_STATE + 16;
+        let correction = checks.map_or(0, |n| {
+            8 + 8 + 4 + 8 * n + 4 + n * (8 + observation) + 1 + 32 + 8 * 6
+        });
         let state = 8 + 8 + 8 * N_STATE + 4 + 4 + 8 * N_SFI + 8 * N_LINEAGE + 4;
         let patches = 4 + lens.iter().map(|n| 4 + 4 * n).sum::<usize>();
         8 + 8 * N_STATE
@@ -493,6 +580,16 @@ impl ReferenceCheckpoint {
             + finals * (state + 8 * N_VERTICES)
             + (8 + 4 + 3 + 8)
             + (4 + 4 + 4 + thumb + 8 * 32)
+            + 1
+            + correction
+    }
+
+    /// The most checks a correction with `delay` can have in flight (asked for and not
+    /// yet answered, or answered and not yet applied): one per frame of the last `delay`
+    /// (a check of frame `n` is in flight from the close of `n` to the start of
+    /// `n + delay`), and one to spare.
+    pub fn checks_in_flight(delay: u32) -> usize {
+        delay as usize + 2
     }
 
     /// The payload bytes.
@@ -524,6 +621,7 @@ impl ReferenceCheckpoint {
             e.0.extend_from_slice(&c.thumb);
             c.hist.iter().for_each(|v| e.f64(*v));
         }
+        e.correction(&s.correction);
         e.0
     }
 
@@ -609,6 +707,62 @@ impl ReferenceCheckpoint {
         } else {
             None
         };
+        let correction = if flag(d.u8())? {
+            let track = d.u64().ok_or_else(short)?;
+            let acquired_at = d.u64().ok_or_else(short)?;
+            let count = |d: &mut Dec<'_>, what: &str| -> Result<usize, RecoveryError> {
+                let n = d.u32().ok_or_else(short)? as usize;
+                if n > MAX_CHECKS {
+                    return Err(corrupt(&format!("{n} {what}, at most {MAX_CHECKS}")));
+                }
+                Ok(n)
+            };
+            let n = count(&mut d, "landmark checks asked for")?;
+            let requested = (0..n)
+                .map(|_| d.u64().ok_or_else(short))
+                .collect::<Result<Vec<_>, _>>()?;
+            let n = count(&mut d, "landmark answers kept")?;
+            let mut pending = Vec::with_capacity(n);
+            for _ in 0..n {
+                let at = d.u64().ok_or_else(short)?;
+                let o = d
+                    .observation()
+                    .ok_or_else(short)?
+                    .map_err(|e| corrupt(&e))?;
+                pending.push((at, o));
+            }
+            let lose_at = if flag(d.u8())? {
+                Some((
+                    d.u64().ok_or_else(short)?,
+                    d.u64().ok_or_else(short)?,
+                    d.f64().ok_or_else(short)?,
+                    d.f64().ok_or_else(short)?,
+                ))
+            } else {
+                None
+            };
+            let mut n = [0u64; 6];
+            for v in &mut n {
+                *v = d.u64().ok_or_else(short)?;
+            }
+            Some(CorrectionSnapshot {
+                track,
+                acquired_at,
+                requested,
+                pending,
+                lose_at,
+                counts: CorrectionCounts {
+                    checked: n[0],
+                    gated: n[1],
+                    agreed: n[2],
+                    blend: n[3],
+                    reset: n[4],
+                    lost: n[5],
+                },
+            })
+        } else {
+            None
+        };
         if d.at != bytes.len() {
             return Err(corrupt("trailing bytes after the checkpoint"));
         }
@@ -625,10 +779,14 @@ impl ReferenceCheckpoint {
                 tracking,
                 search_from,
                 cut,
+                correction,
             },
         })
     }
 }
+
+/// The most checks in flight a checkpoint may hold (a corrupt count beyond it is refused).
+const MAX_CHECKS: usize = 1024;
 
 #[cfg(test)]
 mod tests {
@@ -697,10 +855,14 @@ mod tests {
                     thumb: vec![1, 2, 3, 4, 5, 6, 7, 8],
                     hist: [1.0 / 32.0; 32],
                 }),
+                correction: None,
             },
         };
         let bytes = c.encode();
-        assert_eq!(bytes.len(), ReferenceCheckpoint::max_len(&[2, 1, 0], 1, 8));
+        assert_eq!(
+            bytes.len(),
+            ReferenceCheckpoint::max_len(&[2, 1, 0], 1, 8, None)
+        );
         let back = ReferenceCheckpoint::decode(&bytes, Path::new("x")).unwrap();
         assert_eq!(back.seq, 41);
         assert_eq!(back.references, c.references);
@@ -716,6 +878,82 @@ mod tests {
         bad[8 + 8 * N_STATE] = 9; // 9 references
         let err = ReferenceCheckpoint::decode(&bad, Path::new("x")).unwrap_err();
         assert!(err.to_string().contains("9 references"), "{err}");
+    }
+
+    #[test]
+    fn the_checks_in_flight_round_trip_within_their_room() {
+        let obs = |frame: u64, outcome| Observation {
+            frame,
+            tracked: [0.1 * frame as f64; N_STATE],
+            outcome,
+        };
+        let delay = 3;
+        let n = ReferenceCheckpoint::checks_in_flight(delay);
+        let correction = CorrectionSnapshot {
+            track: 2,
+            acquired_at: 4,
+            // The fullest it gets: every frame checked, `n` of them in flight.
+            requested: (0..n as u64).map(|i| 20 + i).collect(),
+            pending: (0..n as u64 - 2)
+                .map(|i| {
+                    let o = obs(
+                        10 + i,
+                        Outcome::Fitted {
+                            fitted: [0.5; N_STATE],
+                            disagreement: 0.04,
+                            fit_nme: 0.03,
+                        },
+                    );
+                    (13 + i, o)
+                })
+                .chain([(21, obs(18, Outcome::NoFace))])
+                .chain([(22, obs(19, Outcome::Untrusted { fit_nme: 0.2 }))])
+                .collect(),
+            lose_at: Some((23, 20, 0.3, 0.25)),
+            counts: CorrectionCounts {
+                checked: 6,
+                gated: 1,
+                agreed: 2,
+                blend: 1,
+                reset: 1,
+                lost: 1,
+            },
+        };
+        let mut c = ReferenceCheckpoint {
+            seq: 22,
+            b: [0.5; N_STATE],
+            references: vec![vec![1.0], vec![2.0], vec![3.0]],
+            anchors: vec![],
+            finals: vec![],
+            session: SessionSnapshot {
+                frames: 23,
+                epoch: 1,
+                acquired: true,
+                tracking: true,
+                search_from: 0,
+                cut: None,
+                correction: None,
+            },
+        };
+        // Where the correction starts: after what a checkpoint without one holds.
+        let at = c.encode().len() - 1;
+        c.session.correction = Some(correction.clone());
+        let bytes = c.encode();
+        let room = ReferenceCheckpoint::max_len(&[1, 1, 1], 0, 0, Some(n));
+        assert!(
+            bytes.len() <= room,
+            "{} bytes in a room of {room}",
+            bytes.len()
+        );
+        let back = ReferenceCheckpoint::decode(&bytes, Path::new("x")).unwrap();
+        assert_eq!(back.session.correction, Some(correction));
+        // The outcomes' tags are checked, never trusted.
+        let mut bad = bytes.clone();
+        let tag = at + 1 + 16 + 4 + 8 * n + 4 + 8 + 8 + 8 * N_STATE;
+        assert_eq!(bad[tag], 2, "the first answer is fitted");
+        bad[tag] = 7;
+        let err = ReferenceCheckpoint::decode(&bad, Path::new("x.ckpt")).unwrap_err();
+        assert!(err.to_string().contains("outcome of tag 7"), "{err}");
     }
 
     #[test]

@@ -1066,6 +1066,10 @@ pub struct ReferenceUpdate {
     acquisitions: Option<Arc<dyn Acquisitions>>,
     /// The correction's delay, when its checks are made by a `landmarks` stage.
     delay: Option<u64>,
+    /// Answers of checks of frames this process has not closed yet: after a restart the
+    /// `landmarks` stage sends its last answers again, possibly before this process has
+    /// closed (and asked for) their frame again. Taken when it asks.
+    early: std::collections::BTreeMap<u64, crate::track::correct::Observation>,
 }
 
 impl std::fmt::Debug for ReferenceUpdate {
@@ -1095,6 +1099,7 @@ impl ReferenceUpdate {
             published: 0,
             acquisitions: None,
             delay: None,
+            early: Default::default(),
         }
     }
 
@@ -1138,6 +1143,8 @@ impl ReferenceUpdate {
         let obs = m.observation(self.run_id)?;
         if self.session.requested_checks().contains(&obs.frame) {
             self.session.submit_check(obs).map_err(session_err)?;
+        } else if obs.frame > self.last_seq && self.early.len() < EARLY_KEPT {
+            self.early.insert(obs.frame, obs);
         }
         Ok(())
     }
@@ -1309,6 +1316,18 @@ impl ReferenceUpdate {
             }
             _ => None,
         };
+        // Its answer may have come already (sent again after this process's restart): it
+        // must be the answer for this very state, which a replay closes bit for bit.
+        if let Some(obs) = self.early.remove(&seq).filter(|_| check.is_some()) {
+            if obs.tracked != outcome.state {
+                return Err(StageError::Protocol(format!(
+                    "the landmarks' answer for frame {seq}, which came before its check was \
+                     asked for again, was made for another tracked state"
+                )));
+            }
+            self.session.submit_check(obs).map_err(session_err)?;
+        }
+        self.early.retain(|&f, _| f > seq);
         Ok(FrameOutputs {
             references,
             final_state: FinalStateMsg { state, vertices },
@@ -1395,6 +1414,10 @@ impl ReferenceUpdate {
         Ok(())
     }
 }
+
+/// The most early answers kept ([`ReferenceUpdate::on_observation`]): what the
+/// `landmarks` stage sends again (`host::CHECKS_KEPT`).
+const EARLY_KEPT: usize = 16;
 
 fn session_err(e: crate::app::AppError) -> StageError {
     StageError::Session(Box::new(e))
