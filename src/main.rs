@@ -252,7 +252,7 @@ enum Cmd {
         #[arg(long)]
         out: Option<PathBuf>,
         /// Write DIR/report.json and DIR/trace.json (Chrome trace events, opens in
-        /// Perfetto); multi-process runs.
+        /// Perfetto); in process the same files, without waits, link hops and CPU time.
         #[arg(long, value_name = "DIR")]
         profile: Option<PathBuf>,
     },
@@ -776,8 +776,19 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let g = facetrack::graph::load_with_overrides(&graph, &overrides)?;
             g.graph.permissions.apply();
             if in_process || g.graph.transport == facetrack::graph::Transport::InProcess {
-                let r = facetrack::pipeline::run_in_process(&g, Default::default())?;
+                let opts = facetrack::pipeline::RunOptions {
+                    profile_dir: profile.clone(),
+                    ..Default::default()
+                };
+                let r = facetrack::pipeline::run_in_process(&g, opts)?;
                 print!("{}", r.format_table());
+                if let Some(dir) = &profile {
+                    println!(
+                        "wrote {} and {}",
+                        dir.join("report.json").display(),
+                        dir.join("trace.json").display()
+                    );
+                }
                 print_sink_outputs(&g.graph)?;
             } else {
                 let opts = facetrack::pipeline::launcher::LaunchOptions {

@@ -67,10 +67,13 @@ fn fused_graph_matches_the_library() {
 fn cli_run_in_process_matches_the_library() {
     let r = reference();
     let out = tmp("cli");
+    let prof = tmp("cli-profile");
     let text = run_ok(
         run_cmd("pipelines/fused.ron", r, &out)
             .arg("--in-process")
-            .args(["--set", "sink.jsonl=true"]),
+            .args(["--set", "sink.jsonl=true"])
+            .arg("--profile")
+            .arg(&prof),
     );
     assert!(text.contains("pose-cca"), "{text}");
     // It says where it wrote each output (the graph's sink has `overlay: true`).
@@ -89,6 +92,47 @@ fn cli_run_in_process_matches_the_library() {
     max_delta(&r.states, &states);
     let jsonl = std::fs::read_to_string(out.join("states.jsonl")).unwrap();
     assert_eq!(jsonl.lines().count(), FRAMES);
+    // `--profile` in process: the report of a multi-process run, from the same recorders.
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(prof.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["transport"], "in-process", "{report}");
+    assert_eq!(report["frames"], FRAMES as u64);
+    let stages = report["stages"].as_array().unwrap();
+    assert_eq!(stages.len(), vg_stage_count("pipelines/fused.ron"));
+    let of = |name: &str| {
+        stages
+            .iter()
+            .find(|s| s["stage"] == name)
+            .unwrap_or_else(|| panic!("no stage {name} in {report}"))
+    };
+    // The capture produced every frame, each CCA stage handled every state after frame 0,
+    // the sink wrote every row; a service time was measured.
+    assert_eq!(of("capture")["frames"], FRAMES as u64);
+    assert_eq!(of("pose-cca")["count"], FRAMES as u64 - 1);
+    assert_eq!(of("sink")["frames"], FRAMES as u64);
+    assert!(
+        of("pose-cca")["service_us"]["p50"].as_f64().unwrap() > 0.0,
+        "{report}"
+    );
+    // The sink's capture-to-sink latency, one per frame after frame 0.
+    assert_eq!(
+        report["end_to_end_us"]["count"],
+        FRAMES as u64 - 1,
+        "{report}"
+    );
+    let trace: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(prof.join("trace.json")).unwrap()).unwrap();
+    assert!(trace["traceEvents"].as_array().unwrap().len() > FRAMES * 3);
+    let line = format!(
+        "wrote {} and {}",
+        prof.join("report.json").display(),
+        prof.join("trace.json").display()
+    );
+    assert!(
+        text.lines().any(|l| l == line),
+        "no `{line}` in:
+{text}"
+    );
 }
 
 #[test]

@@ -5,7 +5,6 @@
 
 use std::collections::HashMap;
 use std::rc::Rc;
-use std::time::Instant;
 
 use super::inprocess::{Body, Msg, PipelineError, Ports, Stats};
 use super::ipc::{FrameSubscriber, Publisher, ShutdownReason, Subscriber, Waiter, Wake};
@@ -77,12 +76,18 @@ enum Pub {
 struct IpcOutputs {
     pubs: HashMap<&'static str, Pub>,
     held: Vec<(&'static str, Outbound)>,
+    /// End-to-end latencies recorded by the stage, for the profile.
+    e2e: Vec<u64>,
 }
 
 impl Emit for IpcOutputs {
     fn emit(&mut self, port: &'static str, msg: Outbound) -> Result<(), StageError> {
         self.held.push((port, msg));
         Ok(())
+    }
+
+    fn end_to_end(&mut self, ns: u64) {
+        self.e2e.push(ns);
     }
 }
 
@@ -152,6 +157,7 @@ pub(super) fn serve_ipc(
     let mut outs = IpcOutputs {
         pubs: HashMap::new(),
         held: Vec::new(),
+        e2e: Vec::new(),
     };
     let keep = ctx.keep_finals();
     for p in spec.ports.iter().filter(|p| p.direction == Direction::Out) {
@@ -203,7 +209,10 @@ pub(super) fn serve_ipc(
 
     let w = Waiter::new()?;
     let mut watches = Vec::new();
-    for sub in &subs {
+    for (sub, link) in subs.iter().zip(&links) {
+        if !stage.wakes_on(link.port) {
+            continue;
+        }
         watches.push(match sub {
             Sub::Frames(s) => w.watch(s)?,
             Sub::State(s) => w.watch(s)?,
@@ -273,7 +282,7 @@ pub(super) fn serve_ipc(
         .filter_map(|l| l.last)
         .max()
         .map_or(0, |s| s + 1);
-    rec.set_frames(frames);
+    rec.set_frames(stage.frames_done().unwrap_or(frames));
     Ok(rec)
 }
 
@@ -343,6 +352,9 @@ fn take_one(
             },
             &mut Outputs::new(spec, outs),
         )?;
+        for ns in outs.e2e.drain(..) {
+            rec.record_e2e(ns);
+        }
         rec.record(
             l.port,
             seq,
@@ -362,6 +374,8 @@ fn take_one(
 /// The outputs of a hosted thread.
 struct ThreadOutputs<'p> {
     ports: &'p Ports,
+    /// End-to-end latencies recorded by the stage, for the profile.
+    e2e: Vec<u64>,
 }
 
 impl Emit for ThreadOutputs<'_> {
@@ -377,6 +391,10 @@ impl Emit for ThreadOutputs<'_> {
         self.ports.send_to_live(port, m);
         Ok(())
     }
+
+    fn end_to_end(&mut self, ns: u64) {
+        self.e2e.push(ns);
+    }
 }
 
 /// The thread of the registered-kind stage `stage` in the in-process runner: it handles
@@ -390,23 +408,28 @@ pub(super) fn thread_body(
     mut stage: BoxedStage,
     frame0: Option<(super::stages::FrameRef, Vec<&'static str>)>,
 ) -> Body {
-    Box::new(move |mut ports: Ports| {
-        let mut st = Stats::default();
+    Box::new(move |mut ports: Ports, mut st: Stats| {
         let stage_err = |name: &str, source| PipelineError::Stage {
             stage: name.to_string(),
             source,
         };
         // One message to the stage, its outputs onto the channels.
         let mut handle = |ports: &Ports, port: &'static str, message: Message<'_>| {
-            let t = Instant::now();
-            let mut emit = ThreadOutputs { ports };
+            let t = monotonic_ns();
+            let mut emit = ThreadOutputs {
+                ports,
+                e2e: Vec::new(),
+            };
             stage
                 .on_message(
                     Inbound { port, message },
                     &mut Outputs::new(spec, &mut emit),
                 )
                 .map_err(|e| stage_err(&ports.stage, e))?;
-            st.record(t);
+            for ns in emit.e2e {
+                st.rec.record_e2e(ns);
+            }
+            st.record(port, message.seq(), t);
             Ok::<(), PipelineError>(())
         };
         if let Some((f, inputs)) = &frame0 {
@@ -453,6 +476,9 @@ pub(super) fn thread_body(
             handle(&ports, inputs[i].0, message)?;
         }
         stage.finish().map_err(|e| stage_err(&ports.stage, e))?;
+        if let Some(n) = stage.frames_done() {
+            st.rec.set_frames(n);
+        }
         Ok(st)
     })
 }

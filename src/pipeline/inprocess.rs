@@ -20,15 +20,17 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use crossbeam_channel::{bounded, Receiver, Sender};
 use thiserror::Error;
 
-use super::messages::{FinalStateMsg, StateMsg, LINEAGE_CAPTURE, LINEAGE_FINAL, LINEAGE_SINK};
+use super::messages::{monotonic_ns, FinalStateMsg, StateMsg, LINEAGE_CAPTURE, LINEAGE_FINAL};
+use super::profile::{Recorder, RunProfile};
+use super::sink::SinkStage;
 use super::stages::{
     sfi_of_kind, Capture, CcaStage, FrameRef, FrameStep, MemAcquisitions, Pacing, Patch, PatchWarp,
-    Person, RefUpdate, ReferenceUpdate, Sink, StageError,
+    Person, RefUpdate, ReferenceUpdate, StageError,
 };
 use crate::app::initialise::{initialise, InitSource, InitialiseError};
 use crate::app::session::SessionOptions;
@@ -124,6 +126,11 @@ pub struct RunOptions {
     /// Also send every final state here (a custom subscriber of `sink.final`); a
     /// receiver that goes away is ignored.
     pub final_subscriber: Option<Sender<FinalStateMsg>>,
+    /// Write the run's profile here: `report.json` and `trace.json`, the schema of a
+    /// multi-process run's ([`RunProfile::write`]; `facetrack run --in-process --profile
+    /// DIR`). In process the waits, the links' hop times, the messages received and the
+    /// CPU time are not measured (zero, none, `null`).
+    pub profile_dir: Option<PathBuf>,
 }
 
 /// Counts and service times of one stage.
@@ -133,8 +140,9 @@ pub struct StageReport {
     pub name: String,
     /// Kind.
     pub kind: String,
-    /// Messages handled (capture: frames produced, frame 0 included; CCA and
-    /// reference-update: states; patch-warp: requests; sink: rows).
+    /// Messages handled (capture: frames produced, frame 0 included; CCA stages: states;
+    /// reference-update: frames; patch-warp: requests; sink: rows; other hosted stages:
+    /// every message).
     pub messages: u64,
     /// Median service time per message, microseconds (from all inputs ready to all
     /// outputs sent; an unfused CCA stage includes its patch round trips).
@@ -164,6 +172,8 @@ pub struct RunReport {
     pub latency_p99_us: f64,
     /// Per stage, in graph order.
     pub stages: Vec<StageReport>,
+    /// The run's profile (every stage's [`Recorder`], as between processes).
+    pub profile: RunProfile,
 }
 
 impl RunReport {
@@ -390,20 +400,35 @@ fn recv_keeping_frames(
     }
 }
 
-/// Counts and service times kept by a stage thread.
-#[derive(Debug, Default)]
+/// What a stage thread measures: its [`Recorder`] (the metrics of a stage process, from
+/// which `--profile` writes the same report), and reference-update's latencies and losses
+/// for the [`RunReport`].
+#[derive(Debug)]
 pub(super) struct Stats {
-    messages: u64,
-    service: Vec<Duration>,
+    pub(super) rec: Recorder,
     latencies: Vec<u64>,
     lost: u64,
-    states_csv: Option<PathBuf>,
 }
 
 impl Stats {
-    pub(super) fn record(&mut self, since: Instant) {
-        self.messages += 1;
-        self.service.push(since.elapsed());
+    fn new(stage: &str, kind: &str, precision: u8, trace: bool) -> Result<Self, PipelineError> {
+        Ok(Self {
+            rec: Recorder::new(stage, kind, precision, trace).map_err(|e| {
+                PipelineError::Stage {
+                    stage: stage.to_string(),
+                    source: StageError::Protocol(format!("its profile: {e}")),
+                }
+            })?,
+            latencies: Vec::new(),
+            lost: 0,
+        })
+    }
+
+    /// One message handled, `label` (as between processes: `"frame"`, `"state"`, …) of
+    /// frame `seq`, from `start_ns` ([`monotonic_ns`]) to now. Waits are not timed in
+    /// process.
+    pub(super) fn record(&mut self, label: &'static str, seq: u64, start_ns: u64) {
+        self.rec.record(label, seq, 0, start_ns, monotonic_ns());
     }
 }
 
@@ -433,18 +458,15 @@ pub(crate) fn str_param<'a>(params: &'a BTreeMap<String, Value>, name: &str) -> 
     params.get(name).and_then(Value::as_str)
 }
 
-/// The body of one stage thread.
-pub(super) type Body = Box<dyn FnOnce(Ports) -> Result<Stats, PipelineError> + Send>;
+/// The body of one stage thread: it measures into the [`Stats`] it is given and returns
+/// them.
+pub(super) type Body = Box<dyn FnOnce(Ports, Stats) -> Result<Stats, PipelineError> + Send>;
 
 /// With `done` linked, the capture keeps at most `window` frames ahead of the final
 /// states coming back, as between processes (a decoded frame waits for room; a
 /// preloaded one is taken only then); without it the bounded channels pace it.
 fn capture_body(mut cap: Capture, window: u64) -> Body {
-    Box::new(move |mut ports: Ports| {
-        let mut st = Stats {
-            messages: 1, // frame 0, read by the runner for training
-            ..Stats::default()
-        };
+    Box::new(move |mut ports: Ports, mut st: Stats| {
         let done = ports.input("done");
         let (mut sent, mut finished) = (1u64, 0u64);
         // Takes the next final state off `done` (they come in frame order).
@@ -460,7 +482,7 @@ fn capture_body(mut cap: Capture, window: u64) -> Body {
         };
         let preloaded = cap.is_preloaded();
         loop {
-            let t = Instant::now();
+            let t = monotonic_ns();
             let mut f = if preloaded {
                 None
             } else {
@@ -470,7 +492,7 @@ fn capture_body(mut cap: Capture, window: u64) -> Body {
                 break;
             }
             // Service time is the decode; the wait for room is not.
-            let service = t.elapsed();
+            let decoded = monotonic_ns();
             if let Some(d) = done.as_ref() {
                 while sent - finished >= window {
                     take(d, &mut finished)?;
@@ -482,11 +504,12 @@ fn capture_body(mut cap: Capture, window: u64) -> Body {
             let Some(f) = f else {
                 break;
             };
-            st.messages += 1;
-            st.service.push(service);
+            st.rec.record("frame", f.header.seq, 0, t, decoded);
             ports.send("frames", Msg::Frame(f))?;
             sent += 1;
         }
+        // Frame 0 (read by the runner for training) included.
+        st.rec.set_frames(sent);
         // Every frame's final state comes back before the capture stops listening.
         if let Some(d) = done.as_ref() {
             while finished < sent {
@@ -510,8 +533,7 @@ struct Follow {
 /// `stage` is `None` when frame 0 had no face: the stage comes with the first state, of
 /// the first tracker reference-update trained.
 fn cca_body(mut stage: Option<CcaStage>, fused: bool, follow: Follow, window: u64) -> Body {
-    Box::new(move |mut ports: Ports| {
-        let mut st = Stats::default();
+    Box::new(move |mut ports: Ports, mut st: Stats| {
         let states = required_input(&mut ports, "state")?;
         let mut references = ports.input("reference");
         let mut frames = if fused {
@@ -575,15 +597,15 @@ fn cca_body(mut stage: Option<CcaStage>, fused: bool, follow: Follow, window: u6
             }
             let out = if let Some(frames) = frames.as_mut() {
                 let frame = frames.frame(state.seq)?.ok_or_else(|| frames.closed())?;
-                let t = Instant::now();
+                let t = monotonic_ns();
                 let out = stage
                     .on_state_fused(state, &frame)
                     .map_err(stage_err(&ports.stage))?;
                 ports.send("state", Msg::State(out))?;
-                st.record(t);
+                st.record("state", out.seq, t);
                 continue;
             } else {
-                let t = Instant::now();
+                let t = monotonic_ns();
                 let patches = patches.as_ref().ok_or_else(|| PipelineError::Unsupported {
                     stage: ports.stage.clone(),
                     reason: "no patches input".into(),
@@ -606,15 +628,14 @@ fn cca_body(mut stage: Option<CcaStage>, fused: bool, follow: Follow, window: u6
                 (out.map_err(stage_err(&ports.stage))?, t)
             };
             ports.send("state", Msg::State(out.0))?;
-            st.record(out.1);
+            st.record("state", out.0.seq, out.1);
         }
         Ok(st)
     })
 }
 
 fn patch_warp_body(mut pw: PatchWarp, window: u64) -> Body {
-    Box::new(move |mut ports: Ports| {
-        let mut st = Stats::default();
+    Box::new(move |mut ports: Ports, mut st: Stats| {
         let requests = required_input(&mut ports, "requests")?;
         let mut frames = required_input(&mut ports, "frames")?;
         frames.keep = window as usize + 1;
@@ -623,12 +644,12 @@ fn patch_warp_body(mut pw: PatchWarp, window: u64) -> Body {
                 return Err(requests.protocol(format!("unexpected {msg:?}")));
             };
             let frame = frames.frame(state.seq)?.ok_or_else(|| frames.closed())?;
-            let t = Instant::now();
+            let t = monotonic_ns();
             let p = pw
                 .on_request(sfi, &state, &frame)
                 .map_err(stage_err(&ports.stage))?;
             ports.send("patches", Msg::Patch(p))?;
-            st.record(t);
+            st.record("request", state.seq, t);
         }
         Ok(st)
     })
@@ -641,8 +662,7 @@ fn reference_update_body(
     frame0: FrameRef,
     tracker0: Option<crate::track::Tracker>,
 ) -> Body {
-    Box::new(move |mut ports: Ports| {
-        let mut st = Stats::default();
+    Box::new(move |mut ports: Ports, mut st: Stats| {
         let states = required_input(&mut ports, "state")?;
         let mut frames = required_input(&mut ports, "frames")?;
         let observations = ports.input("observations");
@@ -673,7 +693,7 @@ fn reference_update_body(
         close(out, &mut st, &ports)?;
         let mut current = frames.next_frame()?;
         while let Some(frame) = current {
-            let t0 = Instant::now();
+            let t0 = monotonic_ns();
             let (out, t) = match ru.on_frame(&frame).map_err(stage_err(&ports.stage))? {
                 FrameStep::Seed(seed) => {
                     ports.send("state", Msg::State(seed))?;
@@ -704,7 +724,7 @@ fn reference_update_body(
                             None => return Err(obs.closed()),
                         }
                     }
-                    let t = Instant::now();
+                    let t = monotonic_ns();
                     let out = ru
                         .on_state(state, &frame)
                         .map_err(stage_err(&ports.stage))?;
@@ -714,77 +734,11 @@ fn reference_update_body(
                 FrameStep::Closed(out) => (out, t0),
             };
             close(out, &mut st, &ports)?;
-            st.record(t);
+            st.record("frame", frame.header.seq, t);
             current = frames.next_frame()?;
         }
         Ok(st)
     })
-}
-
-/// `frame0` (read by the runner for training, never sent on a channel) is the frame of
-/// the first final state, for the overlay.
-fn sink_body(mut sink: Sink, subscriber: Option<Sender<FinalStateMsg>>, frame0: FrameRef) -> Body {
-    Box::new(move |mut ports: Ports| {
-        let mut st = Stats::default();
-        let finals = required_input(&mut ports, "final")?;
-        // Linked frames are taken (and drawn on with an overlay) so that they never pile up.
-        let mut frames = ports.input("frames");
-        while let Some(msg) = finals.recv() {
-            let Msg::Final(mut f) = msg else {
-                return Err(finals.protocol(format!("unexpected {msg:?}")));
-            };
-            let t = Instant::now();
-            if let Some(frames) = frames.as_mut() {
-                let frame = if f.state.seq == 0 {
-                    frame0.clone()
-                } else {
-                    frames.frame(f.state.seq)?.ok_or_else(|| frames.closed())?
-                };
-                sink.draw(&f, &frame).map_err(stage_err(&ports.stage))?;
-            }
-            sink.on_final(&f).map_err(stage_err(&ports.stage))?;
-            f.state.lineage[LINEAGE_SINK] = super::messages::monotonic_ns();
-            if let Some(s) = &subscriber {
-                let _ = s.send(*f);
-            }
-            ports.send("final", Msg::Final(f))?;
-            st.record(t);
-        }
-        st.states_csv = Some(sink.finish().map_err(stage_err(&ports.stage))?);
-        Ok(st)
-    })
-}
-
-/// Whether the sink writes an overlay (`overlay: true`, which needs `frames` linked).
-pub(crate) fn sink_overlay(
-    graph: &ValidGraph,
-    sink: &crate::graph::ValidStage,
-) -> Result<bool, StageError> {
-    let on = sink
-        .params
-        .get("overlay")
-        .and_then(Value::as_bool)
-        .unwrap_or(false);
-    if on && graph.links_to(&sink.name, "frames").next().is_none() {
-        return Err(StageError::Protocol(format!(
-            "`overlay: true` needs the frames: add the link (\"capture.frames\", \"{}.frames\")",
-            sink.name
-        )));
-    }
-    Ok(on)
-}
-
-/// The frame rate of the capture's input (25 when the file does not say).
-pub(crate) fn capture_fps(graph: &ValidGraph) -> f64 {
-    graph
-        .stages
-        .iter()
-        .find(|s| s.kind_name() == "capture")
-        .and_then(|s| str_param(&s.params, "input"))
-        .and_then(|p| crate::video::VideoReader::open(Path::new(p)).ok())
-        .map(|r| r.info().fps)
-        .filter(|f| f.is_finite() && *f > 0.0)
-        .unwrap_or(25.0)
 }
 
 /// Loads the model of a stage (`model` parameter, or the default search).
@@ -1097,17 +1051,14 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
     };
     let sink_stage = &graph.stages[sink_i];
     let out = PathBuf::from(str_param(&sink_stage.params, "out").unwrap_or_default());
-    let jsonl = sink_stage
-        .params
-        .get("jsonl")
-        .and_then(Value::as_bool)
-        .unwrap_or(false);
-    let mut sink = Sink::create(&out, jsonl, ru_tracker.clone())
+    // The rows of `facetrack track`, byte for byte: vertices projected again in f64.
+    let sink_ctx = super::stage::StageContext::of(graph, sink_stage, run_id, 0, false);
+    let sink = super::stage::params_of(sink_stage)
+        .and_then(|p| <SinkStage as super::stage::Stage>::new(p, &sink_ctx))
         .map_err(stage_err(&sink_stage.name))?
-        .with_acquisitions(acquisitions.clone(), ref_model.clone());
-    if sink_overlay(graph, sink_stage).map_err(stage_err(&sink_stage.name))? {
-        sink = sink.with_overlay(capture_fps(graph), ref_model.faces());
-    }
+        .with_projector(ru_tracker.clone(), acquisitions.clone(), ref_model.clone())
+        .with_subscriber(opts.final_subscriber.clone());
+    let mut sink = Some(sink);
     let ru_opts = SessionOptions {
         reacquire,
         ..SessionOptions::default()
@@ -1129,11 +1080,6 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
         .max(1) as u64;
     bodies[capture_i] = Some(capture_body(capture, window));
     bodies[ref_i] = Some(reference_update_body(ru, frame0.clone(), ru_tracker));
-    bodies[sink_i] = Some(sink_body(
-        sink,
-        opts.final_subscriber.clone(),
-        frame0.clone(),
-    ));
     for (k, ((i, _), stage)) in cca.iter().zip(cca_stages).enumerate() {
         let fused = graph.stages[*i].kind_name().ends_with("-fused");
         let follow = Follow {
@@ -1150,8 +1096,14 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
         let StageSource::Kind(spec) = &s.source else {
             continue;
         };
-        let sctx = super::stage::StageContext::of(graph, s, run_id, 0);
-        if let Some(built) = super::stage::build_registered(s, &sctx) {
+        let sctx = super::stage::StageContext::of(graph, s, run_id, 0, false);
+        let built = if i == sink_i {
+            sink.take()
+                .map(|sink| Ok(Box::new(sink) as super::stage::BoxedStage))
+        } else {
+            super::stage::build_registered(s, &sctx)
+        };
+        if let Some(built) = built {
             let built = built.map_err(stage_err(&s.name))?;
             // Frame 0 was read here, before the capture thread: hand it over first.
             let from_capture: Vec<&'static str> = spec
@@ -1236,7 +1188,9 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
     }
     drop(senders);
 
-    // One thread per stage.
+    // One thread per stage, each with its recorder.
+    let precision = graph.graph.profiling.histogram_precision;
+    let trace = opts.profile_dir.is_some();
     let t_run = Instant::now();
     let mut handles = Vec::new();
     for (i, (body, p)) in bodies.into_iter().zip(ports).enumerate() {
@@ -1244,9 +1198,10 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
             continue;
         };
         let name = graph.stages[i].name.clone();
+        let st = Stats::new(&name, graph.stages[i].kind_name(), precision, trace)?;
         let h = std::thread::Builder::new()
             .name(name.clone())
-            .spawn(move || body(p))
+            .spawn(move || body(p, st))
             .map_err(|e| PipelineError::Stage {
                 stage: name.clone(),
                 source: StageError::Protocol(format!("cannot start its thread: {e}")),
@@ -1284,21 +1239,28 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
         latency_p50_us: 0.0,
         latency_p99_us: 0.0,
         stages: Vec::new(),
+        profile: RunProfile {
+            stages: Vec::new(),
+            frames: 0,
+            wall_s: track_s,
+            transport: "in-process".into(),
+            graph: graph.file.clone(),
+            restarts: Vec::new(),
+        },
     };
     results.sort_by_key(|(i, _)| *i);
     for (i, r) in results {
         let Ok(st) = r else { continue };
         let s = &graph.stages[i];
-        let mut us: Vec<f64> = st.service.iter().map(|d| d.as_secs_f64() * 1e6).collect();
-        us.sort_by(f64::total_cmp);
+        let mut p = st.rec.finish((track_s * 1e9) as u64);
+        // The process's CPU time, not the thread's.
+        p.cpu_ns = None;
+        let messages = if p.frames > 0 { p.frames } else { p.count };
         if i == capture_i {
-            report.frames_in = st.messages;
+            report.frames_in = messages;
         }
         if i == sink_i {
-            report.frames_out = st.messages;
-            if let Some(p) = st.states_csv {
-                report.states_csv = p;
-            }
+            report.frames_out = messages;
         }
         if i == ref_i {
             report.lost = st.lost;
@@ -1310,10 +1272,21 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
         report.stages.push(StageReport {
             name: s.name.clone(),
             kind: s.kind_name().to_string(),
-            messages: st.messages,
-            p50_us: percentile(&us, 0.5),
-            p99_us: percentile(&us, 0.99),
+            messages,
+            p50_us: p.service_us.p50,
+            p99_us: p.service_us.p99,
         });
+        report.profile.stages.push(p);
+    }
+    report.profile.frames = report.frames_out;
+    if let Some(dir) = &opts.profile_dir {
+        report
+            .profile
+            .write(dir)
+            .map_err(|e| PipelineError::Stage {
+                stage: graph.file.clone(),
+                source: StageError::Protocol(format!("writing the profile: {e}")),
+            })?;
     }
     if report.frames_in != report.frames_out {
         return Err(PipelineError::Unaccounted {

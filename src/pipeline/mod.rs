@@ -9,7 +9,8 @@
 //!   over the tracker ([`crate::track::Tracker`]).
 //! - [`stage`]: the [`stage::Stage`] trait: a stage kind written once, registered by the
 //!   program that defines it ([`stage::register`]), and hosted by the runtime over either
-//!   transport (`host`: a process over iceoryx2, a thread over crossbeam channels).
+//!   transport (`host`: a process over iceoryx2, a thread over crossbeam channels). The
+//!   built-in [`sink`] and [`landmarks`] stages are written on it.
 //! - [`inprocess`]: [`run_in_process`], one thread per stage over bounded crossbeam
 //!   channels.
 //! - [`ipc`]: the iceoryx2 0.10 shared-memory transport (run-id namespaced services,
@@ -40,6 +41,7 @@ pub mod messages;
 pub mod process;
 pub mod profile;
 pub mod recovery;
+pub mod sink;
 pub mod stage;
 pub mod stages;
 
@@ -47,9 +49,9 @@ pub use inprocess::{run_in_process, PipelineError, RunOptions, RunReport, StageR
 pub use messages::{
     FinalStateMsg, FrameHeader, MessageError, PatchHeader, RefUpdateHeader, StateMsg,
 };
+pub use sink::{Sink, SinkStage};
 pub use stages::{
-    Capture, CcaStage, FrameRef, Patch, PatchWarp, Person, RefUpdate, ReferenceUpdate, Sink,
-    StageError,
+    Capture, CcaStage, FrameRef, Patch, PatchWarp, Person, RefUpdate, ReferenceUpdate, StageError,
 };
 
 /// The overrides `facetrack run --input V --init I --out O` stands for in the graph

@@ -48,22 +48,21 @@ use std::str::FromStr;
 use thiserror::Error;
 
 use super::inprocess::{
-    capture_fps, init_source, reacquire_param, resolve_init, sink_overlay, stage_model, str_param,
-    PipelineError,
+    init_source, reacquire_param, resolve_init, stage_model, str_param, PipelineError,
 };
 use super::ipc::{
     FrameMeta, FrameSubscriber, IpcError, IpcNode, Message, PixelFormat as WirePixelFormat,
     Publisher, RunId, ServiceConfig, ShutdownReason, Subscriber, Waiter, Wake,
 };
 use super::messages::{
-    format_code, monotonic_ns, FinalStateMsg, PatchMsg, RefUpdateMsg, StateMsg, LINEAGE_CAPTURE,
-    LINEAGE_REQUEST, LINEAGE_SINK, N_LINEAGE,
+    format_code, monotonic_ns, FinalStateMsg, PatchMsg, RefUpdateMsg, StateMsg, LINEAGE_REQUEST,
+    N_LINEAGE,
 };
 use super::profile::{ProfileError, Recorder, StageProfile};
 use super::recovery::{self, Checkpoint, PersonFile, RecoveryError};
 use super::stages::{
     sfi_of_kind, Acquisitions, Capture, CcaStage, DirAcquisitions, FrameInput, FrameStep, Pacing,
-    PatchWarp, Person, ReferenceUpdate, Sink, StageError,
+    PatchWarp, Person, ReferenceUpdate, StageError,
 };
 use crate::app::initialise::{InitSource, InitialiseError};
 use crate::app::session::SessionOptions;
@@ -305,10 +304,15 @@ pub fn run_stage(args: &StageArgs, kinds: &[&str]) -> Result<StageProfile, Proce
         "capture" => capture(&ctx, rec)?,
         "patch-warp" => patch_warp(&ctx, rec)?,
         "reference-update" => reference_update(&ctx, rec)?,
-        "sink" => sink(&ctx, rec)?,
         k if sfi_of_kind(k).is_some() => cca(&ctx, rec, k.ends_with("-fused"))?,
         k if super::stage::is_registered(k) => {
-            let sctx = super::stage::StageContext::of(&graph, &stage, args.run.0, ctx.restart);
+            let sctx = super::stage::StageContext::of(
+                &graph,
+                &stage,
+                args.run.0,
+                ctx.restart,
+                ctx.restartable(),
+            );
             let built = super::stage::build_registered(&stage, &sctx)
                 .ok_or_else(|| ProcessError::Args(format!("kind `{k}` is not registered")))??;
             super::host::serve_ipc(&ctx, rec, built)?
@@ -1960,97 +1964,4 @@ fn health(rec: &mut Recorder, f: &FinalStateMsg) {
     if f.state.status().ok() == Some(crate::io::states_csv::Status::Lost) {
         rec.count_health("frame lost");
     }
-}
-
-// ---------------------------------------------------------------------------------------
-// sink
-// ---------------------------------------------------------------------------------------
-
-fn sink(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
-    let p = &ctx.stage.params;
-    let out = PathBuf::from(str_of(p, "out").unwrap_or_default());
-    let jsonl = p.get("jsonl").and_then(Value::as_bool).unwrap_or(false);
-    let (finals, link) = ctx.linked::<FinalStateMsg>("final")?;
-    let republish = ctx.publisher_keeping::<FinalStateMsg>("final", ctx.keep_finals())?;
-    // Between processes the vertex columns come from the message (f32). A restarted
-    // sink continues the states.csv of the one before.
-    let mut sink = if ctx.restart > 0 {
-        let s = Sink::resume(&out, jsonl, None)?;
-        println!("resuming states.csv after {} rows", s.rows());
-        s
-    } else {
-        Sink::create(&out, jsonl, None)?.durable(ctx.restartable())
-    };
-    if sink_overlay(ctx.graph, ctx.stage)? {
-        let model = FaceModel::load_default(None).map_err(StageError::from)?;
-        sink = sink.with_overlay(capture_fps(ctx.graph), model.faces());
-        if ctx.restart > 0 {
-            let input = ctx.input_name();
-            let n = sink.redraw(Path::new(&input))?;
-            if n < sink.rows() {
-                eprintln!(
-                    "warning: overlay: frames 0..{} could not be drawn again (the input \
-                     {input} cannot be read again): the overlay starts at frame {}",
-                    sink.rows(),
-                    sink.rows()
-                );
-            } else {
-                println!("overlay: drew the {n} frames written before the restart again");
-            }
-        }
-    }
-    // Linked frames are read (and drawn on with an overlay), in place.
-    let frames = match ctx.graph.links_to(ctx.name(), "frames").next() {
-        Some(_) => Some(ctx.frames("frames")?),
-        None => None,
-    };
-    let w = Waiter::new()?;
-    let _w1 = w.watch(&finals)?;
-    let _w2 = w.watch_shutdown(ctx.node)?;
-    let _w3 = w.watch_recovery(ctx.node)?;
-    let w_frames = Waiter::new()?;
-    let _f1 = frames.as_ref().map(|f| w_frames.watch(f)).transpose()?;
-    let _f2 = w_frames.watch_shutdown(ctx.node)?;
-    let _f3 = w_frames.watch_recovery(ctx.node)?;
-    ctx.ready();
-    let mut held: Option<super::ipc::Frame> = None;
-    while let Some((mut m, wait_ns)) = ctx.next(&finals, &w, "a final state")? {
-        rec.count_received(1);
-        let start = monotonic_ns();
-        m.validate(ctx.run.0).map_err(StageError::from)?;
-        if m.state.seq < sink.next_seq() {
-            // Written already (sent again after a restart): pass it on once more, the
-            // capture may not have had it.
-            republish.send(m)?;
-            continue;
-        }
-        if let Some(frames) = &frames {
-            while held.as_ref().is_none_or(|f| f.seq() < m.state.seq) {
-                drop(held.take());
-                let (f, _) = must(
-                    ctx.next(frames, &w_frames, &format!("frame {}", m.state.seq))?,
-                    "a frame",
-                )?;
-                rec.count_received(1);
-                held = Some(f);
-            }
-            if let Some(f) = &held {
-                sink.draw(&m, f)?;
-            }
-        }
-        if let Some(h) = hop_ns(&m.state.lineage) {
-            rec.record_hop(&link, h);
-        }
-        sink.on_final(&m)?;
-        m.state.lineage[LINEAGE_SINK] = monotonic_ns();
-        let cap = m.state.lineage[LINEAGE_CAPTURE];
-        if cap > 0 && m.state.seq > 0 {
-            rec.record_e2e(m.state.lineage[LINEAGE_SINK].saturating_sub(cap));
-        }
-        republish.send(m)?;
-        rec.record("final", m.state.seq, wait_ns, start, monotonic_ns());
-    }
-    rec.set_frames(sink.rows());
-    sink.finish()?;
-    Ok(rec)
 }

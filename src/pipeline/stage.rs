@@ -88,7 +88,7 @@
 //!   shutdown came (processes).
 
 use std::collections::HashMap;
-use std::sync::RwLock;
+use std::sync::{Arc, RwLock};
 
 use serde::de::DeserializeOwned;
 
@@ -108,15 +108,23 @@ pub struct StageContext {
     pub restart: u32,
     /// The input ports a link feeds (an optional input may be left unlinked).
     pub linked: Vec<&'static str>,
+    /// Whether a crash of this process starts another that takes over (between processes,
+    /// with a restart policy): what the stage writes should then be durable at once.
+    pub restartable: bool,
+    /// The run's graph (after overrides), for what a stage needs of its peers (the
+    /// capture's input, say).
+    pub graph: Arc<crate::graph::ValidGraph>,
 }
 
 impl StageContext {
-    /// The context of stage `stage` of `graph` (its `restart`-th process).
+    /// The context of stage `stage` of `graph` (its `restart`-th process; `restartable`:
+    /// [`StageContext::restartable`]).
     pub fn of(
         graph: &crate::graph::ValidGraph,
         stage: &ValidStage,
         run_id: u64,
         restart: u32,
+        restartable: bool,
     ) -> Self {
         let linked = match &stage.source {
             crate::graph::StageSource::Kind(k) => k
@@ -133,6 +141,8 @@ impl StageContext {
             run_id,
             restart,
             linked,
+            restartable,
+            graph: Arc::new(graph.clone()),
         }
     }
 
@@ -227,6 +237,10 @@ impl Outbound {
 pub trait Emit {
     /// Sends `msg` on output `port` (already checked to be an output of that type).
     fn emit(&mut self, port: &'static str, msg: Outbound) -> Result<(), StageError>;
+
+    /// Records one capture-to-here latency, nanoseconds, in the stage's profile (the
+    /// run's end-to-end figure; a transport without profiles ignores it).
+    fn end_to_end(&mut self, _ns: u64) {}
 }
 
 /// A stage's outputs during one call: checks each port against the kind's spec, then
@@ -283,6 +297,13 @@ impl<'a> Outputs<'a> {
         self.send(port, Outbound::Final(Box::new(*msg)))
     }
 
+    /// Records the latency from a frame's capture to its end here, nanoseconds: the
+    /// run's end-to-end latency in the profile (`facetrack run --profile`). The sink
+    /// records it for each frame it writes.
+    pub fn record_end_to_end(&mut self, ns: u64) {
+        self.emit.end_to_end(ns);
+    }
+
     /// Messages sent so far.
     pub fn sent(&self) -> u64 {
         self.sent
@@ -325,6 +346,23 @@ pub trait Stage: Send + 'static {
         Ok(())
     }
 
+    /// Whether a message on input `port` wakes this stage's process (default: every
+    /// input does). An input that does not wake it is still read, in order, whenever
+    /// another input has woken it, and at the end of the run. For an input whose
+    /// messages the stage only drains (the sink's frames without an overlay) this saves
+    /// one wake-up per message between processes (10–75 µs of CPU each on the project's
+    /// 2-core machine). Never for an input the stage must act on: its messages wait for
+    /// the next message of another input. Threads in one process ignore it.
+    fn wakes_on(&self, _port: &str) -> bool {
+        true
+    }
+
+    /// The frames this stage has finished, for the run's report (the sink: its rows);
+    /// `None` (the default): the host counts the frames it delivered.
+    fn frames_done(&self) -> Option<u64> {
+        None
+    }
+
     /// Every input ended: write what is left. Called once.
     fn finish(&mut self) -> Result<(), StageError> {
         Ok(())
@@ -344,6 +382,10 @@ pub trait DynStage: Send {
     fn snapshot(&self) -> Vec<u8>;
     /// [`Stage::restore`].
     fn restore(&mut self, snapshot: &[u8]) -> Result<(), StageError>;
+    /// [`Stage::wakes_on`].
+    fn wakes_on(&self, port: &str) -> bool;
+    /// [`Stage::frames_done`].
+    fn frames_done(&self) -> Option<u64>;
     /// [`Stage::finish`].
     fn finish(&mut self) -> Result<(), StageError>;
 }
@@ -360,6 +402,12 @@ impl<S: Stage> DynStage for S {
     }
     fn restore(&mut self, snapshot: &[u8]) -> Result<(), StageError> {
         Stage::restore(self, snapshot)
+    }
+    fn wakes_on(&self, port: &str) -> bool {
+        Stage::wakes_on(self, port)
+    }
+    fn frames_done(&self) -> Option<u64> {
+        Stage::frames_done(self)
     }
     fn finish(&mut self) -> Result<(), StageError> {
         Stage::finish(self)
@@ -417,11 +465,13 @@ pub fn params_of<P: DeserializeOwned>(stage: &ValidStage) -> Result<P, StageErro
     })
 }
 
-/// The built-in kinds written on the [`Stage`] trait (the others have their loops in
-/// `process.rs` and `inprocess.rs`).
+/// The built-in kinds written on the [`Stage`] trait (the others — capture, patch-warp,
+/// the CCA stages, reference-update — have their loops in `process.rs` and
+/// `inprocess.rs`).
 fn builtin(kind: &str) -> Option<Build> {
     match kind {
         "landmarks" => Some(build::<super::landmarks::Landmarks>),
+        "sink" => Some(build::<super::sink::SinkStage>),
         _ => None,
     }
 }
