@@ -878,4 +878,34 @@ mod tests {
             (0..14).collect::<Vec<_>>()
         );
     }
+
+    #[test]
+    fn a_snapshot_resumes_its_checks_and_only_into_a_session_of_the_same_kind() {
+        use super::{Session, SessionOptions};
+        let model = crate::model::FaceModel::load_default(None).unwrap();
+        let camera = crate::model::Camera::for_image(64, 48);
+        let config = crate::track::TrackerConfig::default();
+        let with = SessionOptions {
+            correction: Some(crate::track::correct::CorrectionConfig::default()),
+            ..SessionOptions::default()
+        };
+        let corrected = Session::new(&model, camera, config.clone(), with.clone());
+        let mut snap = corrected.snapshot();
+        let c = snap.correction.as_mut().expect("a correction's part");
+        c.requested = vec![5];
+        c.lose_at = Some((9, 6, 0.3, 0.25));
+        c.counts.blend = 2;
+        // Taken back by a session with a correction: the same part comes out again.
+        let mut again = Session::new(&model, camera, config.clone(), with);
+        again.resume(snap.clone(), None).unwrap();
+        assert_eq!(again.snapshot().correction, snap.correction);
+        assert_eq!(again.correction_counts().blend, 2);
+        // A session without one refuses it, saying which has what.
+        let mut plain = Session::new(&model, camera, config, SessionOptions::default());
+        let e = plain.resume(snap, None).unwrap_err().to_string();
+        assert!(
+            e.contains("with a drift correction") && e.contains("without"),
+            "{e}"
+        );
+    }
 }

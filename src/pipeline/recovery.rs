@@ -954,6 +954,15 @@ mod tests {
         bad[tag] = 7;
         let err = ReferenceCheckpoint::decode(&bad, Path::new("x.ckpt")).unwrap_err();
         assert!(err.to_string().contains("outcome of tag 7"), "{err}");
+        // A count beyond what a checkpoint may hold is refused before anything is read.
+        let mut bad = bytes.clone();
+        bad[at + 1 + 16..at + 1 + 16 + 4].copy_from_slice(&5000u32.to_le_bytes());
+        let err = ReferenceCheckpoint::decode(&bad, Path::new("x.ckpt")).unwrap_err();
+        assert!(
+            err.to_string()
+                .contains("5000 landmark checks asked for, at most 1024"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -455,32 +455,22 @@ impl FrameSubscriber {
     /// counted ([`FrameSubscriber::rejected`]). Receive until `None` after a wake-up: the
     /// event is consumed only then.
     pub fn receive(&self) -> Result<Option<Frame>, IpcError> {
-        let mut drained = false;
-        loop {
-            let sample = self
+        receive_draining(&self.listener, &self.service, || loop {
+            let Some(sample) = self
                 .subscriber
                 .receive()
-                .map_err(|e| receive_error(&self.service, e))?;
-            match sample {
-                Some(sample) => {
-                    match validate_frame(sample.user_header(), sample.payload().len(), self.run) {
-                        Ok(format) => return Ok(Some(Frame { sample, format })),
-                        Err(rejection) => {
-                            self.rejected.set(self.rejected.get() + 1);
-                            *self.last_rejection.borrow_mut() = Some(rejection);
-                        }
-                    }
-                }
-                None if drained => return Ok(None),
-                None => {
-                    // Consume the pending notifications, then look once more: a sample
-                    // sent after this drain comes with a new notification, so no wake-up
-                    // is lost.
-                    drain(&self.listener, &self.service)?;
-                    drained = true;
+                .map_err(|e| receive_error(&self.service, e))?
+            else {
+                return Ok(None);
+            };
+            match validate_frame(sample.user_header(), sample.payload().len(), self.run) {
+                Ok(format) => return Ok(Some(Frame { sample, format })),
+                Err(rejection) => {
+                    self.rejected.set(self.rejected.get() + 1);
+                    *self.last_rejection.borrow_mut() = Some(rejection);
                 }
             }
-        }
+        })
     }
 
     /// Whether a frame is queued, without taking it or consuming its notification (a
@@ -509,6 +499,21 @@ impl FrameSubscriber {
     pub fn last_rejection(&self) -> Option<FrameRejection> {
         self.last_rejection.borrow().clone()
     }
+}
+
+/// The next item `take` finds (`None`: nothing queued). When nothing is queued, the
+/// pending notifications are consumed and `take` looks once more: a sample sent after
+/// the drain comes with a new notification, so no wake-up is lost.
+pub(super) fn receive_draining<T>(
+    listener: &Listener<ipc::Service>,
+    service: &str,
+    mut take: impl FnMut() -> Result<Option<T>, IpcError>,
+) -> Result<Option<T>, IpcError> {
+    if let Some(v) = take()? {
+        return Ok(Some(v));
+    }
+    drain(listener, service)?;
+    take()
 }
 
 pub(super) fn drain(listener: &Listener<ipc::Service>, service: &str) -> Result<(), IpcError> {

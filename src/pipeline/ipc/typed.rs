@@ -122,21 +122,13 @@ impl<T: Message> Subscriber<T> {
     /// The next queued message (copied out), or `None`. Receive until `None` after a
     /// wake-up: the event is consumed only then.
     pub fn receive(&self) -> Result<Option<T>, IpcError> {
-        let mut drained = false;
-        loop {
-            let sample = self
+        receive_draining(&self.listener, &self.service, || {
+            Ok(self
                 .subscriber
                 .receive()
-                .map_err(|e| receive_error(&self.service, e))?;
-            match sample {
-                Some(s) => return Ok(Some(*s.payload())),
-                None if drained => return Ok(None),
-                None => {
-                    drain(&self.listener, &self.service)?;
-                    drained = true;
-                }
-            }
-        }
+                .map_err(|e| receive_error(&self.service, e))?
+                .map(|s| *s.payload()))
+        })
     }
 
     /// Whether a message is queued, without taking it or consuming its notification (a
