@@ -72,14 +72,18 @@ enum Cmd {
         /// Stop after this many frames.
         #[arg(long)]
         max_frames: Option<usize>,
-        /// Drift correction (experimental, off by default: not yet measured better on
-        /// the real clips, docs/tracking.md): check every Nth tracked frame against 68
+        /// Drift correction (off by default; docs/correction.md has what it costs and
+        /// what it gains on the public clips): check every Nth tracked frame against 68
         /// landmarks (dlib's shape predictor) and correct the track; 0 = off.
         #[arg(long, default_value_t = 0)]
         correct_every: u32,
         /// Drift correction: the check of frame n is applied when frame n + K starts (>= 1).
         #[arg(long, default_value_t = facetrack::track::correct::CorrectionConfig::default().delay)]
         correct_delay: u32,
+        /// Drift correction: how far each check moves the output offset toward the bias
+        /// it measured, in [0, 1] (0: no offset, the reported state is the tracker's).
+        #[arg(long, default_value_t = facetrack::track::correct::CorrectionConfig::default().offset_gain)]
+        correct_offset_gain: f64,
     },
     /// Track every video of a manifest (a file, one video per line, or a folder) into
     /// OUT/NAME/, atomically; rerun to do only the unfinished. Writes OUT/batch.json.
@@ -506,11 +510,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             jsonl,
             correct_every,
             correct_delay,
+            correct_offset_gain,
         } => {
             let correction =
                 (correct_every > 0).then(|| facetrack::track::correct::CorrectionConfig {
                     every: correct_every,
                     delay: correct_delay,
+                    offset_gain: correct_offset_gain,
                     ..Default::default()
                 });
             if let Some(c) = &correction {

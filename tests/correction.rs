@@ -3,7 +3,8 @@
 //! exactly the gain's share of the measured difference (a reset by all of it, with the
 //! references back at their anchors); a session applies each check exactly `delay` frames
 //! after the frame checked, and the same checks given from outside (the pipeline's way)
-//! give the same states bit for bit.
+//! give the same states bit for bit; the reported state carries the output offset, the
+//! bias the last blend measured.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -224,6 +225,15 @@ fn applying_a_check_moves_the_state_by_the_gain() {
     assert_eq!(*t.state(), now);
 }
 
+/// A session over `seq` with `config`: the reported states, the tracker's own states, the
+/// observations made outside (with `external`) and the session.
+struct Run {
+    states: Vec<State>,
+    tracker_states: Vec<State>,
+    observations: Vec<Observation>,
+    session: Session,
+}
+
 fn run(
     seq: &RenderedSequence,
     model: &FaceModel,
@@ -231,7 +241,7 @@ fn run(
     landmarker: Option<Arc<dyn Landmarker>>,
     external: Option<&dyn Landmarker>,
     config: &CorrectionConfig,
-) -> (Vec<State>, Session) {
+) -> Run {
     let opts = SessionOptions {
         correction: Some(config.clone()),
         ..SessionOptions::default()
@@ -240,26 +250,35 @@ fn run(
     if let Some(l) = landmarker {
         s = s.with_landmarker(l);
     }
-    let mut states = vec![
-        s.start(&seq.frames[0].view().unwrap(), Some(tracker.clone()))
-            .unwrap()
-            .state,
-    ];
+    let first = s
+        .start(&seq.frames[0].view().unwrap(), Some(tracker.clone()))
+        .unwrap();
+    let mut r = Run {
+        states: vec![first.state],
+        tracker_states: vec![first.tracker_state],
+        observations: Vec::new(),
+        session: s,
+    };
+    let s = &mut r.session;
     for (n, f) in seq.frames.iter().enumerate().skip(1) {
         let v = f.view().unwrap();
-        states.push(s.step(&v, None).unwrap().state);
+        let out = s.step(&v, None).unwrap();
+        r.states.push(out.state);
+        r.tracker_states.push(out.tracker_state);
         if let Some(l) = external {
-            // The pipeline's way: the session asks, a landmarks stage answers.
+            // The pipeline's way: the session asks, a landmarks stage answers (a check is
+            // of the tracker's own state).
             let asked = s.requested_checks().to_vec();
             for frame in asked {
                 assert_eq!(frame, n as u64, "a check is asked for on its own frame");
                 let subject = s.subject().unwrap();
-                let obs = correct::observe(l, &subject, &v, frame, &states[n]).unwrap();
+                let obs = correct::observe(l, &subject, &v, frame, &out.tracker_state).unwrap();
+                r.observations.push(obs.clone());
                 s.submit_check(obs).unwrap();
             }
         }
     }
-    (states, s)
+    r
 }
 
 #[test]
@@ -273,7 +292,11 @@ fn a_session_applies_each_check_delay_frames_later_and_outside_checks_agree() {
         dead_band: 0.0,
         ..CorrectionConfig::default()
     };
-    let (local, s) = run(&seq, &model, &t, Some(oracle.clone()), None, &config);
+    let Run {
+        states: local,
+        session: s,
+        ..
+    } = run(&seq, &model, &t, Some(oracle.clone()), None, &config);
     // Checked: frames 5, 10, …, 35; applied at 8, …, 38 (all inside the 40 frames).
     let calls = oracle.calls.lock().unwrap().clone();
     let want: Vec<u64> = (5..40)
@@ -303,9 +326,36 @@ fn a_session_applies_each_check_delay_frames_later_and_outside_checks_agree() {
     assert_ne!(local[8], paper[8]);
     // The same checks made outside the session give the same states, bit for bit.
     let outside = Oracle::new(&seq, &mut t);
-    let (external, s2) = run(&seq, &model, &t, None, Some(&outside), &config);
-    assert_eq!(external, local);
-    assert_eq!(s2.correction_counts(), counts);
+    let external = run(&seq, &model, &t, None, Some(&outside), &config);
+    assert_eq!(external.states, local);
+    assert_eq!(external.session.correction_counts(), counts);
+    // The output offset: from frame n + delay on (until the next check's), the reported
+    // state is the tracker's plus the bias the blend of frame n measured (offset gain 1),
+    // on the pose and the shown animation parameters; the eyeball yaws are the tracker's.
+    assert_eq!(external.states[..8], external.tracker_states[..8]);
+    for obs in &external.observations {
+        let Outcome::Fitted { fitted, .. } = &obs.outcome else {
+            panic!("the oracle always finds the face");
+        };
+        let from = (obs.frame + 3) as usize;
+        for m in from..(from + 5).min(40) {
+            let (r, b) = (&external.states[m], &external.tracker_states[m]);
+            for i in 0..N_STATE {
+                let want = if i < N_STATE - 2 {
+                    fitted[i] - obs.tracked[i]
+                } else {
+                    0.0
+                };
+                assert!(
+                    (r[i] - b[i] - want).abs() < 1e-12,
+                    "frame {m}, entry {i}: offset {} where the check of frame {} measured {want}",
+                    r[i] - b[i],
+                    obs.frame
+                );
+            }
+        }
+    }
+    assert_ne!(external.states[8], external.tracker_states[8]);
 }
 
 #[test]

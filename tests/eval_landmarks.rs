@@ -15,6 +15,11 @@ pub const MEASURED_NME_PCT: f64 = 5.93;
 /// The bound asserted: today's number with a margin for decoder and libm differences
 /// (the issue's target is 4.5 %).
 pub const NME_BOUND_PCT: f64 = 6.5;
+/// NME against MediaPipe of `track --correct-every 5` (delay 2, output offset gain 1) on
+/// single_face.mp4, percent (docs/correction.md).
+pub const MEASURED_CORRECTED_NME_PCT: f64 = 4.68;
+/// The bound asserted for it, with the same margin as [`NME_BOUND_PCT`].
+pub const CORRECTED_NME_BOUND_PCT: f64 = 5.2;
 /// The model floor against the same reference, measured with the same command (`--floor`):
 /// no tracker can be far below it, so a score under 90 % of it means the scorer is broken.
 pub const FLOOR_NME_PCT: f64 = 3.56;
@@ -29,16 +34,18 @@ fn number(report: &serde_json::Value, key: &str) -> f64 {
         .unwrap_or_else(|| panic!("{key} in {report}"))
 }
 
-#[test]
-fn single_face_against_mediapipe() {
-    let out = tmp("evlm-track");
+/// `facetrack track` on single_face.mp4 with `args` into a fresh `name` folder, scored
+/// against MediaPipe: the printed table and the JSON report.
+fn track_and_score(name: &str, args: &[&str]) -> (String, serde_json::Value) {
+    let out = tmp(name);
     run_ok(
         bin()
             .arg("track")
             .arg("--input")
             .arg(samples_dir().join("single_face.mp4"))
             .arg("--out")
-            .arg(&out),
+            .arg(&out)
+            .args(args),
     );
     let json = out.join("nme.json");
     let text = run_ok(
@@ -53,7 +60,13 @@ fn single_face_against_mediapipe() {
     println!("{text}");
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
-    let r = &v["report"];
+    (text, v["report"].clone())
+}
+
+#[test]
+fn single_face_against_mediapipe() {
+    let (text, r) = track_and_score("evlm-track", &[]);
+    let r = &r;
     let nme = number(r, "nme_mean_pct");
     println!("NME {nme:.2} % (measured {MEASURED_NME_PCT} %, bound {NME_BOUND_PCT} %)");
     assert_eq!(r["frames_scored"], 72, "{r}");
@@ -66,6 +79,34 @@ fn single_face_against_mediapipe() {
         "NME {nme:.2} % below the model floor"
     );
     assert!(text.contains("NME mean (%)") && text.contains(&format!("{nme:.2}")));
+}
+
+/// The drift correction's output offset removes most of what the mouth SFI gets wrong on
+/// the smile: with checks every 5 frames the NME is at least 0.8 points below the paper
+/// tracker's in the same run, with nothing lost.
+#[test]
+fn the_drift_correction_lowers_the_nme_on_single_face() {
+    let (_, plain) = track_and_score("evlm-plain", &[]);
+    let (_, corrected) = track_and_score("evlm-corrected", &["--correct-every", "5"]);
+    let (p, c) = (
+        number(&plain, "nme_mean_pct"),
+        number(&corrected, "nme_mean_pct"),
+    );
+    println!(
+        "NME {p:.2} % without, {c:.2} % with the correction (measured {MEASURED_NME_PCT} / \
+         {MEASURED_CORRECTED_NME_PCT} %)"
+    );
+    assert!(
+        c <= CORRECTED_NME_BOUND_PCT,
+        "NME {c:.2} % > {CORRECTED_NME_BOUND_PCT} %"
+    );
+    assert!(c <= p - 0.8, "corrected {c:.2} % is not 0.8 below {p:.2} %");
+    assert!(
+        c >= 0.9 * FLOOR_NME_PCT,
+        "NME {c:.2} % below the model floor"
+    );
+    assert_eq!(corrected["lost_with_face"], 0, "{corrected}");
+    assert_eq!(corrected["reacquisitions"], 0, "{corrected}");
 }
 
 #[test]

@@ -37,7 +37,7 @@ use crate::frame::FrameView;
 use crate::io::states_csv::Status;
 use crate::model::{Camera, FaceModel, State, N_STATE, N_VERTICES};
 use crate::track::correct::{
-    self, Action, CheckWorker, CorrectionConfig, Landmarker, Observation, Outcome, Subject,
+    self, Action, CheckWorker, CorrectionConfig, Landmarker, Observation, Offset, Outcome, Subject,
 };
 use crate::track::health::{judge, CutDetector, CutSnapshot, HealthConfig, LossReason};
 use crate::track::{PoseNoise, SplitMix64, Tracker, TrackerConfig};
@@ -93,8 +93,12 @@ pub enum Event {
 pub struct FrameOutcome {
     /// `init`, `tracked`, `lost` or `reacquired`.
     pub status: Status,
-    /// The state (non-finite when lost).
+    /// The state reported (non-finite when lost): the tracker's plus the drift
+    /// correction's output offset ([`crate::track::correct::Offset`]).
     pub state: State,
+    /// The tracker's own state: the start of the next frame (non-finite when lost). The
+    /// same as `state` without a correction's offset.
+    pub tracker_state: State,
     /// Per-SFI residuals (0 at an acquisition, NaN when lost).
     pub residuals: Vec<f64>,
     /// The projected vertices (NaN when lost).
@@ -106,6 +110,7 @@ impl FrameOutcome {
         Self {
             status: Status::Lost,
             state: [f64::NAN; N_STATE],
+            tracker_state: [f64::NAN; N_STATE],
             residuals: vec![f64::NAN; n_sfi],
             pts: vec![[f64::NAN; 2]; N_VERTICES],
         }
@@ -209,6 +214,8 @@ struct Correction {
     /// A check judged the track lost from this frame on.
     lose_at: Option<(u64, LossReason)>,
     counts: CorrectionCounts,
+    /// The output offset of the current track.
+    offset: Offset,
 }
 
 /// A clip being tracked (see the module documentation).
@@ -268,6 +275,8 @@ pub struct CorrectionSnapshot {
     pub lose_at: Option<(u64, u64, f64, f64)>,
     /// The counts so far.
     pub counts: CorrectionCounts,
+    /// The output offset of the current track.
+    pub offset: Offset,
 }
 
 impl std::fmt::Debug for Session {
@@ -303,6 +312,7 @@ impl Session {
             requested: Vec::new(),
             lose_at: None,
             counts: CorrectionCounts::default(),
+            offset: Offset::default(),
         });
         Self {
             correction,
@@ -359,6 +369,7 @@ impl Session {
                 Ok(FrameOutcome {
                     status: Status::Init,
                     state: b0,
+                    tracker_state: b0,
                     residuals: vec![0.0; n],
                     pts,
                 })
@@ -459,6 +470,7 @@ impl Session {
             tracing::warn!(frame = seq, error = %e, "drift correction not applied");
             Action::Gated
         });
+        c.offset.update(&c.config, &obs, action);
         let disagreement = match obs.outcome {
             Outcome::Fitted { disagreement, .. } => disagreement,
             _ => f64::NAN,
@@ -509,6 +521,7 @@ impl Session {
             c.pending.clear();
             c.requested.clear();
             c.lose_at = None;
+            c.offset = Offset::default();
         }
     }
 
@@ -621,11 +634,26 @@ impl Session {
         ) {
             None => {
                 let pose_residual = res.residuals.first().copied().unwrap_or(f64::NAN);
+                // The offset of the checks applied so far (the one applied at this
+                // frame's start included); the check of this frame is of the tracker's
+                // own state.
+                let offset = self
+                    .correction
+                    .as_ref()
+                    .map(|c| c.offset)
+                    .unwrap_or_default();
+                let (state, pts) = if offset.is_zero() {
+                    (res.state, pts)
+                } else {
+                    let state = offset.applied_to(&res.state);
+                    (state, t.project_vertices(&state))
+                };
                 self.schedule_check(frame, seq, &res.state, pose_residual)?;
                 self.correct(seq + 1)?;
                 Ok(FrameOutcome {
                     status: Status::Tracked,
-                    state: res.state,
+                    state,
+                    tracker_state: res.state,
                     residuals: res.residuals,
                     pts,
                 })
@@ -678,6 +706,7 @@ impl Session {
                     _ => None,
                 },
                 counts: c.counts,
+                offset: c.offset,
             }),
         }
     }
@@ -720,6 +749,7 @@ impl Session {
                     )
                 });
                 c.counts = k.counts;
+                c.offset = k.offset;
                 c.subject = None;
             }
             (None, None) => {}
@@ -847,6 +877,7 @@ impl Session {
         Ok(FrameOutcome {
             status,
             state: b0,
+            tracker_state: b0,
             residuals: vec![0.0; n_sfi],
             pts,
         })

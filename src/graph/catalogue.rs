@@ -10,7 +10,7 @@
 //! | `pose-cca`, `upper-face-cca`, `mouth-cca` | `state: State`, `patches: Patch`, `reference: RefUpdate` (optional) | `state: State`, `requests: State` | `model` Path, `init` Path (`auto`), `trained` Path, `iterations` Int (5) |
 //! | `pose-cca-fused`, `upper-face-cca-fused`, `mouth-cca-fused` | `state: State`, `frames: Frame`, `reference: RefUpdate` (optional) | `state: State` | as the unfused kinds |
 //! | `reference-update` | `state: State`, `frames: Frame`, `observations: Observation` (optional) | `state: State`, `final: FinalState`, `reference: RefUpdate`, `checks: Check` | `model` Path, `alpha` Float (0.99), `reacquire` Bool (true) |
-//! | `landmarks` | `frames: Frame`, `checks: Check` | `observations: Observation` | `model`, `landmarks` Path, `every` Int (5), `delay` Int (3), `on_residual`, `gain` (0.5), `dead_band` (0.03), `reset_above` (0.08), `lost_above` (0.25), `max_fit_nme` (0.12) Float |
+//! | `landmarks` | `frames: Frame`, `checks: Check` | `observations: Observation` | `model`, `landmarks` Path, `every` Int (5), `delay` Int (3), `on_residual`, `gain` (0.5), `dead_band` (0.03), `reset_above` (0.08), `lost_above` (0.25), `max_fit_nme` (0.12), `offset_gain` (1.0) Float |
 //! | `sink` | `final: FinalState`, `frames: Frame` (optional, for the overlay) | `final: FinalState` | `out` Path (required), `jsonl` Bool (false), `overlay` Bool (false) |
 
 use serde::{Deserialize, Serialize};
@@ -659,6 +659,15 @@ pub static KINDS: &[KindSpec] = &[
                 },
                 ParamDefault::Float(0.12),
                 "the landmark fit's error above which its answer is not trusted",
+            ),
+            param(
+                "offset_gain",
+                ParamType::Float {
+                    min: Some(0.0),
+                    max: Some(1.0),
+                },
+                ParamDefault::Float(1.0),
+                "how far each check moves the output offset toward the bias a blend measured (0: no offset)",
             ),
         ],
     },

@@ -35,7 +35,7 @@ use super::messages::{FinalStateMsg, StateMsg, N_LINEAGE, N_SFI};
 use crate::app::session::{CorrectionCounts, CorrectionSnapshot, SessionSnapshot};
 use crate::io::init::Init;
 use crate::model::{N_STATE, N_VERTICES};
-use crate::track::correct::{Observation, Outcome};
+use crate::track::correct::{Observation, Offset, Outcome};
 use crate::track::health::CutSnapshot;
 
 /// The run folder of a run with restartable stages (set by the launcher).
@@ -471,6 +471,7 @@ impl Enc {
         for v in [n.checked, n.gated, n.agreed, n.blend, n.reset, n.lost] {
             self.u64(v);
         }
+        c.offset.0.iter().for_each(|v| self.f64(*v));
     }
     fn state(&mut self, s: &StateMsg) {
         self.u64(s.run_id);
@@ -570,7 +571,7 @@ impl ReferenceCheckpoint {
     pub fn max_len(lens: &[usize], finals: usize, thumb: usize, checks: Option<usize>) -> usize {
         let observation = 8 + 8 * N_STATE + 1 + 8 * N_STATE + 16;
         let correction = checks.map_or(0, |n| {
-            8 + 8 + 4 + 8 * n + 4 + n * (8 + observation) + 1 + 32 + 8 * 6
+            8 + 8 + 4 + 8 * n + 4 + n * (8 + observation) + 1 + 32 + 8 * 6 + 8 * N_STATE
         });
         let state = 8 + 8 + 8 * N_STATE + 4 + 4 + 8 * N_SFI + 8 * N_LINEAGE + 4;
         let patches = 4 + lens.iter().map(|n| 4 + 4 * n).sum::<usize>();
@@ -745,6 +746,10 @@ impl ReferenceCheckpoint {
             for v in &mut n {
                 *v = d.u64().ok_or_else(short)?;
             }
+            let mut offset = Offset::default();
+            for v in &mut offset.0 {
+                *v = d.f64().ok_or_else(short)?;
+            }
             Some(CorrectionSnapshot {
                 track,
                 acquired_at,
@@ -759,6 +764,7 @@ impl ReferenceCheckpoint {
                     reset: n[4],
                     lost: n[5],
                 },
+                offset,
             })
         } else {
             None
@@ -918,6 +924,7 @@ mod tests {
                 reset: 1,
                 lost: 1,
             },
+            offset: Offset(std::array::from_fn(|i| 0.01 * i as f64 - 0.02)),
         };
         let mut c = ReferenceCheckpoint {
             seq: 22,

@@ -31,6 +31,21 @@
 //!   frame), which the drift had absorbed;
 //! - **lost** (`D > lost_above`): the tracked state cannot be trusted: the track is judged
 //!   lost at frame `n + delay` (`app::session` then searches the frame and re-acquires).
+//!
+//! The **output offset** ([`Offset`], [`CorrectionConfig::offset_gain`]) corrects what a
+//! blend cannot: a bias the SFIs come back to whatever their start. On a smile the mouth
+//! SFI's linear map, learned from the neutral frame 0, converges to the same wrong mouth
+//! from any start state, so a blended start is pulled straight back. A blend measures the
+//! tracker's bias `b_fit(n) − b(n)` on the pose and the shown animation parameters, and
+//! the offset `o` follows it: `o ← o + offset_gain · (b_fit(n) − b(n) − o)`, applied with
+//! the check (at frame `n + delay`). A check that agreed moves `o` toward 0 the same way
+//! (the tracker is within the landmarks' noise, and their own bias against the model must
+//! not be imported: on the synthetic sequences every check agrees), and so does a reset
+//! (the tracker itself was moved all the way; an offset on top would count it twice, and
+//! landmarks that disagree that much are often those of an occluded face). The frame's
+//! reported state is the tracker's plus `o`; the tracker itself (the start of the next
+//! frame, the SFIs' warps, the reference update) keeps its own state, so the offset cannot
+//! feed back into the tracking. A new track starts at `o = 0`.
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -69,9 +84,10 @@ pub trait Landmarker: Send + Sync {
     ) -> Result<Option<Vec<[f64; 2]>>, CorrectError>;
 }
 
-/// dlib's 68-point shape predictor as the correction's landmarker: predicted in the box in
-/// which its mean shape best fits the tracked mesh's 46 points, then once more in the box
-/// of its own first answer ([`crate::landmarks::ShapePredictor::predict_refined`]). It
+/// dlib's 68-point shape predictor as the correction's landmarker: predicted once, in the
+/// box in which its mean shape best fits the tracked mesh's 46 points
+/// ([`crate::landmarks::ShapePredictor::box_around`]; a second prediction in the box of
+/// the first answer was measured to change nothing but the cost, docs/correction.md). It
 /// always answers (a shape predictor has no "no face"); the fit's gate
 /// ([`CorrectionConfig::max_fit_nme`]) and the disagreement judge its answer.
 impl Landmarker for crate::landmarks::ShapePredictor {
@@ -84,8 +100,8 @@ impl Landmarker for crate::landmarks::ShapePredictor {
         if !(bx.width().is_finite() && bx.width() > 8.0) {
             return Ok(None);
         }
-        match self.predict_refined(frame, &bx, 1) {
-            Ok((pts, _)) => Ok(Some(pts)),
+        match self.predict(frame, &bx) {
+            Ok(pts) => Ok(Some(pts)),
             Err(crate::landmarks::LandmarkError::BadBox(_)) => Ok(None),
             Err(e) => Err(CorrectError::Landmarker(e.to_string())),
         }
@@ -120,6 +136,10 @@ pub struct CorrectionConfig {
     /// The landmark fit's mean point error over the eye distance above which the
     /// landmarks are not trusted (no correction). Default 0.12.
     pub max_fit_nme: f64,
+    /// How far each check moves the output offset (module documentation): toward the bias
+    /// a blend measured, toward 0 after an agreed check or a reset; in [0, 1]; 0: no
+    /// offset (the reported state is the tracker's). Default 1: the last blend's bias.
+    pub offset_gain: f64,
 }
 
 impl Default for CorrectionConfig {
@@ -133,6 +153,7 @@ impl Default for CorrectionConfig {
             reset_above: 0.08,
             lost_above: 0.25,
             max_fit_nme: 0.12,
+            offset_gain: 1.0,
         }
     }
 }
@@ -163,6 +184,12 @@ impl CorrectionConfig {
             return bad(format!(
                 "max_fit_nme must be a positive number, got {}",
                 self.max_fit_nme
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.offset_gain) {
+            return bad(format!(
+                "offset_gain must lie in [0, 1], got {}",
+                self.offset_gain
             ));
         }
         if self
@@ -543,6 +570,53 @@ pub fn apply(
     Ok(action)
 }
 
+/// The output offset of a track (module documentation): added to the tracker's state to
+/// give the frame's reported state. Zero at the start of every track.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Offset(pub State);
+
+impl Default for Offset {
+    fn default() -> Self {
+        Self([0.0; crate::model::N_STATE])
+    }
+}
+
+impl Offset {
+    /// Moves the offset by `config.offset_gain` toward the bias `obs` measured,
+    /// `b_fit(n) − b(n)`, after a blend, and toward 0 after a check that agreed or a reset
+    /// (module documentation). Gated and lost checks leave it unchanged. Only the pose and
+    /// the shown animation parameters move.
+    pub fn update(&mut self, config: &CorrectionConfig, obs: &Observation, action: Action) {
+        let Outcome::Fitted { fitted, .. } = &obs.outcome else {
+            return;
+        };
+        let share = match action {
+            Action::Agreed | Action::Reset => 0.0,
+            Action::Blend => 1.0,
+            Action::Gated | Action::Lost => return,
+        };
+        let g = config.offset_gain;
+        for i in corrected_entries() {
+            let target = share * (fitted[i] - obs.tracked[i]);
+            self.0[i] += g * (target - self.0[i]);
+        }
+    }
+
+    /// The state reported for the tracker's state `b`: `b + offset`.
+    pub fn applied_to(&self, b: &State) -> State {
+        let mut out = *b;
+        for (o, d) in out.iter_mut().zip(&self.0) {
+            *o += d;
+        }
+        out
+    }
+
+    /// Whether the offset is zero (the reported state is the tracker's).
+    pub fn is_zero(&self) -> bool {
+        self.0.iter().all(|v| *v == 0.0)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -576,6 +650,58 @@ mod tests {
             ..fitted(0.0, 0.0)
         };
         assert_eq!(decide(&c, &none), Action::Gated);
+    }
+
+    #[test]
+    fn the_offset_follows_the_bias_blends_measure() {
+        let n = crate::model::N_STATE;
+        let mut obs = fitted(0.05, 0.03);
+        let mut b_fit = [0.0; crate::model::N_STATE];
+        for (i, v) in b_fit.iter_mut().enumerate() {
+            *v = i as f64 + 1.0;
+        }
+        obs.tracked[0] = 0.5;
+        obs.outcome = Outcome::Fitted {
+            fitted: b_fit,
+            disagreement: 0.05,
+            fit_nme: 0.03,
+        };
+        let half = CorrectionConfig {
+            offset_gain: 0.5,
+            ..CorrectionConfig::default()
+        };
+        let mut o = Offset::default();
+        assert!(o.is_zero());
+        o.update(&half, &obs, Action::Blend);
+        // Half of the bias b_fit − b: (1 − 0.5) / 2 for rx, (i + 1) / 2 for the others
+        // moved; the eyeball yaws (not shown by the landmarks) stay 0.
+        assert_eq!(o.0[0], 0.25);
+        assert_eq!(o.0[1], 1.0);
+        assert_eq!(o.0[N_POSE + 6], (N_POSE + 7) as f64 / 2.0);
+        assert_eq!(o.0[N_POSE + 7], 0.0);
+        assert_eq!(o.0[n - 1], 0.0);
+        // Again with the same bias: halfway from 0.5·bias to the bias.
+        o.update(&half, &obs, Action::Blend);
+        assert_eq!(o.0[1], 1.5);
+        // A check that agreed: halfway back to 0.
+        o.update(&half, &obs, Action::Agreed);
+        assert_eq!(o.0[1], 0.75);
+        // Gated and lost checks leave it alone.
+        let before = o;
+        o.update(&half, &obs, Action::Gated);
+        o.update(&half, &obs, Action::Lost);
+        assert_eq!(o, before);
+        // Gain 1 (the default): the last bias.
+        o.update(&CorrectionConfig::default(), &obs, Action::Blend);
+        assert_eq!(o.0[1], 2.0);
+        assert_eq!(o.0[0], 0.5);
+        let b = [1.0; crate::model::N_STATE];
+        let out = o.applied_to(&b);
+        assert_eq!(out[0], 1.5);
+        assert_eq!(out[n - 1], 1.0);
+        // A reset moved the tracker itself: the offset goes back to 0.
+        o.update(&CorrectionConfig::default(), &obs, Action::Reset);
+        assert!(o.is_zero());
     }
 
     #[test]
@@ -625,6 +751,14 @@ mod tests {
             },
             CorrectionConfig {
                 max_fit_nme: f64::NAN,
+                ..ok.clone()
+            },
+            CorrectionConfig {
+                offset_gain: 1.5,
+                ..ok.clone()
+            },
+            CorrectionConfig {
+                offset_gain: f64::NAN,
                 ..ok.clone()
             },
             CorrectionConfig {

@@ -288,7 +288,7 @@ impl ReferenceUpdate {
                     run_id: self.run_id,
                     seq,
                     track: u64::from(epoch),
-                    b: outcome.state,
+                    b: outcome.tracker_state,
                     shape_units,
                     camera: [c.focal, c.cx, c.cy],
                     sent_ns: crate::pipeline::messages::monotonic_ns(),
@@ -299,7 +299,7 @@ impl ReferenceUpdate {
         // Its answer may have come already (sent again after this process's restart): it
         // must be the answer for this very state, which a replay closes bit for bit.
         if let Some(obs) = self.early.remove(&seq).filter(|_| check.is_some()) {
-            if obs.tracked != outcome.state {
+            if obs.tracked != outcome.tracker_state {
                 return Err(StageError::Protocol(format!(
                     "the landmarks' answer for frame {seq}, which came before its check was \
                      asked for again, was made for another tracked state"
