@@ -72,18 +72,8 @@ enum Cmd {
         /// Stop after this many frames.
         #[arg(long)]
         max_frames: Option<usize>,
-        /// Drift correction (off by default; docs/correction.md has what it costs and
-        /// what it gains on the public clips): check every Nth tracked frame against 68
-        /// landmarks (dlib's shape predictor) and correct the track; 0 = off.
-        #[arg(long, default_value_t = 0)]
-        correct_every: u32,
-        /// Drift correction: the check of frame n is applied when frame n + K starts (>= 1).
-        #[arg(long, default_value_t = facetrack::track::correct::CorrectionConfig::default().delay)]
-        correct_delay: u32,
-        /// Drift correction: how far each check moves the output offset toward the bias
-        /// it measured, in [0, 1] (0: no offset, the reported state is the tracker's).
-        #[arg(long, default_value_t = facetrack::track::correct::CorrectionConfig::default().offset_gain)]
-        correct_offset_gain: f64,
+        #[command(flatten)]
+        correct: CorrectArgs,
     },
     /// Track every video of a manifest (a file, one video per line, or a folder) into
     /// OUT/NAME/, atomically; rerun to do only the unfinished. Writes OUT/batch.json.
@@ -288,6 +278,41 @@ enum Cmd {
     },
 }
 
+/// The drift correction of `track`, `batch` and `worker` (docs/correction.md): on by
+/// default, with the defaults of the default graph's `landmarks` stage, so that `track`
+/// and `facetrack run pipeline.ron` give the same states.
+#[derive(clap::Args, Debug)]
+struct CorrectArgs {
+    /// Drift correction: check every Nth tracked frame against 68 landmarks (dlib's shape
+    /// predictor) and correct the track; 0 = off (the paper's tracker).
+    #[arg(long, default_value_t = facetrack::track::correct::CorrectionConfig::default().every)]
+    correct_every: u32,
+    /// Drift correction: the check of frame n is applied when frame n + K starts (>= 1).
+    #[arg(long, default_value_t = facetrack::track::correct::CorrectionConfig::default().delay)]
+    correct_delay: u32,
+    /// Drift correction: how far each check moves the output offset toward the bias a
+    /// blend measured, in [0, 1] (0: no offset, the reported state is the tracker's).
+    #[arg(long, default_value_t = facetrack::track::correct::CorrectionConfig::default().offset_gain)]
+    correct_offset_gain: f64,
+}
+
+impl CorrectArgs {
+    /// The correction asked for (`None`: off), checked.
+    fn config(&self) -> anyhow::Result<Option<facetrack::track::correct::CorrectionConfig>> {
+        let correction =
+            (self.correct_every > 0).then(|| facetrack::track::correct::CorrectionConfig {
+                every: self.correct_every,
+                delay: self.correct_delay,
+                offset_gain: self.correct_offset_gain,
+                ..Default::default()
+            });
+        if let Some(c) = &correction {
+            c.validate()?;
+        }
+        Ok(correction)
+    }
+}
+
 /// How `batch` and `worker` track each video.
 #[derive(clap::Args, Debug)]
 struct BatchTrackArgs {
@@ -313,26 +338,29 @@ struct BatchTrackArgs {
     /// Stop each video after this many frames.
     #[arg(long)]
     max_frames: Option<usize>,
+    #[command(flatten)]
+    correct: CorrectArgs,
 }
 
 impl BatchTrackArgs {
-    fn settings(self) -> app::batch::VideoSettings {
+    fn settings(self) -> anyhow::Result<app::batch::VideoSettings> {
         let mut config = TrackerConfig::default();
         if self.raw {
             config.normalisation = Normalisation::Raw;
         }
-        app::batch::VideoSettings {
+        Ok(app::batch::VideoSettings {
             init: app::initialise::InitSource::parse(&self.init),
             model: self.model,
             config,
             session: app::session::SessionOptions {
                 reacquire: !self.no_reacquire,
+                correction: self.correct.config()?,
                 ..Default::default()
             },
             jsonl: self.jsonl,
             max_frames: self.max_frames,
             graph: self.graph,
-        }
+        })
     }
 }
 
@@ -496,6 +524,7 @@ fn run_eval_dataset(d: EvalDataset) -> anyhow::Result<()> {
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.cmd {
         Cmd::Track {
+            correct,
             input,
             init,
             out,
@@ -508,20 +537,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             no_reacquire,
             gt,
             jsonl,
-            correct_every,
-            correct_delay,
-            correct_offset_gain,
         } => {
-            let correction =
-                (correct_every > 0).then(|| facetrack::track::correct::CorrectionConfig {
-                    every: correct_every,
-                    delay: correct_delay,
-                    offset_gain: correct_offset_gain,
-                    ..Default::default()
-                });
-            if let Some(c) = &correction {
-                c.validate()?;
-            }
+            let correction = correct.config()?;
             let mut config = TrackerConfig::default();
             if raw {
                 config.normalisation = Normalisation::Raw;
@@ -584,7 +601,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 out: out.clone(),
                 jobs: jobs.unwrap_or_else(app::batch::default_jobs),
                 shard,
-                settings: track.settings(),
+                settings: track.settings()?,
             })?;
             print!("{}", app::batch::format_summary(&r));
             println!("wrote {}", app::batch::report_path(&out, shard).display());
@@ -622,7 +639,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 idle_exit: idle_exit.map(|v| secs("--idle-exit", v)).transpose()?,
                 ack_wait: secs("--ack-wait", ack_wait)?,
                 max_deliver,
-                settings: track.settings(),
+                settings: track.settings()?,
             })?;
             let count = |st| s.videos.iter().filter(|v| v.status == st).count();
             use app::batch::Status;

@@ -168,7 +168,7 @@ fn graph_check_and_dot() {
             .arg(top.join("pipeline.ron"))
             .arg("--check"),
     );
-    assert!(text.contains("valid (7 stages"), "{text}");
+    assert!(text.contains("valid (8 stages"), "{text}");
     let dot = run_ok(
         bin()
             .arg("graph")
@@ -184,6 +184,7 @@ fn graph_check_and_dot() {
         "mouth-cca",
         "reference-update",
         "sink",
+        "landmarks",
     ] {
         assert!(
             dot.contains(&format!("\"{stage}\" [label=")),

@@ -1,5 +1,5 @@
 //! Real video scored against the committed independent reference: `facetrack track` on
-//! `single_face.mp4` (72 frames, default settings) and `facetrack eval landmarks` against
+//! `single_face.mp4` (72 frames, default settings: the drift correction on) and `facetrack eval landmarks` against
 //! MediaPipe face mesh's points (`eval/ref/`, made by `tools/make-references`; see
 //! docs/evaluation-real.md), and the command's errors on bad input.
 
@@ -8,18 +8,17 @@ mod common;
 use common::{bin, root, run_err, run_ok, tmp};
 use facetrack::io::samples_dir;
 
-/// NME against MediaPipe that `track --init auto` gave on single_face.mp4, percent: 8.76
-/// with the eye-based b0 (the paper's tracker), 5.93 with the landmark-fitted
-/// initialisation (default, no drift correction).
-pub const MEASURED_NME_PCT: f64 = 5.93;
+/// NME against MediaPipe that `track` with its defaults gave on single_face.mp4, percent:
+/// the landmark-fitted initialisation and the drift correction (checks every 5 frames,
+/// delay 3, output offset; docs/correction.md). Without the correction
+/// ([`MEASURED_UNCORRECTED_NME_PCT`]) 5.93; with the eye-based b0 of the paper 8.76.
+pub const MEASURED_NME_PCT: f64 = 4.73;
 /// The bound asserted: today's number with a margin for decoder and libm differences
 /// (the issue's target is 4.5 %).
-pub const NME_BOUND_PCT: f64 = 6.5;
-/// NME against MediaPipe of `track --correct-every 5` (delay 2, output offset gain 1) on
-/// single_face.mp4, percent (docs/correction.md).
-pub const MEASURED_CORRECTED_NME_PCT: f64 = 4.68;
-/// The bound asserted for it, with the same margin as [`NME_BOUND_PCT`].
-pub const CORRECTED_NME_BOUND_PCT: f64 = 5.2;
+pub const NME_BOUND_PCT: f64 = 5.2;
+/// NME against MediaPipe of `track --correct-every 0` (the landmark initialisation, no
+/// drift correction) on single_face.mp4, percent.
+pub const MEASURED_UNCORRECTED_NME_PCT: f64 = 5.93;
 /// The model floor against the same reference, measured with the same command (`--floor`):
 /// no tracker can be far below it, so a score under 90 % of it means the scorer is broken.
 pub const FLOOR_NME_PCT: f64 = 3.56;
@@ -82,31 +81,22 @@ fn single_face_against_mediapipe() {
 }
 
 /// The drift correction's output offset removes most of what the mouth SFI gets wrong on
-/// the smile: with checks every 5 frames the NME is at least 0.8 points below the paper
-/// tracker's in the same run, with nothing lost.
+/// the smile: with its defaults (checks every 5 frames) the NME is at least 0.8 points
+/// below the same tracker's without it, in the same run.
 #[test]
 fn the_drift_correction_lowers_the_nme_on_single_face() {
-    let (_, plain) = track_and_score("evlm-plain", &[]);
-    let (_, corrected) = track_and_score("evlm-corrected", &["--correct-every", "5"]);
+    let (_, plain) = track_and_score("evlm-plain", &["--correct-every", "0"]);
+    let (_, corrected) = track_and_score("evlm-corrected", &[]);
     let (p, c) = (
         number(&plain, "nme_mean_pct"),
         number(&corrected, "nme_mean_pct"),
     );
     println!(
-        "NME {p:.2} % without, {c:.2} % with the correction (measured {MEASURED_NME_PCT} / \
-         {MEASURED_CORRECTED_NME_PCT} %)"
-    );
-    assert!(
-        c <= CORRECTED_NME_BOUND_PCT,
-        "NME {c:.2} % > {CORRECTED_NME_BOUND_PCT} %"
+        "NME {p:.2} % without, {c:.2} % with the correction (measured \
+         {MEASURED_UNCORRECTED_NME_PCT} / {MEASURED_NME_PCT} %)"
     );
     assert!(c <= p - 0.8, "corrected {c:.2} % is not 0.8 below {p:.2} %");
-    assert!(
-        c >= 0.9 * FLOOR_NME_PCT,
-        "NME {c:.2} % below the model floor"
-    );
-    assert_eq!(corrected["lost_with_face"], 0, "{corrected}");
-    assert_eq!(corrected["reacquisitions"], 0, "{corrected}");
+    assert_eq!(plain["lost_with_face"], 0, "{plain}");
 }
 
 #[test]

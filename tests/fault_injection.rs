@@ -1,4 +1,4 @@
-//! Faults injected into live seven-process runs (`facetrack run pipeline.ron`, every
+//! Faults injected into live seven-process runs (`facetrack run pipelines/paper.ron`, every
 //! stage `restart: (policy: OnFailure, ..)`), on a synthetic `talk` clip with an init
 //! file:
 //!
@@ -37,7 +37,7 @@ fn clip() -> &'static Clip {
     C.get_or_init(|| {
         let r = common::talk_reference(FRAMES, "fault-clip");
         let out = tmp("fault-uninterrupted");
-        run_ok(&mut common::run_cmd("pipeline.ron", &r, &out));
+        run_ok(&mut common::run_cmd("pipelines/paper.ron", &r, &out));
         Clip {
             uninterrupted: read_states(&out.join("states.csv")).unwrap(),
             r,
@@ -82,11 +82,13 @@ fn kill_mid_run(
     (status, stderr, at)
 }
 
-/// `pipeline.ron` with `from` replaced by `to` in `stage`'s entry (written to `dir`).
+/// `pipelines/paper.ron` with `from` replaced by `to` in `stage`'s entry (written to `dir`).
 fn graph_with(dir: &Path, stage: &str, from: &str, to: &str) -> PathBuf {
-    let text = std::fs::read_to_string(root().join("pipeline.ron")).unwrap();
+    let text = std::fs::read_to_string(root().join("pipelines/paper.ron")).unwrap();
     let entry = format!("name: \"{stage}\",");
-    let at = text.find(&entry).expect("the stage is in pipeline.ron");
+    let at = text
+        .find(&entry)
+        .expect("the stage is in pipelines/paper.ron");
     let (head, tail) = text.split_at(at);
     let i = tail.find(from).expect("the stage's entry has it");
     let changed = format!("{head}{}{to}{}", &tail[..i], &tail[i + from.len()..]);
@@ -141,14 +143,14 @@ fn uninterrupted_run_matches_the_library() {
 #[test]
 fn every_stage_kind_survives_sigkill() {
     // The default graph has one stage of each of the seven kinds.
-    let graph = facetrack::graph::load(&root().join("pipeline.ron")).unwrap();
+    let graph = facetrack::graph::load(&root().join("pipelines/paper.ron")).unwrap();
     let stages: Vec<&str> = graph.stages.iter().map(|s| s.name.as_str()).collect();
     assert_eq!(stages.len(), 7);
     for stage in stages {
         let d = tmp(&format!("fault-{stage}"));
         let out = d.join("out");
         let prof = d.join("profile");
-        let mut cmd = run(&root().join("pipeline.ron"), &out, Some(&prof));
+        let mut cmd = run(&root().join("pipelines/paper.ron"), &out, Some(&prof));
         let t = Instant::now();
         let (status, stderr, at) = kill_mid_run(&mut cmd, &out, stage);
         let took = t.elapsed();
@@ -252,7 +254,7 @@ fn a_stage_that_always_crashes_spends_its_budget() {
         std::os::unix::fs::PermissionsExt::from_mode(0o755),
     )
     .unwrap();
-    let text = std::fs::read_to_string(root().join("pipeline.ron")).unwrap();
+    let text = std::fs::read_to_string(root().join("pipelines/paper.ron")).unwrap();
     let stage = format!(
         "(name: \"crasher\", exec: \"{}\", ports: [(name: \"final\", direction: In, \
          message: FinalState)], restart: (policy: OnFailure, max_restarts: 2, \

@@ -1,11 +1,12 @@
-//! The drift correction in the pipeline: `pipelines/landmarks.ron` (the seven stages and a
+//! The drift correction in the pipeline: the default `pipeline.ron` (the seven stages and a
 //! `landmarks` stage, on the stage runtime) on the real clip `single_face.mp4`, initialised
-//! automatically, gives the states of `facetrack track --correct-every 5 --correct-delay
-//! 3` (the library's worker thread) — between processes and in one process — and they
-//! differ from the paper's tracker's (the checks act). A SIGKILLed landmarks process is
-//! restarted and the run ends with every frame; a SIGKILLed reference-update takes its
-//! outstanding checks over from its checkpoint and the states stay the library's; a
-//! missing landmark model is one error naming the file and the package.
+//! automatically, gives the states of `facetrack track` with its defaults (the correction
+//! on: the library's worker thread) — between processes and in one process — and they
+//! differ from the paper's tracker's (`--correct-every 0`; the checks act). A SIGKILLed
+//! landmarks process is restarted and the run ends with every frame; a SIGKILLed
+//! reference-update takes its outstanding checks over from its checkpoint and the states
+//! stay the library's; a missing landmark model is one error naming the file and the
+//! package.
 
 mod common;
 
@@ -25,8 +26,8 @@ fn track(out: &Path, correct: bool) -> Vec<StateRow> {
         .arg(clip())
         .arg("--out")
         .arg(out);
-    if correct {
-        c.args(["--correct-every", "5", "--correct-delay", "3"]);
+    if !correct {
+        c.args(["--correct-every", "0"]);
     }
     run_ok(&mut c);
     read_states(&out.join("states.csv")).unwrap()
@@ -38,7 +39,7 @@ fn run_cmd(out: &Path, in_process: bool) -> std::process::Command {
     if in_process {
         c.arg("--in-process");
     }
-    c.arg(root().join("pipelines/landmarks.ron"))
+    c.arg(root().join("pipeline.ron"))
         .arg("--input")
         .arg(clip())
         .arg("--out")

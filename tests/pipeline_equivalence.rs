@@ -172,7 +172,7 @@ fn missing_init_file_is_one_clear_error_naming_stage_and_file() {
     assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
 }
 
-/// (c) of the equivalence: the default seven-process graph (`pipeline.ron`, one process
+/// (c) of the equivalence: the default seven-process graph (`pipelines/paper.ron`, one process
 /// per stage over iceoryx2) and the fused one give the library's states.
 fn check_multi_process(file: &str, tag: &str) {
     let r = reference();
@@ -215,7 +215,7 @@ fn vg_stage_count(file: &str) -> usize {
 
 #[test]
 fn seven_process_graph_matches_the_library() {
-    check_multi_process("pipeline.ron", "mp-seven");
+    check_multi_process("pipelines/paper.ron", "mp-seven");
 }
 
 #[test]
@@ -340,7 +340,7 @@ fn ctrl_c_stops_every_stage_and_leaves_no_shared_memory() {
         run,
         stderr: reader,
     } = start_run(
-        run_cmd("pipeline.ron", r, &out)
+        run_cmd("pipelines/paper.ron", r, &out)
             .args(["--set", "capture.pacing=realtime"])
             .stdout(std::process::Stdio::piped()),
     );
@@ -364,7 +364,7 @@ fn ctrl_c_stops_every_stage_and_leaves_no_shared_memory() {
 fn a_failing_stage_fails_the_run_naming_it_and_stops_the_others() {
     let r = reference();
     let out = tmp("fail");
-    let output = run_cmd("pipeline.ron", r, &out)
+    let output = run_cmd("pipelines/paper.ron", r, &out)
         .args(["--set", "reference-update.model=/nonexistent/candide3.wfm"])
         .output()
         .unwrap();
@@ -394,7 +394,7 @@ fn stages_that_load_a_saved_model_track_as_the_library() {
             .arg(&model),
     );
     let out = d.join("run");
-    let mut cmd = run_cmd("pipeline.ron", r, &out);
+    let mut cmd = run_cmd("pipelines/paper.ron", r, &out);
     for stage in ["pose-cca", "upper-face-cca", "mouth-cca"] {
         cmd.arg("--set")
             .arg(format!("{stage}.trained={}", model.display()));
@@ -405,7 +405,7 @@ fn stages_that_load_a_saved_model_track_as_the_library() {
     // The file is really read: a missing one is the stage's error.
     let missing = d.join("missing.ftmodel");
     let err = run_err(
-        run_cmd("pipeline.ron", r, &d.join("run2"))
+        run_cmd("pipelines/paper.ron", r, &d.join("run2"))
             .arg("--set")
             .arg(format!("mouth-cca.trained={}", missing.display())),
     );

@@ -33,7 +33,7 @@ fn a_killed_runs_stale_resources_are_removed_by_name_at_the_next_start() {
         run,
         stderr: reader,
     } = start_run(
-        run_cmd("pipeline.ron", r, &out)
+        run_cmd("pipelines/paper.ron", r, &out)
             .args(["--set", "capture.pacing=realtime"])
             .process_group(0)
             .stdout(std::process::Stdio::null()),
@@ -78,7 +78,7 @@ fn a_killed_runs_stale_resources_are_removed_by_name_at_the_next_start() {
 
     // The next run removes them, names them, and tracks as if nothing had happened.
     let out2 = tmp("after-kill");
-    let text = run_ok(&mut run_cmd("pipeline.ron", r, &out2));
+    let text = run_ok(&mut run_cmd("pipelines/paper.ron", r, &out2));
     let line = text
         .lines()
         .find(|l| l.contains("removed the stale resources of"))
@@ -119,14 +119,14 @@ fn two_runs_at_once_on_different_inputs_each_get_their_own_states() {
     let mut second = bin();
     second
         .arg("run")
-        .arg(root().join("pipeline.ron"))
+        .arg(root().join("pipelines/paper.ron"))
         .arg("--input")
         .arg(&video2)
         .arg("--init")
         .arg(&init2)
         .arg("--out")
         .arg(&out2);
-    let mut first = run_cmd("pipeline.ron", r, &out1);
+    let mut first = run_cmd("pipelines/paper.ron", r, &out1);
     let a = first.spawn().unwrap();
     let b = second.spawn().unwrap();
     let (a, b) = (a.wait_with_output().unwrap(), b.wait_with_output().unwrap());

@@ -30,7 +30,8 @@ fn clip(name: &str) -> PathBuf {
     p
 }
 
-/// `facetrack track --input CLIP --out OUT` (`--init auto`, the default).
+/// `facetrack track --input CLIP --out OUT --correct-every 0` (`--init auto`, the
+/// default): the paper's tracker, as the paper graphs run it.
 fn track(clip: &Path, out: &Path) -> Vec<StateRow> {
     run_ok(
         bin()
@@ -38,7 +39,8 @@ fn track(clip: &Path, out: &Path) -> Vec<StateRow> {
             .arg("--input")
             .arg(clip)
             .arg("--out")
-            .arg(out),
+            .arg(out)
+            .args(["--correct-every", "0"]),
     );
     read_states(&out.join("states.csv")).unwrap()
 }
@@ -128,7 +130,7 @@ fn graphs_match_track(name: &str, graphs: &[&str]) -> Vec<StateRow> {
 fn the_face_leaving_is_lost_in_every_graph_as_in_track() {
     let rows = graphs_match_track(
         "face_noface.mov",
-        &["pipeline.ron", "pipelines/in-process.ron"],
+        &["pipelines/paper.ron", "pipelines/in-process.ron"],
     );
     assert_eq!(count(&rows, Status::Lost), 97);
 }
@@ -137,7 +139,7 @@ fn the_face_leaving_is_lost_in_every_graph_as_in_track() {
 fn a_clip_without_a_face_on_frame_0_is_acquired_in_every_graph_as_in_track() {
     let rows = graphs_match_track(
         "noface_face.mov",
-        &["pipeline.ron", "pipelines/in-process.ron"],
+        &["pipelines/paper.ron", "pipelines/in-process.ron"],
     );
     assert_eq!(rows[0].status, Status::Lost);
     assert!(rows.iter().any(|r| r.status == Status::Init));
@@ -148,7 +150,7 @@ fn shot_cuts_are_followed_in_every_graph_as_in_track() {
     let rows = graphs_match_track(
         "Megamind.avi",
         &[
-            "pipeline.ron",
+            "pipelines/paper.ron",
             "pipelines/in-process.ron",
             "pipelines/fused.ron",
         ],
@@ -182,7 +184,7 @@ fn a_stage_killed_after_a_reacquisition_takes_over_exactly() {
         let out = d.join(format!("kill-{stage}"));
         let mut cmd = bin();
         cmd.arg("run")
-            .arg(root().join("pipeline.ron"))
+            .arg(root().join("pipelines/paper.ron"))
             .arg("--input")
             .arg(&input)
             .arg("--out")

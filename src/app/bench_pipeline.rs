@@ -6,7 +6,8 @@
 //!    ([`crate::pipeline::bench_ipc`], through the `ipc-bench` program built beside
 //!    `facetrack`). Per-hop = round trip / 2.
 //! 2. **Graphs** on one synthetic 720x576 sequence, decoded before the run (capture
-//!    `preload`, so decode is excluded; the sink's overlay off): the seven-process `pipeline.ron`, the fused
+//!    `preload`, so decode is excluded; the sink's overlay off): the seven-process
+//!    `pipelines/paper.ron`, the fused
 //!    `pipelines/fused.ron` between processes, and both in process. For each:
 //!    end-to-end latency (capture → sink, p50/p99), throughput (frames per second from the
 //!    first frame published to the last final state written), hops per frame.
@@ -394,21 +395,22 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
     let mut plain = Vec::new();
     let mut traced = Vec::new();
     let mut parked = Vec::new();
-    let spin0 = spin_zero_copy(&args.root.join("pipeline.ron"), &args.work)?;
-    let spin0_name = "pipeline.ron, spin_us 0";
+    let spin0 = spin_zero_copy(&args.root.join("pipelines/paper.ron"), &args.work)?;
+    let spin0_name = "pipelines/paper.ron, spin_us 0";
     let runs = [
-        ("pipeline.ron", false),
-        ("pipeline.ron", true),
+        ("pipelines/paper.ron", false),
+        ("pipelines/paper.ron", true),
         (spin0_name, true),
-        ("pipeline.ron", false),
-        ("pipeline.ron", true),
+        ("pipelines/paper.ron", false),
+        ("pipelines/paper.ron", true),
         (spin0_name, true),
-        ("pipeline.ron", false),
-        ("pipeline.ron", true),
+        ("pipelines/paper.ron", false),
+        ("pipelines/paper.ron", true),
         (spin0_name, true),
         ("pipelines/fused.ron", true),
-        // The drift correction's landmarks stage beside the seven (its checks' cost).
-        ("pipelines/landmarks.ron", true),
+        // The default graph: the drift correction's landmarks stage beside the seven (its
+        // checks' cost).
+        ("pipeline.ron", true),
     ];
     for (i, (graph, trace)) in runs.into_iter().enumerate() {
         let tag = graph.trim_end_matches(".ron").replace(['/', ',', ' '], "-");
@@ -435,8 +437,8 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
         }
         let row = ipc_row(graph, &r);
         match (graph, trace) {
-            ("pipeline.ron", false) => plain.push(row),
-            ("pipeline.ron", true) => traced.push(row),
+            ("pipelines/paper.ron", false) => plain.push(row),
+            ("pipelines/paper.ron", true) => traced.push(row),
             (g, _) if g == spin0_name => parked.push(row),
             _ => graphs.push(row),
         }

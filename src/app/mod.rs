@@ -249,7 +249,11 @@ pub fn track_video_with(
     let mut session =
         session::Session::new(&model, camera, opts.config.clone(), opts.session.clone());
     if opts.session.correction.is_some() {
-        let predictor = crate::landmarks::shared().map_err(|e| AppError::Other(e.to_string()))?;
+        let predictor = crate::landmarks::shared().map_err(|e| {
+            AppError::Other(format!(
+                "{e} (the drift correction needs it; --correct-every 0 tracks without it)"
+            ))
+        })?;
         session = session.with_landmarker(predictor);
     }
     let mut writer = StatesWriter::create(&states_path)?;

@@ -8,7 +8,9 @@ use crate::graph::{
     MessageType, Problem, Restart, StageSource, Transport, ValidGraph, ValidStage, Value,
 };
 
-const DEFAULT: &str = include_str!("../../pipeline.ron");
+/// The paper's seven-stage graph: the schema's tests run on it (the default `pipeline.ron`
+/// is it plus the landmarks stage, [`the_default_graph_is_the_paper_graph_and_the_landmarks_stage`]).
+const DEFAULT: &str = include_str!("../../pipelines/paper.ron");
 const IN_PROCESS: &str = include_str!("../../pipelines/in-process.ron");
 const FUSED: &str = include_str!("../../pipelines/fused.ron");
 const CUSTOM_SINK: &str = include_str!("../../pipelines/custom-sink.ron");
@@ -41,7 +43,7 @@ fn last_line_of(text: &str, needle: &str) -> usize {
 
 /// `DEFAULT` with `from` replaced once by `to` (which must change the text).
 fn edit(from: &str, to: &str) -> String {
-    assert!(DEFAULT.contains(from), "{from:?} not in pipeline.ron");
+    assert!(DEFAULT.contains(from), "{from:?} not in paper.ron");
     DEFAULT.replacen(from, to, 1)
 }
 
@@ -88,7 +90,7 @@ fn write_executable(path: &Path) {
 
 #[test]
 fn default_graph_parses() {
-    let g = parse(DEFAULT, "pipeline.ron").expect("valid");
+    let g = parse(DEFAULT, "paper.ron").expect("valid");
     assert_eq!(g.graph.transport, Transport::Ipc);
     let names: Vec<&str> = g.stages.iter().map(|s| s.name.as_str()).collect();
     assert_eq!(
@@ -126,8 +128,35 @@ fn default_graph_parses() {
 }
 
 #[test]
-fn shipped_graphs_validate() {
+fn the_default_graph_is_the_paper_graph_and_the_landmarks_stage() {
     let default = load(&root().join("pipeline.ron")).expect("pipeline.ron");
+    let paper = load(&root().join("pipelines/paper.ron")).expect("paper.ron");
+    let names = |g: &ValidGraph| g.stages.iter().map(|s| s.name.clone()).collect::<Vec<_>>();
+    let mut want = names(&paper);
+    want.insert(6, "landmarks".into());
+    assert_eq!(names(&default), want);
+    let landmarks = default.stage("landmarks").expect("the landmarks stage");
+    assert_eq!(landmarks.params.get("every"), Some(&Value::Int(5)));
+    assert_eq!(landmarks.params.get("delay"), Some(&Value::Int(3)));
+    // Every link of the paper graph, and the correction's three.
+    for l in &paper.links {
+        assert!(default.links.contains(l), "{l:?}");
+    }
+    assert_eq!(default.links.len(), paper.links.len() + 3);
+    assert_eq!(default.links_to("landmarks", "frames").count(), 1);
+    assert_eq!(default.links_to("landmarks", "checks").count(), 1);
+    assert_eq!(
+        default.links_to("reference-update", "observations").count(),
+        1
+    );
+    // The same correction as `facetrack track`'s defaults (the library's).
+    let c = crate::track::correct::CorrectionConfig::default();
+    assert_eq!((c.every, c.delay), (5, 3));
+}
+
+#[test]
+fn shipped_graphs_validate() {
+    let default = load(&root().join("pipelines/paper.ron")).expect("paper.ron");
     assert_eq!(default.graph.transport, Transport::Ipc);
     let in_process = load(&root().join("pipelines/in-process.ron")).expect("in-process.ron");
     assert_eq!(in_process.graph.transport, Transport::InProcess);
@@ -705,7 +734,7 @@ fn limit_override_below_what_the_graph_needs() {
 
 #[test]
 fn overrides_set_typed_values() {
-    let mut graph = parse_syntax(DEFAULT, "pipeline.ron").expect("syntax");
+    let mut graph = parse_syntax(DEFAULT, "paper.ron").expect("syntax");
     apply_override(&mut graph, "capture.input=other.mp4").expect("input");
     apply_override(&mut graph, "capture.pacing=\"realtime\"").expect("pacing");
     apply_override(&mut graph, "capture.width=640").expect("width");
@@ -751,7 +780,7 @@ fn override_supplies_a_missing_required_parameter() {
 }
 
 fn override_err(spec: &str) -> GraphError {
-    let mut graph = parse_syntax(DEFAULT, "pipeline.ron").expect("syntax");
+    let mut graph = parse_syntax(DEFAULT, "paper.ron").expect("syntax");
     let e = apply_override(&mut graph, spec).expect_err("expected an override error");
     assert!(e.to_string().starts_with(&format!("--set {spec}: ")), "{e}");
     e
@@ -824,7 +853,7 @@ fn override_on_an_exec_stage_infers_the_type() {
 
 #[test]
 fn limits_of_the_default_graph() {
-    let g = parse(DEFAULT, "pipeline.ron").expect("valid");
+    let g = parse(DEFAULT, "paper.ron").expect("valid");
     let l = &g.limits;
     let svc = |s: &str, p: &str| l.service(s, p).unwrap_or_else(|| panic!("{s}.{p}"));
     let frames = svc("capture", "frames");
@@ -867,7 +896,7 @@ fn limits_of_the_default_graph() {
 fn frame_slice_length_from_capture_size_and_overrides() {
     let g = parse_with_overrides(
         DEFAULT,
-        "pipeline.ron",
+        "paper.ron",
         &["capture.width=640", "capture.height=480"],
     )
     .expect("valid");
@@ -887,7 +916,7 @@ fn frame_slice_length_from_capture_size_and_overrides() {
 
 #[test]
 fn dot_has_every_stage_and_edge() {
-    for (file, text) in [("pipeline.ron", DEFAULT), ("fused.ron", FUSED)] {
+    for (file, text) in [("paper.ron", DEFAULT), ("fused.ron", FUSED)] {
         let g = parse(text, file).expect("valid");
         let dot = to_dot(&g);
         assert!(dot.starts_with("digraph facetrack {"), "{dot}");

@@ -118,7 +118,8 @@ pub struct CorrectionConfig {
     /// acquisition frame itself is not checked: the landmarks started it). 0: only on the
     /// residual trigger. Default 5.
     pub every: u32,
-    /// Apply the check of frame `n` at the start of frame `n + delay` (≥ 1). Default 2.
+    /// Apply the check of frame `n` at the start of frame `n + delay` (≥ 1). Default 3,
+    /// the pipeline's (whose landmarks stage then has two frame periods to answer).
     pub delay: u32,
     /// Also check a tracked frame whose pose residual is above this. Default none.
     pub on_residual: Option<f64>,
@@ -146,7 +147,7 @@ impl Default for CorrectionConfig {
     fn default() -> Self {
         Self {
             every: 5,
-            delay: 2,
+            delay: 3,
             on_residual: None,
             gain: 0.5,
             dead_band: 0.03,

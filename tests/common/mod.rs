@@ -20,7 +20,9 @@ pub fn tmp(name: &str) -> PathBuf {
     d
 }
 
-/// `facetrack track --input VIDEO --init INIT --out OUT`.
+/// `facetrack track --input VIDEO --init INIT --out OUT --correct-every 0`: the paper's
+/// tracker (without the drift correction, which `track` has by default), the library side
+/// of the paper graphs (`pipelines/paper.ron`, `in-process.ron`, `fused.ron`).
 pub fn track_cmd(video: &Path, init: &Path, out: &Path) -> Command {
     let mut c = bin();
     c.arg("track")
@@ -29,7 +31,8 @@ pub fn track_cmd(video: &Path, init: &Path, out: &Path) -> Command {
         .arg("--init")
         .arg(init)
         .arg("--out")
-        .arg(out);
+        .arg(out)
+        .args(["--correct-every", "0"]);
     c
 }
 
@@ -158,7 +161,7 @@ pub fn run_id_of(stderr_line: &str) -> Option<facetrack::pipeline::ipc::RunId> {
     rest.split(',').next()?.parse().ok()
 }
 
-/// Spawns `cmd` (a `facetrack run` of the seven-stage graph) with stderr piped and waits
+/// Spawns `cmd` (a `facetrack run` of the seven-stage `pipelines/paper.ron`) with stderr piped and waits
 /// until every stage is up: the capture, started last, has its node, and the run has
 /// its eight nodes (seven stages and the launcher).
 pub fn start_run(cmd: &mut Command) -> LiveRun {
