@@ -27,7 +27,9 @@
 //! [`Session::with_landmarker`]), the tracked frames the correction's schedule names are
 //! checked against 68 landmarks, and the check of frame `n` is applied when frame
 //! `n + delay` begins ([`crate::track::correct`]): a blend or a reset of the state, or the
-//! track judged lost (then the frame is searched as above).
+//! track judged lost (then the frame is searched as above). The state a frame reports
+//! ([`FrameOutcome::state`]) carries the correction's output offset; the tracker keeps its
+//! own ([`FrameOutcome::tracker_state`]).
 
 use serde::Serialize;
 

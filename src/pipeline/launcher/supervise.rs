@@ -1,0 +1,886 @@
+//! The supervision of a multi-process run (step 4 of [`super`]'s documentation): the
+//! stage processes started, watched, restarted and stopped, their output forwarded and
+//! their profiles gathered.
+
+use super::*;
+
+enum Event {
+    Ready(usize),
+    Profile(usize, Box<StageProfile>),
+    Stdout(usize, String),
+    Stderr(usize, String),
+}
+
+struct Running {
+    name: String,
+    child: Child,
+    status: Option<std::process::ExitStatus>,
+    last_error: String,
+    /// Since when the process has been seen stopped (SIGSTOP).
+    stopped_since: Option<Instant>,
+}
+
+/// Whether process `pid` is stopped (state `T` or `t` in /proc).
+fn is_stopped(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .ok()
+        .and_then(|s| {
+            let rest = &s[s.rfind(')')? + 1..];
+            rest.split_whitespace()
+                .next()
+                .map(|st| st == "T" || st == "t")
+        })
+        .unwrap_or(false)
+}
+
+/// Why stage `r` has stalled, if it has: busy on one message (its heartbeat in
+/// `run_dir`) or stopped for longer than `limit`.
+fn stalled(r: &mut Running, run_dir: Option<&Path>, limit: Duration) -> Option<String> {
+    if is_stopped(r.child.id()) {
+        let since = *r.stopped_since.get_or_insert_with(Instant::now);
+        if since.elapsed() > limit {
+            return Some(format!(
+                "stalled: stopped for {:.1} s (stall_ms {})",
+                since.elapsed().as_secs_f64(),
+                limit.as_millis()
+            ));
+        }
+    } else {
+        r.stopped_since = None;
+    }
+    let busy = run_dir.and_then(|d| recovery::Beat::busy_for(&recovery::beat_path(d, &r.name)))?;
+    (busy > limit).then(|| {
+        format!(
+            "stalled: busy on one message for {:.1} s (stall_ms {})",
+            busy.as_secs_f64(),
+            limit.as_millis()
+        )
+    })
+}
+
+fn reader<R: std::io::Read + Send + 'static>(
+    i: usize,
+    stream: R,
+    tx: Sender<Event>,
+    stdout: bool,
+) -> std::thread::JoinHandle<()> {
+    std::thread::spawn(move || {
+        for line in BufReader::new(stream).lines() {
+            let Ok(line) = line else { break };
+            let ev = if !stdout {
+                Event::Stderr(i, line)
+            } else if line == READY_LINE {
+                Event::Ready(i)
+            } else if let Some(json) = line.strip_prefix(PROFILE_PREFIX) {
+                match StageProfile::from_json_line(json) {
+                    Ok(p) => Event::Profile(i, Box::new(p)),
+                    Err(e) => Event::Stderr(i, format!("unreadable profile line: {e}")),
+                }
+            } else {
+                Event::Stdout(i, line)
+            };
+            if tx.send(ev).is_err() {
+                break;
+            }
+        }
+    })
+}
+
+/// The executable of stage `index`: the built-in kind's next to facetrack (or in
+/// `stage_dir`), this program for a kind it registered, or the graph's `exec` program.
+pub(super) fn stage_program(
+    graph: &ValidGraph,
+    index: usize,
+    stage_dir: &Path,
+) -> Result<PathBuf, LaunchError> {
+    let s = &graph.stages[index];
+    Ok(match &s.source {
+        // A kind the running program registered runs in this program itself
+        // (`process::serve_registered`).
+        StageSource::Kind(k) if !crate::graph::catalogue::is_builtin(k.name) => {
+            std::env::current_exe().map_err(|e| LaunchError::Spawn {
+                stage: s.name.clone(),
+                path: PathBuf::from("(this program)"),
+                source: e,
+            })?
+        }
+        StageSource::Kind(k) => {
+            let p = stage_executable(stage_dir, k.name);
+            if !p.is_file() {
+                return Err(LaunchError::MissingExecutable {
+                    stage: s.name.clone(),
+                    kind: k.name.strip_suffix("-fused").unwrap_or(k.name).to_string(),
+                    path: p,
+                });
+            }
+            p
+        }
+        StageSource::Exec(p) => p.clone(),
+    })
+}
+
+/// The command line of stage `name` (the [`crate::pipeline::process`] protocol).
+/// How a stage process is started again: its restart count, the run folder, and for
+/// the capture the frame to resume at.
+#[derive(Debug, Clone, Default)]
+struct Restarting {
+    run_dir: Option<PathBuf>,
+    restart: u32,
+    resume_frame: u64,
+}
+
+fn stage_command(
+    graph_path: &Path,
+    graph: &ValidGraph,
+    index: usize,
+    run: RunId,
+    opts: &LaunchOptions,
+    stage_dir: &Path,
+    restarting: &Restarting,
+) -> Result<Command, LaunchError> {
+    let s = &graph.stages[index];
+    let program = stage_program(graph, index, stage_dir)?;
+    let mut cmd = Command::new(&program);
+    cmd.arg("--graph")
+        .arg(graph_path)
+        .arg("--stage")
+        .arg(&s.name)
+        .arg("--run")
+        .arg(run.to_string());
+    for set in &opts.sets {
+        cmd.arg("--set").arg(set);
+    }
+    if opts.profile_dir.is_some() {
+        cmd.arg("--trace");
+    }
+    if matches!(s.source, StageSource::Exec(_)) {
+        for (k, v) in &s.params {
+            cmd.arg("--param").arg(format!("{k}={}", value_text(v)));
+        }
+        for p in s
+            .ports
+            .iter()
+            .filter(|p| p.direction == crate::graph::Direction::In)
+        {
+            for l in graph.links_to(&s.name, &p.name) {
+                let service = crate::pipeline::ipc::service_name(run, &l.from.stage, &l.from.port)?;
+                cmd.arg("--input").arg(format!("{}={service}", p.name));
+            }
+        }
+    }
+    if let Some(dir) = &restarting.run_dir {
+        cmd.env(recovery::RUN_DIR_ENV, dir);
+    }
+    if restarting.restart > 0 {
+        cmd.env(recovery::RESTART_ENV, restarting.restart.to_string())
+            .env(recovery::RESUME_ENV, restarting.resume_frame.to_string());
+    }
+    // The kinds this program registered: every stage process validates the same graph.
+    if let Some(kinds) = crate::graph::catalogue::export_registered() {
+        cmd.env(crate::graph::catalogue::KINDS_ENV, kinds);
+    }
+    cmd.env("FACETRACK_RUN_ID", run.to_string())
+        .env("FACETRACK_STAGE", &s.name)
+        .env("FACETRACK_GRAPH", graph_path)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    Ok(cmd)
+}
+
+fn value_text(v: &Value) -> String {
+    match v {
+        Value::Bool(b) => b.to_string(),
+        Value::Int(i) => i.to_string(),
+        Value::Float(x) => x.to_string(),
+        Value::String(s) => s.clone(),
+    }
+}
+
+/// Starts the stages, watches them (restarting those whose policy says so), and
+/// gathers the report.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn supervise(
+    graph_path: &Path,
+    graph: &ValidGraph,
+    opts: &LaunchOptions,
+    stage_dir: &Path,
+    run: RunId,
+    node: &IpcNode,
+    capture: usize,
+    sink: Option<usize>,
+    run_dir: &Option<PathBuf>,
+) -> Result<LaunchReport, LaunchError> {
+    let capture_name = graph.stages[capture].name.clone();
+    // Progress: the sink's republished final states (one of the external subscribers).
+    let progress: Option<Subscriber<FinalStateMsg>> = match sink {
+        Some(i) => {
+            let name = &graph.stages[i].name;
+            let cfg = service_config(graph, name, "final");
+            Some(node.subscriber::<FinalStateMsg>(name, "final", &cfg)?)
+        }
+        None => None,
+    };
+    let waiter = Waiter::new()?;
+    let _w1 = progress.as_ref().map(|p| waiter.watch(p)).transpose()?;
+    let _w2 = waiter.watch_shutdown(node)?;
+
+    let (tx, rx) = unbounded::<Event>();
+    let mut running: Vec<Option<Running>> = (0..graph.stages.len()).map(|_| None).collect();
+    let mut readers = Vec::new();
+    let t_start = Instant::now();
+    let spawn = |i: usize,
+                 restarting: &Restarting,
+                 running: &mut Vec<Option<Running>>,
+                 readers: &mut Vec<std::thread::JoinHandle<()>>|
+     -> Result<(), LaunchError> {
+        let s = &graph.stages[i];
+        let mut cmd = stage_command(graph_path, graph, i, run, opts, stage_dir, restarting)?;
+        let mut child = cmd.spawn().map_err(|source| LaunchError::Spawn {
+            stage: s.name.clone(),
+            path: PathBuf::from(cmd.get_program()),
+            source,
+        })?;
+        if let Some(out) = child.stdout.take() {
+            readers.push(reader(i, out, tx.clone(), true));
+        }
+        if let Some(err) = child.stderr.take() {
+            readers.push(reader(i, err, tx.clone(), false));
+        }
+        running[i] = Some(Running {
+            name: s.name.clone(),
+            child,
+            status: None,
+            last_error: String::new(),
+            stopped_since: None,
+        });
+        Ok(())
+    };
+    let first = Restarting {
+        run_dir: run_dir.clone(),
+        ..Restarting::default()
+    };
+
+    let mut state = LoopState {
+        profiles: HashMap::new(),
+        stdout_lines: Vec::new(),
+        ready: vec![false; graph.stages.len()],
+        failure: None,
+        verbose: opts.verbose,
+    };
+    let mut budget: Vec<Budget> = graph.stages.iter().map(|_| Budget::default()).collect();
+    let mut restarts: Vec<RestartRecord> = Vec::new();
+    let mut live = Progress::default();
+    // Restarts stage `i`, which just failed with `status`, if its policy allows; waits
+    // until the new process is ready, then raises the run's recovery event. Returns the
+    // error that ends the run otherwise.
+    let mut restart = |i: usize,
+                       status: String,
+                       running: &mut Vec<Option<Running>>,
+                       readers: &mut Vec<std::thread::JoinHandle<()>>,
+                       state: &mut LoopState,
+                       live: &mut Progress,
+                       restarts: &mut Vec<RestartRecord>|
+     -> Result<(), LaunchError> {
+        let policy = &graph.stages[i].restart;
+        let mut status = status;
+        loop {
+            // Its last words first.
+            std::thread::sleep(Duration::from_millis(50));
+            drain_events(&rx, running, state);
+            let (name, message) = running[i]
+                .as_ref()
+                .map(|r| (r.name.clone(), r.last_error.clone()))
+                .unwrap_or_default();
+            if !policy.restarts() {
+                return Err(LaunchError::StageFailed {
+                    stage: name,
+                    status,
+                    message,
+                });
+            }
+            let window = Duration::from_secs(policy.window_s);
+            let b = &mut budget[i];
+            b.times.retain(|t| t.elapsed() <= window);
+            if b.times.len() as u32 >= policy.max_restarts {
+                return Err(LaunchError::RestartBudget {
+                    stage: name,
+                    restarts: b.times.len() as u32,
+                    window_s: policy.window_s,
+                    status,
+                    message,
+                });
+            }
+            b.times.push(Instant::now());
+            b.total += 1;
+            let n = b.total;
+            if let Some(p) = &progress {
+                while let Ok(Some(m)) = p.receive() {
+                    live.add(&m, Instant::now());
+                }
+            }
+            let resume_frame = live.frames;
+            eprintln!(
+                "facetrack run: stage `{name}` failed ({status}){}; restart {} of {} within \
+                 {} s in {} ms, at frame {resume_frame}",
+                if message.is_empty() {
+                    String::new()
+                } else {
+                    format!(": {message}")
+                },
+                b.times.len(),
+                policy.max_restarts,
+                policy.window_s,
+                policy.backoff_ms
+            );
+            restarts.push(RestartRecord {
+                stage: name.clone(),
+                restart: n,
+                status: status.clone(),
+                last_error: message,
+                frame: resume_frame,
+                at_s: t_start.elapsed().as_secs_f64(),
+            });
+            std::thread::sleep(Duration::from_millis(policy.backoff_ms));
+            // The dead process's ports and shared memory go before its successor opens
+            // the same services.
+            match node.cleanup_dead_nodes() {
+                Ok(c) if c.removed > 0 => eprintln!(
+                    "facetrack run: removed the resources of {}",
+                    c.removed_names.join(", ")
+                ),
+                _ => {}
+            }
+            state.ready[i] = false;
+            let again = Restarting {
+                run_dir: run_dir.clone(),
+                restart: n,
+                resume_frame,
+            };
+            spawn(i, &again, running, readers)?;
+            match wait_ready(&rx, running, state, |j| j == i) {
+                Ok(()) => break,
+                Err(LaunchError::StageFailed { stage, .. }) if stage == graph.stages[i].name => {
+                    if let Some(st) = running[i].as_ref().and_then(|r| r.status) {
+                        status = st.to_string();
+                    }
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        node.request_recovery()?;
+        Ok(())
+    };
+
+    let mut idle_cpu = Vec::new();
+    let result = (|| -> Result<(), LaunchError> {
+        for i in (0..graph.stages.len()).filter(|&i| i != capture) {
+            spawn(i, &first, &mut running, &mut readers)?;
+        }
+        loop {
+            match wait_ready(&rx, &mut running, &mut state, |i| i != capture) {
+                Ok(()) => break,
+                Err(LaunchError::StageFailed { stage, .. }) => {
+                    let i = graph
+                        .stages
+                        .iter()
+                        .position(|s| s.name == stage)
+                        .unwrap_or(0);
+                    let status = running[i].as_ref().and_then(|r| r.status);
+                    match status {
+                        Some(st) => restart(
+                            i,
+                            st.to_string(),
+                            &mut running,
+                            &mut readers,
+                            &mut state,
+                            &mut live,
+                            &mut restarts,
+                        )?,
+                        None => {
+                            return Err(LaunchError::StageFailed {
+                                stage,
+                                status: "unknown".into(),
+                                message: String::new(),
+                            })
+                        }
+                    }
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        if let Some(d) = opts.idle_probe {
+            let before: Vec<Option<Duration>> = running
+                .iter()
+                .map(|r| r.as_ref().and_then(|r| cpu_of(r.child.id())))
+                .collect();
+            std::thread::sleep(d);
+            for (r, b) in running.iter().zip(before) {
+                if let (Some(r), Some(b)) = (r, b) {
+                    if let Some(a) = cpu_of(r.child.id()) {
+                        let pct = 100.0 * (a.saturating_sub(b)).as_secs_f64() / d.as_secs_f64();
+                        idle_cpu.push((r.name.clone(), pct));
+                    }
+                }
+            }
+        }
+        spawn(capture, &first, &mut running, &mut readers)?;
+        Ok(())
+    })();
+    let mut interrupted = None;
+    if let Err(e) = result {
+        state.failure.get_or_insert(e);
+    }
+
+    // The run: wait for every process to end.
+    let mut last_print = Instant::now();
+    let mut shutdown_at: Option<Instant> = None;
+    let is_tty = std::io::stderr().is_terminal();
+    if state.failure.is_some() {
+        let _ = node.request_shutdown();
+        shutdown_at = Some(Instant::now());
+    }
+    let mut ending = false;
+    loop {
+        // Once the run's shutdown has been seen the waiter reports it at once on every
+        // call: then just give the stages a moment to exit (no spinning).
+        let wake = if ending {
+            std::thread::sleep(Duration::from_millis(20));
+            Wake::Deadline
+        } else {
+            waiter.wait(Some(Duration::from_millis(250)))?
+        };
+        if matches!(wake, Wake::Shutdown(_)) {
+            ending = true;
+        }
+        if let Wake::Shutdown(reason) = wake {
+            if reason != ShutdownReason::Requested && interrupted.is_none() {
+                interrupted = Some(reason);
+                let _ = node.request_shutdown();
+                shutdown_at.get_or_insert_with(Instant::now);
+            }
+        }
+        if let Some(p) = &progress {
+            while let Ok(Some(m)) = p.receive() {
+                live.add(&m, Instant::now());
+            }
+        }
+        drain_events(&rx, &mut running, &mut state);
+        let mut all_done = true;
+        // Every stage that failed since the last look (each is handled in turn).
+        let mut failed: Vec<(usize, String)> = Vec::new();
+        for (i, r) in running.iter_mut().enumerate() {
+            let Some(r) = r.as_mut() else { continue };
+            if r.status.is_none() {
+                match r.child.try_wait() {
+                    Ok(Some(st)) => {
+                        r.status = Some(st);
+                        if !st.success() {
+                            failed.push((i, st.to_string()));
+                        }
+                    }
+                    Ok(None) => all_done = false,
+                    Err(_) => {}
+                }
+            }
+        }
+        // Stalls: a stage busy on one message, or stopped, past its `stall_ms` is
+        // killed and handled as a failure.
+        if failed.is_empty() && state.failure.is_none() && interrupted.is_none() && !ending {
+            for (i, r) in running.iter_mut().enumerate() {
+                let Some(r) = r.as_mut().filter(|r| r.status.is_none()) else {
+                    continue;
+                };
+                let limit = graph.stages[i].restart.stall_ms;
+                if limit == 0 {
+                    continue;
+                }
+                if let Some(why) = stalled(r, run_dir.as_deref(), Duration::from_millis(limit)) {
+                    let _ = r.child.kill();
+                    r.status = r.child.wait().ok();
+                    failed.push((i, why));
+                    break;
+                }
+            }
+        }
+        for (i, st) in failed {
+            // A stage died mid-run: restart it unless the run is ending anyway.
+            if state.failure.is_none() && interrupted.is_none() && !ending {
+                match restart(
+                    i,
+                    st,
+                    &mut running,
+                    &mut readers,
+                    &mut state,
+                    &mut live,
+                    &mut restarts,
+                ) {
+                    Ok(()) => all_done = false,
+                    Err(e) => state.failure = Some(e),
+                }
+            } else if state.failure.is_none() && interrupted.is_none() {
+                let r = running[i].as_ref();
+                state.failure = Some(LaunchError::StageFailed {
+                    stage: r.map(|r| r.name.clone()).unwrap_or_default(),
+                    status: st,
+                    message: r.map(|r| r.last_error.clone()).unwrap_or_default(),
+                });
+            }
+        }
+        if (state.failure.is_some() || interrupted.is_some()) && shutdown_at.is_none() {
+            let _ = node.request_shutdown();
+            shutdown_at = Some(Instant::now());
+        }
+        if let Some(t) = shutdown_at {
+            if t.elapsed() > Duration::from_secs(5) {
+                for r in running.iter_mut().flatten() {
+                    if r.status.is_none() {
+                        let _ = r.child.kill();
+                    }
+                }
+            }
+        }
+        if opts.verbose && is_tty && last_print.elapsed() > Duration::from_millis(500) {
+            eprint!("\r{}", live.line());
+            let _ = std::io::stderr().flush();
+            last_print = Instant::now();
+        }
+        if all_done {
+            break;
+        }
+    }
+    if opts.verbose && is_tty {
+        eprintln!();
+    }
+    let wall_s = t_start.elapsed().as_secs_f64();
+    drop(tx);
+    for h in readers {
+        let _ = h.join();
+    }
+    drain_events(&rx, &mut running, &mut state);
+    // A stage killed before its error line: report what is known.
+    if let Some(reason) = interrupted {
+        return Err(LaunchError::Interrupted(reason));
+    }
+    if let Some(e) = state.failure.take() {
+        return Err(e);
+    }
+
+    let mut stages = Vec::new();
+    for (i, _) in graph.stages.iter().enumerate() {
+        if let Some(p) = state.profiles.remove(&i) {
+            stages.push(p);
+        }
+    }
+    let frames_in = stages
+        .iter()
+        .find(|p| p.stage == capture_name)
+        .map(|p| p.frames)
+        .unwrap_or(0);
+    let frames_out = sink
+        .and_then(|i| stages.iter().find(|p| p.stage == graph.stages[i].name))
+        .map(|p| p.frames)
+        .unwrap_or(0);
+    let profile = RunProfile {
+        stages,
+        frames: frames_out,
+        wall_s,
+        transport: "Ipc".into(),
+        graph: graph.file.clone(),
+        restarts,
+    };
+    if let Some(dir) = &opts.profile_dir {
+        profile.write(dir)?;
+    }
+    if sink.is_some() && frames_in != frames_out {
+        return Err(LaunchError::Unaccounted {
+            frames_in,
+            frames_out,
+        });
+    }
+    Ok(LaunchReport {
+        run,
+        frames_in,
+        frames_out,
+        profile,
+        wall_s,
+        stdout_lines: state.stdout_lines,
+        idle_cpu,
+    })
+}
+
+/// The restarts of one stage: when (for the window) and how many in all.
+#[derive(Debug, Default)]
+struct Budget {
+    times: Vec<Instant>,
+    total: u32,
+}
+
+/// The live progress line, from the sink's final states: frames, frames per second, and
+/// per stage the p50 over the last [`Progress::WINDOW`] frames of the time from the
+/// previous stage's send stamp to its own (lineage), i.e. its service plus the hop in.
+#[derive(Debug, Default)]
+struct Progress {
+    frames: u64,
+    first: Option<Instant>,
+    last: Option<Instant>,
+    recent: std::collections::VecDeque<[u64; 5]>,
+}
+
+impl Progress {
+    const WINDOW: usize = 128;
+    const STAGES: [&'static str; 5] = ["pose", "upper", "mouth", "ref", "sink"];
+
+    fn add(&mut self, m: &FinalStateMsg, now: Instant) {
+        use crate::pipeline::messages::{LINEAGE_FINAL, LINEAGE_SEED, LINEAGE_SFI, LINEAGE_SINK};
+        // Frames come in order; one sent again after a restart is counted once. (The
+        // count is the next frame's number: a queue overflow cannot make it lag.)
+        if m.state.seq < self.frames {
+            return;
+        }
+        self.frames = m.state.seq + 1;
+        self.first.get_or_insert(now);
+        self.last = Some(now);
+        let l = &m.state.lineage;
+        let marks = [
+            l[LINEAGE_SEED],
+            l[LINEAGE_SFI],
+            l[LINEAGE_SFI + 1],
+            l[LINEAGE_SFI + 2],
+            l[LINEAGE_FINAL],
+            l[LINEAGE_SINK],
+        ];
+        if marks.iter().all(|&t| t > 0) {
+            let mut d = [0u64; 5];
+            for (i, v) in d.iter_mut().enumerate() {
+                *v = marks[i + 1].saturating_sub(marks[i]);
+            }
+            if self.recent.len() == Self::WINDOW {
+                self.recent.pop_front();
+            }
+            self.recent.push_back(d);
+        }
+    }
+
+    fn line(&self) -> String {
+        let fps = match (self.first, self.last) {
+            (Some(a), Some(b)) if b > a && self.frames > 1 => {
+                (self.frames - 1) as f64 / (b - a).as_secs_f64()
+            }
+            _ => 0.0,
+        };
+        let mut s = format!("frames {:>6}  {fps:>7.1} fps", self.frames);
+        if !self.recent.is_empty() {
+            s += "  p50 µs:";
+            for (i, name) in Self::STAGES.iter().enumerate() {
+                let mut v: Vec<u64> = self.recent.iter().map(|d| d[i]).collect();
+                v.sort_unstable();
+                s += &format!(" {name} {:.0}", v[v.len() / 2] as f64 / 1e3);
+            }
+        }
+        s
+    }
+}
+
+struct LoopState {
+    profiles: HashMap<usize, StageProfile>,
+    stdout_lines: Vec<(String, String)>,
+    ready: Vec<bool>,
+    failure: Option<LaunchError>,
+    verbose: bool,
+}
+
+fn handle(ev: Event, running: &mut [Option<Running>], st: &mut LoopState) {
+    let name = |i: usize, running: &[Option<Running>]| {
+        running[i]
+            .as_ref()
+            .map(|r| r.name.clone())
+            .unwrap_or_default()
+    };
+    match ev {
+        Event::Ready(i) => st.ready[i] = true,
+        Event::Profile(i, p) => {
+            st.profiles.insert(i, *p);
+        }
+        Event::Stdout(i, line) => {
+            let n = name(i, running);
+            if st.verbose {
+                println!("[{n}] {line}");
+            }
+            st.stdout_lines.push((n, line));
+        }
+        Event::Stderr(i, line) => {
+            let n = name(i, running);
+            if line.contains("No config file was loaded") || line.contains("Config::global_config")
+            {
+                return;
+            }
+            // The last line a stage wrote on stderr is the error shown if it fails; its
+            // `info: ` lines (e.g. dead nodes of other runs it removed) are not errors.
+            if !is_info(&line) {
+                if let Some(r) = running[i].as_mut() {
+                    r.last_error = line.clone();
+                }
+            }
+            eprintln!("[{n}] {line}");
+        }
+    }
+}
+
+/// Whether a stage's stderr line is informational (`info: …`), never shown as the
+/// stage's last error.
+fn is_info(line: &str) -> bool {
+    line.starts_with("info: ")
+}
+
+fn drain_events(rx: &Receiver<Event>, running: &mut [Option<Running>], st: &mut LoopState) {
+    while let Ok(ev) = rx.try_recv() {
+        handle(ev, running, st);
+    }
+}
+
+/// Waits until every stage `want(i)` printed `ready`; fails if one exits first.
+fn wait_ready(
+    rx: &Receiver<Event>,
+    running: &mut [Option<Running>],
+    st: &mut LoopState,
+    want: impl Fn(usize) -> bool,
+) -> Result<(), LaunchError> {
+    const TIMEOUT_S: u64 = 60;
+    let deadline = Instant::now() + Duration::from_secs(TIMEOUT_S);
+    loop {
+        if (0..running.len()).all(|i| !want(i) || running[i].is_none() || st.ready[i]) {
+            return Ok(());
+        }
+        match rx.recv_timeout(Duration::from_millis(100)) {
+            Ok(ev) => handle(ev, running, st),
+            Err(_) => {
+                let exited = running.iter_mut().enumerate().find_map(|(i, r)| {
+                    // Only processes not seen ending yet (a restarted stage's replaced one
+                    // is gone; an ended one was handled).
+                    let r = r.as_mut().filter(|r| r.status.is_none())?;
+                    let status = r.child.try_wait().ok().flatten()?;
+                    r.status = Some(status);
+                    Some((i, status))
+                });
+                if let Some((i, status)) = exited {
+                    // Collect its last words before reporting.
+                    std::thread::sleep(Duration::from_millis(100));
+                    while let Ok(ev) = rx.try_recv() {
+                        handle(ev, running, st);
+                    }
+                    let r = running[i].as_ref();
+                    return Err(LaunchError::StageFailed {
+                        stage: r.map(|r| r.name.clone()).unwrap_or_default(),
+                        status: status.to_string(),
+                        message: r.map(|r| r.last_error.clone()).unwrap_or_default(),
+                    });
+                }
+                if Instant::now() > deadline {
+                    let stage = (0..running.len())
+                        .find(|&i| want(i) && !st.ready[i])
+                        .and_then(|i| running[i].as_ref().map(|r| r.name.clone()))
+                        .unwrap_or_default();
+                    return Err(LaunchError::NotReady {
+                        stage,
+                        seconds: TIMEOUT_S,
+                    });
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::messages::{StateMsg, N_LINEAGE};
+
+    fn final_with(seq: u64, lineage: [u64; N_LINEAGE]) -> FinalStateMsg {
+        let mut state = StateMsg::new(1, seq, [0.0; crate::model::N_STATE]);
+        state.lineage = lineage;
+        FinalStateMsg {
+            state,
+            vertices: [[0.0; 2]; crate::model::N_VERTICES],
+        }
+    }
+
+    #[test]
+    fn a_stages_info_lines_never_become_its_last_error() {
+        let child = Command::new("true").spawn().unwrap();
+        let mut running = vec![Some(Running {
+            name: "patch-warp".into(),
+            child,
+            status: None,
+            last_error: String::new(),
+            stopped_since: None,
+        })];
+        let mut st = LoopState {
+            profiles: HashMap::new(),
+            stdout_lines: Vec::new(),
+            ready: vec![false],
+            failure: None,
+            verbose: false,
+        };
+        let last = |running: &[Option<Running>]| running[0].as_ref().unwrap().last_error.clone();
+        // A stage that removed another run's dead node, then was killed: no error to show.
+        let info = "info: removed the resources of 1 dead node(s): facetrack/314c/pose-cca";
+        handle(Event::Stderr(0, info.into()), &mut running, &mut st);
+        assert_eq!(last(&running), "");
+        // An error stays the last error when an info line follows it.
+        handle(
+            Event::Stderr(0, "error: bad frame".into()),
+            &mut running,
+            &mut st,
+        );
+        handle(Event::Stderr(0, info.into()), &mut running, &mut st);
+        assert_eq!(last(&running), "error: bad frame");
+        // Warnings and other lines (a custom stage's own words) do count.
+        handle(
+            Event::Stderr(0, "fatal: no camera".into()),
+            &mut running,
+            &mut st,
+        );
+        assert_eq!(last(&running), "fatal: no camera");
+        let _ = running[0].as_mut().unwrap().child.wait();
+    }
+
+    #[test]
+    fn progress_line_has_frames_fps_and_per_stage_medians() {
+        let mut p = Progress::default();
+        let t0 = Instant::now();
+        // Frame 0 (no lineage) counts as a frame but not in the medians.
+        p.add(&final_with(0, [0; N_LINEAGE]), t0);
+        for (k, extra) in [0u64, 1000, 2000].into_iter().enumerate() {
+            // seed 1 ms, then +400 µs (pose), +200 (upper), +300 (mouth), +100 (ref),
+            // +50 + extra (sink).
+            let base = 1_000_000 * (k as u64 + 1);
+            let l = [
+                base - 10_000,
+                base,
+                base + 400_000,
+                base + 600_000,
+                base + 900_000,
+                base + 1_000_000,
+                base + 1_050_000 + extra * 1000,
+                0,
+            ];
+            p.add(
+                &final_with(k as u64 + 1, l),
+                t0 + Duration::from_millis(10 * (k as u64 + 1)),
+            );
+        }
+        // A frame sent again after a restart is counted once.
+        p.add(
+            &final_with(3, [0; N_LINEAGE]),
+            t0 + Duration::from_millis(40),
+        );
+        let line = p.line();
+        // 3 frames after the first in 30 ms: 100 fps.
+        assert!(line.starts_with("frames      4    100.0 fps"), "{line}");
+        assert!(
+            line.ends_with("p50 µs: pose 400 upper 200 mouth 300 ref 100 sink 1050"),
+            "{line}"
+        );
+    }
+}
