@@ -286,6 +286,7 @@ impl ShapePredictor {
         let n = self.mean.len();
         let mut shape = self.mean.clone();
         let mut pixels: Vec<f32> = Vec::new();
+        let mut leaves: Vec<&[f32]> = Vec::new();
         for level in &self.cascades {
             let m = similarity(&self.mean, &shape);
             pixels.clear();
@@ -297,9 +298,19 @@ impl ShapePredictor {
                 let y = (bx.height() * uy as f64 + bx.top + 0.5).floor();
                 grey(frame, x, y)
             }));
-            for tree in &level.trees {
-                let leaf = tree.leaf(&pixels);
-                for (s, l) in shape.iter_mut().zip(&tree.leaves[leaf * n..(leaf + 1) * n]) {
+            // Every tree's leaf first (they depend on the pixels only), then their sum in
+            // tree order, the next leaves fetched ahead: the leaves (65 MB in all) come from
+            // memory, and one at a time the wait for each dominates (docs/landmarks.md).
+            leaves.clear();
+            leaves.extend(level.trees.iter().map(|t| {
+                let leaf = t.leaf(&pixels);
+                &t.leaves[leaf * n..(leaf + 1) * n]
+            }));
+            for (j, leaf) in leaves.iter().enumerate() {
+                if let Some(ahead) = leaves.get(j + PREFETCH_AHEAD) {
+                    prefetch_leaf(ahead);
+                }
+                for (s, l) in shape.iter_mut().zip(leaf.iter()) {
                     *s += *l;
                 }
             }
@@ -314,6 +325,26 @@ impl ShapePredictor {
             })
             .collect())
     }
+}
+
+/// How many trees ahead [`ShapePredictor::predict`] fetches a leaf (measured,
+/// docs/landmarks.md).
+const PREFETCH_AHEAD: usize = 4;
+
+/// Asks the CPU to bring `values` into its cache (a hint: no effect on any result).
+#[inline]
+fn prefetch_leaf(values: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    for line in values.chunks(16) {
+        // SAFETY: a prefetch reads nothing and cannot fault; the pointer is in bounds.
+        unsafe {
+            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+                line.as_ptr().cast(),
+            )
+        };
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = values;
 }
 
 impl Tree {
