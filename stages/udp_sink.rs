@@ -44,7 +44,7 @@ fn run() -> anyhow::Result<()> {
     let waiter = Waiter::new()?;
     let _w1 = waiter.watch(&finals)?;
     let _w2 = waiter.watch_shutdown(&stage.node)?;
-    stage.ready();
+    stage.ready()?;
 
     let run = stage.node.run_id().0;
     let (mut sent, mut gaps, mut expected) = (0u64, 0u64, None::<u64>);

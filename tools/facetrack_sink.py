@@ -47,8 +47,9 @@ linked from ``sink.final``. The launcher runs::
     python-sink --graph FILE --stage NAME --run RUNID --input final=SERVICE \\
                 [--param out=states.jsonl] [--param every=10] [--param wait=5]
 
-The sink prints ``ready`` (and flushes) once its subscriber and listeners exist; every
-other stdout line is the user's. Stand-alone, while a pipeline runs::
+The sink writes ``ready`` on its control channel (the file descriptor the launcher
+names in ``FACETRACK_CONTROL_FD``; on stdout when started by hand) once its subscriber
+and listeners exist; every stdout line is the user's. Stand-alone, while a pipeline runs::
 
     python3 facetrack_sink.py --run 00c0ffee12345678 [--service NAME] [--out F] [--every N]
 
@@ -371,6 +372,19 @@ class Sink:
             self.handle(sample)
 
 
+def say_ready():
+    """Tells the launcher that the sink's ports exist: ``ready`` on the control channel
+    (``FACETRACK_CONTROL_FD``, docs/pipeline.md), or on stdout when started by hand."""
+    fd = os.environ.get("FACETRACK_CONTROL_FD")
+    if fd is None:
+        print("ready", flush=True)
+        return
+    try:
+        os.write(int(fd), b"ready\n")
+    except (ValueError, OSError) as e:
+        raise Fail(f"FACETRACK_CONTROL_FD={fd!r}: cannot write the control channel: {e}") from None
+
+
 def run(a):
     iox2 = import_iceoryx2()
     iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
@@ -422,7 +436,7 @@ def run(a):
             raise Fail(f"cannot write out={a.out!r}: {e.strerror}") from None
 
     sink = Sink(a, out_file)
-    print("ready", flush=True)
+    say_ready()
     try:
         while True:
             fired, result = waitset.wait_and_process()

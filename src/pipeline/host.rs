@@ -223,7 +223,7 @@ pub(super) fn serve_ipc(
     }
     let _shutdown = w.watch_shutdown(ctx.node)?;
     let _recovery = w.watch_recovery(ctx.node)?;
-    ctx.ready();
+    ctx.ready()?;
     let dedupe = ctx.recovering_run();
     let mut waited = monotonic_ns();
     let mut ending = false;

@@ -8,7 +8,7 @@
 //! 3. Starts every stage but the capture ([`super::process`] protocol: built-in kinds run
 //!    the `facetrack-<kind>` executables next to this program, or in
 //!    `FACETRACK_STAGE_DIR`; `exec` stages the graph's program), and waits until each has
-//!    printed `ready`; then starts the capture, so that frame 0 reaches every stage.
+//!    written `ready` on its control channel ([`super::control`]); then starts the capture, so that frame 0 reaches every stage.
 //! 4. While the run goes, shows progress (frames, fps) from the sink's final states,
 //!    forwards every stage's output prefixed with its name, and watches the processes:
 //!    a stage that exits with an error, is killed, or stalls (busy on one message, or
@@ -36,9 +36,10 @@ use std::time::{Duration, Instant};
 use crossbeam_channel::{unbounded, Receiver, Sender};
 use thiserror::Error;
 
+use super::control;
 use super::ipc::{IpcError, IpcNode, RunId, ShutdownReason, Subscriber, Waiter, Wake};
 use super::messages::FinalStateMsg;
-use super::process::{service_config, PROFILE_PREFIX, READY_LINE};
+use super::process::service_config;
 use super::profile::{ProfileError, RestartRecord, RunProfile, StageProfile};
 use super::recovery;
 use crate::graph::{GraphError, StageSource, ValidGraph, Value};
@@ -113,12 +114,17 @@ pub enum LaunchError {
         message: String,
     },
     /// A stage did not become ready in time.
-    #[error("stage `{stage}` did not print `ready` within {seconds} s")]
+    #[error(
+        "stage `{stage}` did not write `ready` on its control channel (fd 3, \
+         FACETRACK_CONTROL_FD; docs/pipeline.md) within {seconds} s{hint}"
+    )]
     NotReady {
         /// The stage.
         stage: String,
         /// The timeout.
         seconds: u64,
+        /// What the stage did instead, if it is known (`ready` printed on stdout).
+        hint: String,
     },
     /// The user interrupted the run.
     #[error("interrupted ({0:?}); every stage was stopped")]

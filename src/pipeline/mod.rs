@@ -32,6 +32,7 @@
 //! compares them). Frame 0 trains every SFI and is written as the `init` row.
 
 pub mod bench_ipc;
+pub mod control;
 mod host;
 pub mod inprocess;
 pub mod ipc;

@@ -19,8 +19,9 @@
 //! `--set` are the run's overrides (every process validates the same graph); `--param`
 //! and `--input` spell out the stage's parameters and the iceoryx2 service of each linked
 //! input, so that an `exec` stage never has to read RON. A stage creates all its ports,
-//! then prints the line `ready` on stdout; at exit a built-in stage prints one line
-//! `profile {json}` ([`StageProfile`]). Every other stdout or stderr line is shown to the
+//! then writes the line `ready` on its control channel (file descriptor 3,
+//! `FACETRACK_CONTROL_FD`: [`super::control`]); at exit a built-in stage writes one line
+//! `profile {json}` ([`StageProfile`]) there. Every stdout or stderr line is shown to the
 //! user prefixed with the stage's name; the last stderr line not starting with `info: `
 //! is the error the launcher reports if the stage fails. The run ends when the capture
 //! has seen every frame come back on its `done` input and requests the run's shutdown
@@ -80,11 +81,6 @@ mod cca;
 mod patch_warp;
 mod reference_update;
 
-/// The line a stage prints on stdout once all its ports exist.
-pub const READY_LINE: &str = "ready";
-/// The prefix of the line with the stage's [`StageProfile`] (JSON), printed at exit.
-pub const PROFILE_PREFIX: &str = "profile ";
-
 /// Errors of a stage process.
 #[derive(Debug, Error)]
 pub enum ProcessError {
@@ -109,6 +105,9 @@ pub enum ProcessError {
     /// A restart file could not be read or written.
     #[error(transparent)]
     Recovery(#[from] RecoveryError),
+    /// The control channel to the launcher failed.
+    #[error(transparent)]
+    Control(#[from] super::control::ControlError),
     /// The run was interrupted (SIGINT / SIGTERM, or another stage failed) while this
     /// stage was waiting for `what`.
     #[error("interrupted ({reason:?}) while waiting for {what}")]
@@ -198,13 +197,13 @@ pub fn stage_main(kinds: &[&str]) -> ExitCode {
         }
     };
     match run_stage(&args, kinds) {
-        Ok(profile) => {
-            let line = serde_json::to_string(&profile).unwrap_or_default();
-            let mut out = std::io::stdout().lock();
-            let _ = writeln!(out, "{PROFILE_PREFIX}{line}");
-            let _ = out.flush();
-            ExitCode::SUCCESS
-        }
+        Ok(profile) => match super::control::send_profile(&profile) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("error: {e}");
+                ExitCode::FAILURE
+            }
+        },
         Err(ProcessError::Interrupted { reason, what }) => {
             eprintln!("stopped: interrupted ({reason:?}) while waiting for {what}");
             ExitCode::from(130)
@@ -383,11 +382,10 @@ impl CustomStage {
             .subscriber::<T>(&l.from.stage, &l.from.port, &cfg)?)
     }
 
-    /// Tells the launcher that every port exists.
-    pub fn ready(&self) {
-        let mut out = std::io::stdout().lock();
-        let _ = writeln!(out, "{READY_LINE}");
-        let _ = out.flush();
+    /// Tells the launcher that every port exists (on the control channel,
+    /// [`super::control`]).
+    pub fn ready(&self) -> Result<(), ProcessError> {
+        Ok(super::control::send_ready()?)
     }
 }
 
@@ -800,10 +798,8 @@ impl Ctx<'_> {
         c
     }
 
-    pub(super) fn ready(&self) {
-        let mut out = std::io::stdout().lock();
-        let _ = writeln!(out, "{READY_LINE}");
-        let _ = out.flush();
+    pub(super) fn ready(&self) -> Result<(), ProcessError> {
+        Ok(super::control::send_ready()?)
     }
 }
 

@@ -58,32 +58,38 @@ fn stalled(r: &mut Running, run_dir: Option<&Path>, limit: Duration) -> Option<S
     })
 }
 
+/// Forwards the lines of stage `i`'s stream `kind` as events.
 fn reader<R: std::io::Read + Send + 'static>(
     i: usize,
     stream: R,
     tx: Sender<Event>,
-    stdout: bool,
+    kind: Stream,
 ) -> std::thread::JoinHandle<()> {
     std::thread::spawn(move || {
         for line in BufReader::new(stream).lines() {
             let Ok(line) = line else { break };
-            let ev = if !stdout {
-                Event::Stderr(i, line)
-            } else if line == READY_LINE {
-                Event::Ready(i)
-            } else if let Some(json) = line.strip_prefix(PROFILE_PREFIX) {
-                match StageProfile::from_json_line(json) {
-                    Ok(p) => Event::Profile(i, Box::new(p)),
-                    Err(e) => Event::Stderr(i, format!("unreadable profile line: {e}")),
-                }
-            } else {
-                Event::Stdout(i, line)
+            let ev = match kind {
+                Stream::Stdout => Event::Stdout(i, line),
+                Stream::Stderr => Event::Stderr(i, line),
+                Stream::Control => match control::parse(&line) {
+                    Ok(control::ControlLine::Ready) => Event::Ready(i),
+                    Ok(control::ControlLine::Profile(p)) => Event::Profile(i, p),
+                    Err(e) => Event::Stderr(i, format!("control channel: {e}")),
+                },
             };
             if tx.send(ev).is_err() {
                 break;
             }
         }
     })
+}
+
+/// The three streams the launcher reads of every stage process.
+#[derive(Clone, Copy)]
+enum Stream {
+    Stdout,
+    Stderr,
+    Control,
 }
 
 /// The executable of stage `index`: the built-in kind's next to facetrack (or in
@@ -236,16 +242,19 @@ pub(super) fn supervise(
      -> Result<(), LaunchError> {
         let s = &graph.stages[i];
         let mut cmd = stage_command(graph_path, graph, i, run, opts, stage_dir, restarting)?;
-        let mut child = cmd.spawn().map_err(|source| LaunchError::Spawn {
+        let spawn_err = |cmd: &Command, source| LaunchError::Spawn {
             stage: s.name.clone(),
             path: PathBuf::from(cmd.get_program()),
             source,
-        })?;
+        };
+        let pipe = control::attach(&mut cmd).map_err(|e| spawn_err(&cmd, e))?;
+        let mut child = cmd.spawn().map_err(|e| spawn_err(&cmd, e))?;
+        readers.push(reader(i, pipe.started(), tx.clone(), Stream::Control));
         if let Some(out) = child.stdout.take() {
-            readers.push(reader(i, out, tx.clone(), true));
+            readers.push(reader(i, out, tx.clone(), Stream::Stdout));
         }
         if let Some(err) = child.stderr.take() {
-            readers.push(reader(i, err, tx.clone(), false));
+            readers.push(reader(i, err, tx.clone(), Stream::Stderr));
         }
         running[i] = Some(Running {
             name: s.name.clone(),
@@ -265,6 +274,7 @@ pub(super) fn supervise(
         profiles: HashMap::new(),
         stdout_lines: Vec::new(),
         ready: vec![false; graph.stages.len()],
+        ready_on_stdout: vec![false; graph.stages.len()],
         failure: None,
         verbose: opts.verbose,
     };
@@ -686,6 +696,9 @@ struct LoopState {
     profiles: HashMap<usize, StageProfile>,
     stdout_lines: Vec<(String, String)>,
     ready: Vec<bool>,
+    /// Stages that printed `ready` on stdout (not their control channel): the hint of
+    /// [`LaunchError::NotReady`].
+    ready_on_stdout: Vec<bool>,
     failure: Option<LaunchError>,
     verbose: bool,
 }
@@ -704,6 +717,9 @@ fn handle(ev: Event, running: &mut [Option<Running>], st: &mut LoopState) {
         }
         Event::Stdout(i, line) => {
             let n = name(i, running);
+            if line == control::READY_LINE {
+                st.ready_on_stdout[i] = true;
+            }
             if st.verbose {
                 println!("[{n}] {line}");
             }
@@ -739,7 +755,7 @@ fn drain_events(rx: &Receiver<Event>, running: &mut [Option<Running>], st: &mut 
     }
 }
 
-/// Waits until every stage `want(i)` printed `ready`; fails if one exits first.
+/// Waits until every stage `want(i)` said `ready`; fails if one exits first.
 fn wait_ready(
     rx: &Receiver<Event>,
     running: &mut [Option<Running>],
@@ -777,13 +793,21 @@ fn wait_ready(
                     });
                 }
                 if Instant::now() > deadline {
-                    let stage = (0..running.len())
-                        .find(|&i| want(i) && !st.ready[i])
+                    let late = (0..running.len()).find(|&i| want(i) && !st.ready[i]);
+                    let stage = late
                         .and_then(|i| running[i].as_ref().map(|r| r.name.clone()))
                         .unwrap_or_default();
+                    let hint = match late {
+                        Some(i) if st.ready_on_stdout[i] => "; it printed `ready` on stdout, \
+                            which is its own output: write it to the file descriptor \
+                            $FACETRACK_CONTROL_FD instead"
+                            .to_string(),
+                        _ => String::new(),
+                    };
                     return Err(LaunchError::NotReady {
                         stage,
                         seconds: TIMEOUT_S,
+                        hint,
                     });
                 }
             }
@@ -819,6 +843,7 @@ mod tests {
             profiles: HashMap::new(),
             stdout_lines: Vec::new(),
             ready: vec![false],
+            ready_on_stdout: vec![false],
             failure: None,
             verbose: false,
         };

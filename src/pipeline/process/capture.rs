@@ -125,7 +125,7 @@ pub(super) fn capture(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, Proc
     let _w1 = waiter.watch(&done)?;
     let _w2 = waiter.watch_shutdown(ctx.node)?;
     let _w3 = waiter.watch_recovery(ctx.node)?;
-    ctx.ready();
+    ctx.ready()?;
 
     let mut sent = cap.frames(); // the next frame's number
     let mut finished = sent; // frames whose final state came back

@@ -74,7 +74,7 @@ pub(super) fn cca(ctx: &Ctx<'_>, mut rec: Recorder, fused: bool) -> Result<Recor
     let _p1 = patches.as_ref().map(|p| w_patch.watch(p)).transpose()?;
     let _p2 = w_patch.watch_shutdown(ctx.node)?;
     let _p3 = w_patch.watch_recovery(ctx.node)?;
-    ctx.ready();
+    ctx.ready()?;
 
     let mut held = None;
     let config = ctx.config();

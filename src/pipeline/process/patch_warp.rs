@@ -31,7 +31,7 @@ pub(super) fn patch_warp(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, P
     }
     _watches.push(w_req.watch_shutdown(ctx.node)?);
     _watches.push(w_req.watch_recovery(ctx.node)?);
-    ctx.ready();
+    ctx.ready()?;
 
     let kept = ctx.kept_person()?;
     let Some((mut held, _)) = ctx.next(&frames, &w_frames, "frame 0")? else {

@@ -37,7 +37,7 @@ pub(super) fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recor
     let _s1 = w_state.watch(&states)?;
     let _s2 = w_state.watch_shutdown(ctx.node)?;
     let _s3 = w_state.watch_recovery(ctx.node)?;
-    ctx.ready();
+    ctx.ready()?;
 
     let config = ctx.config();
     let ckpt_path = ctx
