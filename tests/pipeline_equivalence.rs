@@ -114,6 +114,23 @@ fn cli_run_in_process_matches_the_library() {
         of("pose-cca")["service_us"]["p50"].as_f64().unwrap() > 0.0,
         "{report}"
     );
+    // Messages received, waits and each thread's CPU time are measured in process too:
+    // the capture gets every final state back on `done`; the sink every final state and
+    // every frame but frame 0 (which the runner hands to the stages itself).
+    assert_eq!(of("capture")["received"], FRAMES as u64, "{report}");
+    assert_eq!(of("sink")["received"], 2 * FRAMES as u64 - 1, "{report}");
+    for s in stages {
+        // The CCA stages wait for the capture's frames most of the time.
+        let name = s["stage"].as_str().unwrap();
+        if name.ends_with("-cca") {
+            assert!(
+                s["wait_us"]["p50"].as_f64().unwrap() > 1.0,
+                "{name}: {report}"
+            );
+        }
+        let cpu = s["cpu_pct"].as_f64().unwrap_or(-1.0);
+        assert!(cpu > 0.0 && cpu <= 100.5, "{name}: cpu {cpu}: {report}");
+    }
     // The sink's capture-to-sink latency, one per frame after frame 0.
     assert_eq!(
         report["end_to_end_us"]["count"],

@@ -454,12 +454,13 @@ pub(super) fn thread_body(
             for (_, rx) in &inputs {
                 sel.recv(rx);
             }
-            let op = sel.select();
+            let op = super::inprocess::metered_wait(|| sel.select());
             let i = op.index();
             let Ok(msg) = op.recv(&inputs[i].1) else {
                 inputs.swap_remove(i);
                 continue;
             };
+            super::inprocess::meter_received(true);
             let message = match &msg {
                 Msg::Frame(f) => Message::Frame(f),
                 Msg::State(s) => Message::State(s),

@@ -325,12 +325,14 @@ impl Inbox {
 
     /// The next message; `None` when every sender is gone.
     fn recv(&self) -> Option<Msg> {
-        self.rx.recv().ok()
+        metered(|| self.rx.recv().ok())
     }
 
     /// The next message if one is queued.
     fn try_recv(&self) -> Option<Msg> {
-        self.rx.try_recv().ok()
+        let m = self.rx.try_recv().ok();
+        meter_received(m.is_some());
+        m
     }
 
     /// Keeps frame `f`, dropping the oldest beyond `keep`.
@@ -392,16 +394,82 @@ fn recv_keeping_frames(
         let mut sel = crossbeam_channel::Select::new();
         let a = sel.recv(&primary.rx);
         let _b = sel.recv(&frames.rx);
-        let op = sel.select();
+        let op = metered_wait(|| sel.select());
         if op.index() == a {
-            return Ok(op.recv(&primary.rx).ok());
+            let m = op.recv(&primary.rx).ok();
+            meter_received(m.is_some());
+            return Ok(m);
         }
-        match op.recv(&frames.rx) {
+        let m = op.recv(&frames.rx);
+        meter_received(m.is_ok());
+        match m {
             Ok(Msg::Frame(f)) => frames.hold(f),
             Ok(other) => return Err(frames.protocol(format!("unexpected {other:?}"))),
             Err(_) => frames.ended = true,
         }
     }
+}
+
+/// What a stage thread has waited for and received on its inputs since its last
+/// recorded message ([`Stats::record`] takes it): the in-process counterpart of a stage
+/// process's waits on its WaitSet and its received messages. Each stage is one thread,
+/// so a thread-local is the stage's own.
+#[derive(Debug, Clone, Copy, Default)]
+struct InputMeter {
+    waited_ns: u64,
+    received: u64,
+}
+
+thread_local! {
+    static INPUT_METER: std::cell::Cell<InputMeter> =
+        const { std::cell::Cell::new(InputMeter { waited_ns: 0, received: 0 }) };
+}
+
+/// Runs the blocking `wait`, adding the time it took to this thread's waits.
+pub(super) fn metered_wait<T>(wait: impl FnOnce() -> T) -> T {
+    let t = monotonic_ns();
+    let r = wait();
+    let dt = monotonic_ns().saturating_sub(t);
+    INPUT_METER.with(|m| {
+        let mut v = m.get();
+        v.waited_ns = v.waited_ns.saturating_add(dt);
+        m.set(v);
+    });
+    r
+}
+
+/// Counts one message received by this thread, if `got`.
+pub(super) fn meter_received(got: bool) {
+    if got {
+        INPUT_METER.with(|m| {
+            let mut v = m.get();
+            v.received += 1;
+            m.set(v);
+        });
+    }
+}
+
+/// A blocking receive: its wait timed, its message counted.
+fn metered<T>(recv: impl FnOnce() -> Option<T>) -> Option<T> {
+    let m = metered_wait(recv);
+    meter_received(m.is_some());
+    m
+}
+
+/// What this thread's meter gathered since the last call, which clears it.
+fn take_meter() -> InputMeter {
+    INPUT_METER.with(|m| m.replace(InputMeter::default()))
+}
+
+/// This thread's CPU time, ns (`CLOCK_THREAD_CPUTIME_ID`).
+fn thread_cpu_ns() -> Option<u64> {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes the timespec it is given and nothing else.
+    let r = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    (r == 0).then(|| ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64)
 }
 
 /// What a stage thread measures: its [`Recorder`] (the metrics of a stage process, from
@@ -412,6 +480,8 @@ pub(super) struct Stats {
     pub(super) rec: Recorder,
     latencies: Vec<u64>,
     lost: u64,
+    /// The thread's CPU time when it ended.
+    cpu_ns: Option<u64>,
 }
 
 impl Stats {
@@ -425,14 +495,28 @@ impl Stats {
             })?,
             latencies: Vec::new(),
             lost: 0,
+            cpu_ns: None,
         })
     }
 
     /// One message handled, `label` (as between processes: `"frame"`, `"state"`, …) of
-    /// frame `seq`, from `start_ns` ([`monotonic_ns`]) to now. Waits are not timed in
-    /// process.
+    /// frame `seq`, from `start_ns` ([`monotonic_ns`]) to now; with it, the thread's
+    /// waits and received messages since the last one.
     pub(super) fn record(&mut self, label: &'static str, seq: u64, start_ns: u64) {
-        self.rec.record(label, seq, 0, start_ns, monotonic_ns());
+        self.record_span(label, seq, start_ns, monotonic_ns());
+    }
+
+    /// [`Stats::record`] of a service that ended at `end_ns`.
+    pub(super) fn record_span(
+        &mut self,
+        label: &'static str,
+        seq: u64,
+        start_ns: u64,
+        end_ns: u64,
+    ) {
+        let m = take_meter();
+        self.rec.count_received(m.received);
+        self.rec.record(label, seq, m.waited_ns, start_ns, end_ns);
     }
 }
 
@@ -926,7 +1010,14 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
         let st = Stats::new(&name, graph.stages[i].kind_name(), precision, trace)?;
         let h = std::thread::Builder::new()
             .name(name.clone())
-            .spawn(move || body(p, st))
+            .spawn(move || {
+                body(p, st).map(|mut st| {
+                    // What the thread received after its last recorded message.
+                    st.rec.count_received(take_meter().received);
+                    st.cpu_ns = thread_cpu_ns();
+                    st
+                })
+            })
             .map_err(|e| PipelineError::Stage {
                 stage: name.clone(),
                 source: StageError::Protocol(format!("cannot start its thread: {e}")),
@@ -978,8 +1069,8 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
         let Ok(st) = r else { continue };
         let s = &graph.stages[i];
         let mut p = st.rec.finish((track_s * 1e9) as u64);
-        // The process's CPU time, not the thread's.
-        p.cpu_ns = None;
+        // The thread's CPU time, not the process's.
+        p.cpu_ns = st.cpu_ns;
         let messages = if p.frames > 0 { p.frames } else { p.count };
         if i == capture_i {
             report.frames_in = messages;

@@ -46,7 +46,7 @@ pub(super) fn capture_body(mut cap: Capture, window: u64) -> Body {
             let Some(f) = f else {
                 break;
             };
-            st.rec.record("frame", f.header.seq, 0, t, decoded);
+            st.record_span("frame", f.header.seq, t, decoded);
             ports.send("frames", Msg::Frame(f))?;
             sent += 1;
         }
