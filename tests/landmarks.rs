@@ -233,6 +233,63 @@ fn a_truncated_or_damaged_model_names_the_offset() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// The binary copy of the parsed model (`landmarks::cache`): written by the first load,
+/// read by the next, the same predictions bit for bit; not used once the model file
+/// changed or the copy is damaged.
+#[test]
+fn the_cached_copy_predicts_the_same_and_is_dropped_when_stale() {
+    use facetrack::landmarks::cache::Loaded;
+    let Some(sp) = predictor() else { return };
+    let dir = std::env::temp_dir().join(format!("facetrack-lm-cache-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    // A model file of the test's own, so that it can be changed.
+    let model = dir.join("sp68.dat");
+    std::fs::copy(model_path(None), &model).unwrap();
+    let cache = dir.join("cache");
+    let load = || ShapePredictor::load_cached(&model, Some(&cache)).unwrap();
+    let (parsed, how) = load();
+    assert_eq!(how, Loaded::Parsed { copy_written: true });
+    let (copied, how) = load();
+    assert_eq!(how, Loaded::FromCopy);
+    assert_eq!(copied.size(), sp.size());
+    for row in fixture() {
+        let frame = self::load(&row.source, row.frame);
+        let view = frame.view().unwrap();
+        let a = parsed.predict(&view, &dlib_box(row.rect)).unwrap();
+        let b = copied.predict(&view, &dlib_box(row.rect)).unwrap();
+        let c = sp.predict(&view, &dlib_box(row.rect)).unwrap();
+        assert_eq!(a, b, "{} {}", row.source, row.frame);
+        assert_eq!(a, c, "{} {}", row.source, row.frame);
+    }
+    // A damaged copy: parsed again, and the copy written again.
+    let copy = std::fs::read_dir(&cache)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.extension().is_some_and(|e| e == "bin"))
+        .expect("one copy in the cache");
+    let mut bytes = std::fs::read(&copy).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 1;
+    std::fs::write(&copy, &bytes).unwrap();
+    assert_eq!(load().1, Loaded::Parsed { copy_written: true });
+    assert_eq!(load().1, Loaded::FromCopy);
+    // The model file changed (its modification time): parsed again.
+    let f = std::fs::File::options().write(true).open(&model).unwrap();
+    f.set_modified(std::time::SystemTime::UNIX_EPOCH + std::time::Duration::from_secs(1_000_000))
+        .unwrap();
+    drop(f);
+    assert_eq!(load().1, Loaded::Parsed { copy_written: true });
+    // No cache directory: parsed, nothing written.
+    assert_eq!(
+        ShapePredictor::load_cached(&model, None).unwrap().1,
+        Loaded::Parsed {
+            copy_written: false
+        }
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// How OpenCV's Haar box (facetrack's detector) and the model's own box around dlib's
 /// points relate to dlib's HOG box, on the fixture's frames; what one and two refinement
 /// rounds from the mapped Haar box gain (NME against dlib's points on the HOG box).

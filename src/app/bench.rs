@@ -171,22 +171,46 @@ pub fn run(model_path: Option<&std::path::Path>, runs: usize) -> Result<BenchRep
     ));
     // The 68-point landmarker (the drift correction's call): loading its model, and one
     // prediction in the box of the tracked face (the square around its projected mesh).
+    // Parsed from the .dat (no cache), and read from the cache's binary copy
+    // (`landmarks::cache`, written by the first load of a benchmark-own cache directory).
     let lm_path = crate::landmarks::model_path(None);
-    let load = || {
-        crate::landmarks::ShapePredictor::load(&lm_path).map_err(|e| AppError::Other(e.to_string()))
+    let cache_dir = std::env::temp_dir().join(format!("facetrack-bench-{}", std::process::id()));
+    let load = |cache: Option<&std::path::Path>| {
+        crate::landmarks::ShapePredictor::load_cached(&lm_path, cache)
+            .map_err(|e| AppError::Other(e.to_string()))
     };
-    let mut load_us = Vec::new();
+    let mut parse_us = Vec::new();
+    let mut copy_us = Vec::new();
     for _ in 0..3 {
         let s = Instant::now();
-        load()?;
-        load_us.push(s.elapsed().as_secs_f64() * 1e6);
+        load(None)?;
+        parse_us.push(s.elapsed().as_secs_f64() * 1e6);
     }
+    load(Some(&cache_dir))?;
+    for _ in 0..3 {
+        let s = Instant::now();
+        let (_, how) = load(Some(&cache_dir))?;
+        copy_us.push(s.elapsed().as_secs_f64() * 1e6);
+        if how != crate::landmarks::cache::Loaded::FromCopy {
+            let _ = std::fs::remove_dir_all(&cache_dir);
+            return Err(AppError::Other(format!(
+                "{}: the landmark model's copy was not used ({how:?})",
+                cache_dir.display()
+            )));
+        }
+    }
+    let _ = std::fs::remove_dir_all(&cache_dir);
     lines.push(line(
-        "load the 68-point landmark model (.dat)",
-        load_us,
+        "load the 68-point landmark model: parse the .dat",
+        parse_us,
         None,
     ));
-    let sp = load()?;
+    lines.push(line(
+        "load the 68-point landmark model: its cached copy",
+        copy_us,
+        None,
+    ));
+    let (sp, _) = load(None)?;
     let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
     for p in &pts {
         (x0, y0, x1, y1) = (x0.min(p[0]), y0.min(p[1]), x1.max(p[0]), y1.max(p[1]));

@@ -460,6 +460,20 @@ pub(super) mod write {
         }
         out
     }
+
+    /// Two landmarks at (0.25, 0.5) and (0.75, 0.5); one tree of depth 1 on pixels 0 and 1
+    /// (at the landmarks themselves): left (pixel 0 brighter by more than 10) moves both
+    /// points up by 0.1, right moves them down by 0.2.
+    pub fn tiny() -> Vec<u8> {
+        model(
+            &[0.25, 0.5, 0.75, 0.5],
+            &[(
+                vec![(0, 1, 10.0)],
+                vec![vec![0.0, -0.1, 0.0, -0.1], vec![0.0, 0.2, 0.0, 0.2]],
+            )],
+            &[(0, [0.0, 0.0]), (1, [0.0, 0.0])],
+        )
+    }
 }
 
 #[cfg(test)]
@@ -469,19 +483,7 @@ mod tests {
     use crate::frame::{Frame, PixelFormat};
     use crate::landmarks::LandmarkBox;
 
-    /// Two landmarks at (0.25, 0.5) and (0.75, 0.5); one tree of depth 1 on pixels 0 and 1
-    /// (at the landmarks themselves): left (pixel 0 brighter by more than 10) moves both
-    /// points up by 0.1, right moves them down by 0.2.
-    fn tiny() -> Vec<u8> {
-        write::model(
-            &[0.25, 0.5, 0.75, 0.5],
-            &[(
-                vec![(0, 1, 10.0)],
-                vec![vec![0.0, -0.1, 0.0, -0.1], vec![0.0, 0.2, 0.0, 0.2]],
-            )],
-            &[(0, [0.0, 0.0]), (1, [0.0, 0.0])],
-        )
-    }
+    use write::tiny;
 
     fn parse_err(bytes: &[u8]) -> String {
         match parse(bytes, Path::new("m.dat")) {

@@ -17,6 +17,7 @@
 //! `tests/landmarks.rs` against `tests/data/dlib_landmarks.csv`
 //! (written by `tools/dlib_reference.py`).
 
+pub mod cache;
 pub mod dat;
 
 use std::path::{Path, PathBuf};
@@ -195,14 +196,47 @@ pub struct ShapePredictor {
 }
 
 impl ShapePredictor {
-    /// Reads a dlib shape predictor file.
+    /// Reads a dlib shape predictor file, or the binary copy an earlier load of the same
+    /// unchanged file left in the cache directory ([`cache`]; the same numbers, ~0.15 s
+    /// sooner), writing that copy when there is none.
     pub fn load(path: impl AsRef<Path>) -> Result<Self, LandmarkError> {
-        let path = path.as_ref();
-        let bytes = std::fs::read(path).map_err(|source| LandmarkError::Missing {
+        Self::load_cached(path.as_ref(), cache::cache_dir().as_deref()).map(|(sp, _)| sp)
+    }
+
+    /// [`ShapePredictor::load`] with the cache directory `cache_dir` (`None`: no cache);
+    /// also says where the predictor came from.
+    pub fn load_cached(
+        path: &Path,
+        cache_dir: Option<&Path>,
+    ) -> Result<(Self, cache::Loaded), LandmarkError> {
+        let missing = |source| LandmarkError::Missing {
             path: path.to_path_buf(),
             source,
-        })?;
-        Self::from_bytes(&bytes, path)
+        };
+        // The identity of the file read, from the open file itself.
+        let mut file = std::fs::File::open(path).map_err(missing)?;
+        let meta = file.metadata().map_err(missing)?;
+        let src = cache::Source::of(&meta);
+        let copy = cache_dir.map(|d| cache::copy_path(d, path));
+        if let Some(c) = &copy {
+            if let Ok(sp) = cache::read(c, src) {
+                return Ok((sp, cache::Loaded::FromCopy));
+            }
+        }
+        let mut bytes = Vec::with_capacity(meta.len() as usize);
+        std::io::Read::read_to_end(&mut file, &mut bytes).map_err(missing)?;
+        let sp = Self::from_bytes(&bytes, path)?;
+        let mut loaded = cache::Loaded::Parsed {
+            copy_written: false,
+        };
+        if let Some(c) = &copy {
+            // A cache that cannot be written only costs the next load its time.
+            match cache::write(c, &sp, src) {
+                Ok(()) => loaded = cache::Loaded::Parsed { copy_written: true },
+                Err(e) => tracing::debug!("landmark model cache {}: {e}", c.display()),
+            }
+        }
+        Ok((sp, loaded))
     }
 
     /// Parses the bytes of a shape predictor file; `path` names it in errors.
