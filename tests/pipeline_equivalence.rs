@@ -131,6 +131,14 @@ fn cli_run_in_process_matches_the_library() {
         let cpu = s["cpu_pct"].as_f64().unwrap_or(-1.0);
         assert!(cpu > 0.0 && cpu <= 100.5, "{name}: cpu {cpu}: {report}");
     }
+    // The hop latency of every final state into the sink, named as between processes.
+    let links = report["links"].as_array().unwrap();
+    let into_sink = links
+        .iter()
+        .find(|l| l["link"] == "reference-update.final -> sink.final")
+        .unwrap_or_else(|| panic!("no link into the sink in {report}"));
+    assert_eq!(into_sink["count"], FRAMES as u64, "{report}");
+    assert!(into_sink["p50_us"].as_f64().unwrap() > 0.0, "{report}");
     // The sink's capture-to-sink latency, one per frame after frame 0.
     assert_eq!(
         report["end_to_end_us"]["count"],

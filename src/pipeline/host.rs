@@ -437,7 +437,13 @@ pub(super) fn thread_body(
                 handle(&ports, port, Message::Frame(f))?;
             }
         }
-        let mut inputs: Vec<(&'static str, crossbeam_channel::Receiver<Msg>)> = Vec::new();
+        // Each linked input: its port, its channel and the name of its link(s).
+        type Input = (
+            &'static str,
+            crossbeam_channel::Receiver<Msg>,
+            std::sync::Arc<str>,
+        );
+        let mut inputs: Vec<Input> = Vec::new();
         for p in spec.ports.iter().filter(|p| p.direction == Direction::In) {
             if matches!(p.message, MessageType::Patch | MessageType::RefUpdate) {
                 return Err(PipelineError::Stage {
@@ -446,12 +452,12 @@ pub(super) fn thread_body(
                 });
             }
             if let Some(rx) = ports.take_receiver(p.name) {
-                inputs.push((p.name, rx));
+                inputs.push((p.name, rx, ports.link_name(p.name)));
             }
         }
         while !inputs.is_empty() {
             let mut sel = crossbeam_channel::Select::new();
-            for (_, rx) in &inputs {
+            for (_, rx, _) in &inputs {
                 sel.recv(rx);
             }
             let op = super::inprocess::metered_wait(|| sel.select());
@@ -460,7 +466,7 @@ pub(super) fn thread_body(
                 inputs.swap_remove(i);
                 continue;
             };
-            super::inprocess::meter_received(true);
+            super::inprocess::meter_message(Some(&msg), &inputs[i].2);
             let message = match &msg {
                 Msg::Frame(f) => Message::Frame(f),
                 Msg::State(s) => Message::State(s),

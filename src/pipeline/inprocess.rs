@@ -222,6 +222,15 @@ pub(super) enum Msg {
 }
 
 impl Msg {
+    /// The lineage stamps of a state or final state (their last one is the send's).
+    fn lineage(&self) -> Option<&[u64; super::messages::N_LINEAGE]> {
+        match self {
+            Msg::State(s) => Some(&s.lineage),
+            Msg::Final(f) => Some(&f.state.lineage),
+            _ => None,
+        }
+    }
+
     fn sfi(&self) -> Option<usize> {
         match self {
             Msg::Patch(p) => Some(p.header.sfi as usize),
@@ -244,6 +253,9 @@ pub(super) struct Ports {
     pub(super) stage: String,
     inputs: HashMap<String, Receiver<Msg>>,
     outputs: HashMap<String, Vec<Out>>,
+    /// The name of the link(s) into each input port, for the profile's hop latencies
+    /// (`from.port -> to.port`, as between processes).
+    links: HashMap<String, Arc<str>>,
 }
 
 impl Ports {
@@ -252,10 +264,20 @@ impl Ports {
         self.inputs.remove(port)
     }
 
+    /// The name of the link(s) into input `port`.
+    pub(super) fn link_name(&self, port: &str) -> Arc<str> {
+        self.links
+            .get(port)
+            .cloned()
+            .unwrap_or_else(|| format!("? -> {}.{port}", self.stage).into())
+    }
+
     fn input(&mut self, port: &str) -> Option<Inbox> {
+        let link = self.link_name(port);
         self.inputs.remove(port).map(|rx| Inbox {
             stage: self.stage.clone(),
             port: port.to_string(),
+            link,
             rx,
             held: std::collections::VecDeque::new(),
             keep: 1,
@@ -301,6 +323,8 @@ impl Ports {
 struct Inbox {
     stage: String,
     port: String,
+    /// The link(s) into it, for hop latencies.
+    link: Arc<str>,
     rx: Receiver<Msg>,
     held: std::collections::VecDeque<FrameRef>,
     keep: usize,
@@ -325,13 +349,15 @@ impl Inbox {
 
     /// The next message; `None` when every sender is gone.
     fn recv(&self) -> Option<Msg> {
-        metered(|| self.rx.recv().ok())
+        let m = metered_wait(|| self.rx.recv().ok());
+        meter_message(m.as_ref(), &self.link);
+        m
     }
 
     /// The next message if one is queued.
     fn try_recv(&self) -> Option<Msg> {
         let m = self.rx.try_recv().ok();
-        meter_received(m.is_some());
+        meter_message(m.as_ref(), &self.link);
         m
     }
 
@@ -397,11 +423,11 @@ fn recv_keeping_frames(
         let op = metered_wait(|| sel.select());
         if op.index() == a {
             let m = op.recv(&primary.rx).ok();
-            meter_received(m.is_some());
+            meter_message(m.as_ref(), &primary.link);
             return Ok(m);
         }
         let m = op.recv(&frames.rx);
-        meter_received(m.is_ok());
+        meter_message(m.as_ref().ok(), &frames.link);
         match m {
             Ok(Msg::Frame(f)) => frames.hold(f),
             Ok(other) => return Err(frames.protocol(format!("unexpected {other:?}"))),
@@ -414,15 +440,17 @@ fn recv_keeping_frames(
 /// recorded message ([`Stats::record`] takes it): the in-process counterpart of a stage
 /// process's waits on its WaitSet and its received messages. Each stage is one thread,
 /// so a thread-local is the stage's own.
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Default)]
 struct InputMeter {
     waited_ns: u64,
     received: u64,
+    /// The hop latencies of the states and final states received: the receive time
+    /// minus the sender's last lineage stamp, per link (as between processes).
+    hops: Vec<(Arc<str>, u64)>,
 }
 
 thread_local! {
-    static INPUT_METER: std::cell::Cell<InputMeter> =
-        const { std::cell::Cell::new(InputMeter { waited_ns: 0, received: 0 }) };
+    static INPUT_METER: std::cell::RefCell<InputMeter> = std::cell::RefCell::default();
 }
 
 /// Runs the blocking `wait`, adding the time it took to this thread's waits.
@@ -431,34 +459,29 @@ pub(super) fn metered_wait<T>(wait: impl FnOnce() -> T) -> T {
     let r = wait();
     let dt = monotonic_ns().saturating_sub(t);
     INPUT_METER.with(|m| {
-        let mut v = m.get();
+        let mut v = m.borrow_mut();
         v.waited_ns = v.waited_ns.saturating_add(dt);
-        m.set(v);
     });
     r
 }
 
-/// Counts one message received by this thread, if `got`.
-pub(super) fn meter_received(got: bool) {
-    if got {
-        INPUT_METER.with(|m| {
-            let mut v = m.get();
-            v.received += 1;
-            m.set(v);
-        });
-    }
-}
-
-/// A blocking receive: its wait timed, its message counted.
-fn metered<T>(recv: impl FnOnce() -> Option<T>) -> Option<T> {
-    let m = metered_wait(recv);
-    meter_received(m.is_some());
-    m
+/// Counts message `m` received by this thread on `link` (if there is one), with its
+/// hop latency when it carries lineage stamps.
+pub(super) fn meter_message(m: Option<&Msg>, link: &Arc<str>) {
+    let Some(m) = m else { return };
+    let hop = m.lineage().and_then(super::process::hop_ns);
+    INPUT_METER.with(|meter| {
+        let mut v = meter.borrow_mut();
+        v.received += 1;
+        if let Some(h) = hop {
+            v.hops.push((link.clone(), h));
+        }
+    });
 }
 
 /// What this thread's meter gathered since the last call, which clears it.
 fn take_meter() -> InputMeter {
-    INPUT_METER.with(|m| m.replace(InputMeter::default()))
+    INPUT_METER.with(|m| std::mem::take(&mut *m.borrow_mut()))
 }
 
 /// This thread's CPU time, ns (`CLOCK_THREAD_CPUTIME_ID`).
@@ -516,6 +539,9 @@ impl Stats {
     ) {
         let m = take_meter();
         self.rec.count_received(m.received);
+        for (link, ns) in &m.hops {
+            self.rec.record_hop(link, *ns);
+        }
         self.rec.record(label, seq, m.waited_ns, start_ns, end_ns);
     }
 }
@@ -984,6 +1010,12 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
                     .max(1);
                 let (tx, rx) = bounded(cap);
                 ports[to].inputs.insert(l.to.port.clone(), rx);
+                let from: Vec<String> = graph
+                    .links_to(&l.to.stage, &l.to.port)
+                    .map(|f| format!("{}.{}", f.from.stage, f.from.port))
+                    .collect();
+                let name = format!("{} -> {}.{}", from.join(", "), l.to.stage, l.to.port);
+                ports[to].links.insert(l.to.port.clone(), name.into());
                 senders.insert(key, tx.clone());
                 tx
             }
@@ -1013,7 +1045,11 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
             .spawn(move || {
                 body(p, st).map(|mut st| {
                     // What the thread received after its last recorded message.
-                    st.rec.count_received(take_meter().received);
+                    let m = take_meter();
+                    st.rec.count_received(m.received);
+                    for (link, ns) in &m.hops {
+                        st.rec.record_hop(link, *ns);
+                    }
                     st.cpu_ns = thread_cpu_ns();
                     st
                 })
