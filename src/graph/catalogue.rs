@@ -10,7 +10,7 @@
 //! | `pose-cca`, `upper-face-cca`, `mouth-cca` | `state: State`, `patches: Patch`, `reference: RefUpdate` (optional) | `state: State`, `requests: State` | `model` Path, `init` Path (`auto`), `trained` Path, `iterations` Int (5) |
 //! | `pose-cca-fused`, `upper-face-cca-fused`, `mouth-cca-fused` | `state: State`, `frames: Frame`, `reference: RefUpdate` (optional) | `state: State` | as the unfused kinds |
 //! | `reference-update` | `state: State`, `frames: Frame`, `observations: Observation` (optional) | `state: State`, `final: FinalState`, `reference: RefUpdate`, `checks: Check` | `model` Path, `alpha` Float (0.99), `reacquire` Bool (true) |
-//! | `landmarks` | `frames: Frame`, `checks: Check` | `observations: Observation` | `model`, `landmarks` Path, `every` Int (5), `delay` Int (3), `on_residual`, `gain` (0.5), `dead_band` (0.03), `reset_above` (0.08), `lost_above` (0.25), `max_fit_nme` (0.12), `offset_gain` (1.0) Float |
+//! | `landmarks` | `frames: Frame`, `checks: Check` | `observations: Observation` | `model`, `landmarks` Path, `every` Int (5), `delay` Int (3), `on_residual`, `gain` (0.5), `dead_band` (0.03), `reset_above` (0.08), `lost_above` (0.25), `max_fit_nme` (0.12), `offset_gain` (1.0) Float, `nice` Int (10) |
 //! | `sink` | `final: FinalState`, `frames: Frame` (optional, for the overlay) | `final: FinalState` | `out` Path (required), `jsonl` Bool (false), `overlay` Bool (false) |
 
 use serde::{Deserialize, Serialize};
@@ -668,6 +668,18 @@ pub static KINDS: &[KindSpec] = &[
                 },
                 ParamDefault::Float(1.0),
                 "how far each check moves the output offset toward the bias a blend measured (0: no offset)",
+            ),
+            param(
+                "nice",
+                ParamType::Int {
+                    min: Some(0),
+                    max: Some(19),
+                },
+                ParamDefault::Int(10),
+                "how much lower the CPU priority of the stage's process (thread in one \
+                 process) is than the chain's, as a nice increment: the chain's work comes \
+                 first on shared cores; a check's answer is waited for at frame n + delay \
+                 (0: the same priority)",
             ),
         ],
     },

@@ -122,6 +122,7 @@ pub(super) fn serve_ipc(
     mut stage: BoxedStage,
 ) -> Result<Recorder, ProcessError> {
     let spec = spec_of(ctx.stage)?;
+    apply_nice(ctx.name(), stage.nice());
     let mut links = Vec::new();
     let mut subs = Vec::new();
     for p in spec.ports.iter().filter(|p| p.direction == Direction::In) {
@@ -397,6 +398,14 @@ impl Emit for ThreadOutputs<'_> {
     }
 }
 
+/// Lowers the hosting thread's priority by the stage's [`super::stage::Stage::nice`]; a
+/// failure is said on stderr (as `info:`, never the stage's error) and the stage runs on.
+fn apply_nice(stage: &str, nice: i32) {
+    if let Err(e) = super::stage::lower_priority(nice) {
+        eprintln!("info: stage `{stage}`: cannot lower its CPU priority by {nice}: {e}");
+    }
+}
+
 /// The thread of the registered-kind stage `stage` in the in-process runner: it handles
 /// the messages of all its inputs as they arrive and finishes when every input ended.
 ///
@@ -409,6 +418,7 @@ pub(super) fn thread_body(
     frame0: Option<(super::stages::FrameRef, Vec<&'static str>)>,
 ) -> Body {
     Box::new(move |mut ports: Ports, mut st: Stats| {
+        apply_nice(&ports.stage, stage.nice());
         let stage_err = |name: &str, source| PipelineError::Stage {
             stage: name.to_string(),
             source,

@@ -35,6 +35,10 @@ use crate::track::correct::{observe, CorrectionConfig, Subject};
 /// closed it, while the capture is at most `max_in_flight` frames ahead.
 pub const KEEP_FRAMES: usize = 8;
 
+/// The stage's default nice increment (its `nice` parameter): measured in
+/// docs/correction.md ("Cost").
+pub const DEFAULT_NICE: i32 = 10;
+
 /// The stage's parameters (the `landmarks` kind of [`catalogue::KINDS`]): the model files,
 /// and the correction's [`CorrectionConfig`] (its fields, by the same names).
 #[derive(Debug, Clone)]
@@ -45,6 +49,8 @@ pub struct LandmarksParams {
     pub landmarks: Option<PathBuf>,
     /// When to check and what an answer changes.
     pub correction: CorrectionConfig,
+    /// The nice increment of the stage's process or thread ([`Stage::nice`]).
+    pub nice: i32,
 }
 
 impl<'de> Deserialize<'de> for LandmarksParams {
@@ -58,12 +64,19 @@ impl<'de> Deserialize<'de> for LandmarksParams {
                 .map_err(D::Error::custom)
         };
         let (model, landmarks) = (path("model")?, path("landmarks")?);
+        let nice = m
+            .remove("nice")
+            .map(serde_json::from_value::<i32>)
+            .transpose()
+            .map_err(D::Error::custom)?
+            .unwrap_or(DEFAULT_NICE);
         let correction =
             serde_json::from_value(serde_json::Value::Object(m)).map_err(D::Error::custom)?;
         Ok(Self {
             model,
             landmarks,
             correction,
+            nice,
         })
     }
 }
@@ -114,6 +127,8 @@ pub struct Landmarks {
     waiting: Vec<CheckMsg>,
     /// The person of the last check (the same for every check of a track).
     subject: Option<(Vec<f64>, [f64; 3], Arc<Subject>)>,
+    /// Its `nice` parameter.
+    nice: i32,
 }
 
 impl Landmarks {
@@ -185,6 +200,7 @@ impl Stage for Landmarks {
             frames: VecDeque::with_capacity(KEEP_FRAMES + 1),
             waiting: Vec::new(),
             subject: None,
+            nice: p.nice,
         })
     }
 
@@ -228,5 +244,9 @@ impl Stage for Landmarks {
                 c.seq
             ))),
         }
+    }
+
+    fn nice(&self) -> i32 {
+        self.nice
     }
 }

@@ -367,6 +367,42 @@ pub trait Stage: Send + 'static {
     fn finish(&mut self) -> Result<(), StageError> {
         Ok(())
     }
+
+    /// How much lower than the chain's the CPU priority of the process (between
+    /// processes) or the thread (in one process) that hosts this stage should be: a
+    /// Linux nice increment, `0..=19`; 0 (the default): the same. The runtime applies
+    /// it before the first message ([`lower_priority`]). For work off the chain's
+    /// critical path that shares its cores (the `landmarks` stage's checks).
+    fn nice(&self) -> i32 {
+        0
+    }
+}
+
+/// Lowers the calling thread's CPU priority by `nice` (a nice increment, at most to 19;
+/// on Linux the nice value is a thread's, so a process's other threads keep theirs). A
+/// priority that cannot be lowered is reported, not fatal: the stage runs as before.
+pub fn lower_priority(nice: i32) -> Result<(), std::io::Error> {
+    if nice <= 0 {
+        return Ok(());
+    }
+    // SAFETY: gettid has no arguments and cannot fail.
+    let tid = unsafe { libc::syscall(libc::SYS_gettid) } as libc::id_t;
+    // getpriority may return -1 as a value: errno tells an error apart.
+    // SAFETY: errno is this thread's; getpriority reads the thread's nice value.
+    let current = unsafe {
+        *libc::__errno_location() = 0;
+        libc::getpriority(libc::PRIO_PROCESS, tid)
+    };
+    let err = std::io::Error::last_os_error();
+    if current == -1 && err.raw_os_error().unwrap_or(0) != 0 {
+        return Err(err);
+    }
+    let target = (current + nice).min(19);
+    // SAFETY: setpriority changes the nice value of this thread only.
+    if unsafe { libc::setpriority(libc::PRIO_PROCESS, tid, target) } != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok(())
 }
 
 /// A built stage behind a pointer, as the hosts hold it.
@@ -388,6 +424,8 @@ pub trait DynStage: Send {
     fn frames_done(&self) -> Option<u64>;
     /// [`Stage::finish`].
     fn finish(&mut self) -> Result<(), StageError>;
+    /// [`Stage::nice`].
+    fn nice(&self) -> i32;
 }
 
 impl<S: Stage> DynStage for S {
@@ -411,6 +449,9 @@ impl<S: Stage> DynStage for S {
     }
     fn finish(&mut self) -> Result<(), StageError> {
         Stage::finish(self)
+    }
+    fn nice(&self) -> i32 {
+        Stage::nice(self)
     }
 }
 
@@ -547,6 +588,32 @@ pub(crate) fn decode_checkpoint(bytes: &[u8], n: usize) -> Option<(Vec<Option<u6
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The nice value of the calling thread.
+    fn my_nice() -> i32 {
+        let tid = unsafe { libc::syscall(libc::SYS_gettid) } as libc::id_t;
+        unsafe { libc::getpriority(libc::PRIO_PROCESS, tid) }
+    }
+
+    #[test]
+    fn lower_priority_lowers_this_thread_only_and_stops_at_19() {
+        let outside = my_nice();
+        let (before, after, capped) = std::thread::spawn(|| {
+            let before = my_nice();
+            lower_priority(3).unwrap();
+            let after = my_nice();
+            lower_priority(30).unwrap();
+            (before, after, my_nice())
+        })
+        .join()
+        .unwrap();
+        assert_eq!(after, (before + 3).min(19));
+        assert_eq!(capped, 19);
+        // The other threads keep theirs.
+        assert_eq!(my_nice(), outside);
+        lower_priority(0).unwrap();
+        assert_eq!(my_nice(), outside);
+    }
 
     #[test]
     fn checkpoint_bytes_round_trip_and_reject_another_graph() {
