@@ -420,19 +420,7 @@ pub(super) fn supervise(
             }
         }
         if let Some(d) = opts.idle_probe {
-            let before: Vec<Option<Duration>> = running
-                .iter()
-                .map(|r| r.as_ref().and_then(|r| cpu_of(r.child.id())))
-                .collect();
-            std::thread::sleep(d);
-            for (r, b) in running.iter().zip(before) {
-                if let (Some(r), Some(b)) = (r, b) {
-                    if let Some(a) = cpu_of(r.child.id()) {
-                        let pct = 100.0 * (a.saturating_sub(b)).as_secs_f64() / d.as_secs_f64();
-                        idle_cpu.push((r.name.clone(), pct));
-                    }
-                }
-            }
+            idle_cpu = idle_probe(&running, d);
         }
         spawn(capture, &first, &mut running, &mut readers)?;
         Ok(())
@@ -476,42 +464,12 @@ pub(super) fn supervise(
             }
         }
         drain_events(&rx, &mut running, &mut state);
-        let mut all_done = true;
         // Every stage that failed since the last look (each is handled in turn).
-        let mut failed: Vec<(usize, String)> = Vec::new();
-        for (i, r) in running.iter_mut().enumerate() {
-            let Some(r) = r.as_mut() else { continue };
-            if r.status.is_none() {
-                match r.child.try_wait() {
-                    Ok(Some(st)) => {
-                        r.status = Some(st);
-                        if !st.success() {
-                            failed.push((i, st.to_string()));
-                        }
-                    }
-                    Ok(None) => all_done = false,
-                    Err(_) => {}
-                }
-            }
-        }
+        let (mut failed, mut all_done) = reap(&mut running);
         // Stalls: a stage busy on one message, or stopped, past its `stall_ms` is
         // killed and handled as a failure.
         if failed.is_empty() && state.failure.is_none() && interrupted.is_none() && !ending {
-            for (i, r) in running.iter_mut().enumerate() {
-                let Some(r) = r.as_mut().filter(|r| r.status.is_none()) else {
-                    continue;
-                };
-                let limit = graph.stages[i].restart.stall_ms;
-                if limit == 0 {
-                    continue;
-                }
-                if let Some(why) = stalled(r, run_dir.as_deref(), Duration::from_millis(limit)) {
-                    let _ = r.child.kill();
-                    r.status = r.child.wait().ok();
-                    failed.push((i, why));
-                    break;
-                }
-            }
+            failed.extend(kill_stalled(&mut running, graph, run_dir.as_deref()));
         }
         for (i, st) in failed {
             // A stage died mid-run: restart it unless the run is ending anyway.
@@ -576,9 +534,39 @@ pub(super) fn supervise(
         return Err(e);
     }
 
+    let ended = Ended {
+        profiles: state.profiles,
+        restarts,
+        wall_s,
+        stdout_lines: state.stdout_lines,
+        idle_cpu,
+    };
+    report(graph, opts, run, &capture_name, sink, ended)
+}
+
+/// What a run that ended without an error leaves for its report.
+struct Ended {
+    profiles: HashMap<usize, StageProfile>,
+    restarts: Vec<RestartRecord>,
+    wall_s: f64,
+    stdout_lines: Vec<(String, String)>,
+    idle_cpu: Vec<(String, f64)>,
+}
+
+/// The report of a run that ended without an error: the stages' profiles in graph
+/// order (written with `--profile`), and the frames the capture sent and the sink
+/// wrote, which must agree.
+fn report(
+    graph: &ValidGraph,
+    opts: &LaunchOptions,
+    run: RunId,
+    capture_name: &str,
+    sink: Option<usize>,
+    mut ended: Ended,
+) -> Result<LaunchReport, LaunchError> {
     let mut stages = Vec::new();
     for (i, _) in graph.stages.iter().enumerate() {
-        if let Some(p) = state.profiles.remove(&i) {
+        if let Some(p) = ended.profiles.remove(&i) {
             stages.push(p);
         }
     }
@@ -594,10 +582,10 @@ pub(super) fn supervise(
     let profile = RunProfile {
         stages,
         frames: frames_out,
-        wall_s,
+        wall_s: ended.wall_s,
         transport: "Ipc".into(),
         graph: graph.file.clone(),
-        restarts,
+        restarts: ended.restarts,
     };
     if let Some(dir) = &opts.profile_dir {
         profile.write(dir)?;
@@ -613,10 +601,77 @@ pub(super) fn supervise(
         frames_in,
         frames_out,
         profile,
-        wall_s,
-        stdout_lines: state.stdout_lines,
-        idle_cpu,
+        wall_s: ended.wall_s,
+        stdout_lines: ended.stdout_lines,
+        idle_cpu: ended.idle_cpu,
     })
+}
+
+/// The processes that ended since the last look: those that failed (with their exit
+/// status), and whether every process has ended.
+fn reap(running: &mut [Option<Running>]) -> (Vec<(usize, String)>, bool) {
+    let mut all_done = true;
+    let mut failed = Vec::new();
+    for (i, r) in running.iter_mut().enumerate() {
+        let Some(r) = r.as_mut() else { continue };
+        if r.status.is_none() {
+            match r.child.try_wait() {
+                Ok(Some(st)) => {
+                    r.status = Some(st);
+                    if !st.success() {
+                        failed.push((i, st.to_string()));
+                    }
+                }
+                Ok(None) => all_done = false,
+                Err(_) => {}
+            }
+        }
+    }
+    (failed, all_done)
+}
+
+/// Kills the first running stage found stalled past its `stall_ms` ([`stalled`]) and
+/// says which and why.
+fn kill_stalled(
+    running: &mut [Option<Running>],
+    graph: &ValidGraph,
+    run_dir: Option<&Path>,
+) -> Option<(usize, String)> {
+    for (i, r) in running.iter_mut().enumerate() {
+        let Some(r) = r.as_mut().filter(|r| r.status.is_none()) else {
+            continue;
+        };
+        let limit = graph.stages[i].restart.stall_ms;
+        if limit == 0 {
+            continue;
+        }
+        if let Some(why) = stalled(r, run_dir, Duration::from_millis(limit)) {
+            let _ = r.child.kill();
+            r.status = r.child.wait().ok();
+            return Some((i, why));
+        }
+    }
+    None
+}
+
+/// Each running stage's share of one core while the run idles for `d` before the
+/// capture starts (`LaunchOptions::idle_probe`), in percent.
+fn idle_probe(running: &[Option<Running>], d: Duration) -> Vec<(String, f64)> {
+    let before: Vec<Option<Duration>> = running
+        .iter()
+        .map(|r| r.as_ref().and_then(|r| cpu_of(r.child.id())))
+        .collect();
+    std::thread::sleep(d);
+    let mut idle_cpu = Vec::new();
+    for (r, b) in running.iter().zip(before) {
+        if let (Some(r), Some(b)) = (r, b) {
+            if let Some(a) = cpu_of(r.child.id()) {
+                let pct = 100.0 * (a.saturating_sub(b)).as_secs_f64() / d.as_secs_f64();
+                idle_cpu.push((r.name.clone(), pct));
+            }
+        }
+    }
+    idle_cpu
 }
 
 /// The restarts of one stage: when (for the window) and how many in all.
