@@ -368,7 +368,7 @@ pub(super) fn supervise(
                 resume_frame,
             };
             spawn(i, &again, running, readers)?;
-            match wait_ready(&rx, running, state, |j| j == i) {
+            match wait_ready(&rx, running, state, |j| j == i, READY_TIMEOUT) {
                 Ok(()) => break,
                 Err(LaunchError::StageFailed { stage, .. }) if stage == graph.stages[i].name => {
                     if let Some(st) = running[i].as_ref().and_then(|r| r.status) {
@@ -388,7 +388,13 @@ pub(super) fn supervise(
             spawn(i, &first, &mut running, &mut readers)?;
         }
         loop {
-            match wait_ready(&rx, &mut running, &mut state, |i| i != capture) {
+            match wait_ready(
+                &rx,
+                &mut running,
+                &mut state,
+                |i| i != capture,
+                READY_TIMEOUT,
+            ) {
                 Ok(()) => break,
                 Err(LaunchError::StageFailed { stage, .. }) => {
                     let i = graph
@@ -810,15 +816,19 @@ fn drain_events(rx: &Receiver<Event>, running: &mut [Option<Running>], st: &mut 
     }
 }
 
-/// Waits until every stage `want(i)` said `ready`; fails if one exits first.
+/// How long a stage may take to say `ready` (its model loads included).
+const READY_TIMEOUT: Duration = Duration::from_secs(60);
+
+/// Waits until every stage `want(i)` said `ready` on its control channel; fails if one
+/// exits first or `timeout` passes.
 fn wait_ready(
     rx: &Receiver<Event>,
     running: &mut [Option<Running>],
     st: &mut LoopState,
     want: impl Fn(usize) -> bool,
+    timeout: Duration,
 ) -> Result<(), LaunchError> {
-    const TIMEOUT_S: u64 = 60;
-    let deadline = Instant::now() + Duration::from_secs(TIMEOUT_S);
+    let deadline = Instant::now() + timeout;
     loop {
         if (0..running.len()).all(|i| !want(i) || running[i].is_none() || st.ready[i]) {
             return Ok(());
@@ -861,7 +871,7 @@ fn wait_ready(
                     };
                     return Err(LaunchError::NotReady {
                         stage,
-                        seconds: TIMEOUT_S,
+                        seconds: timeout.as_secs(),
                         hint,
                     });
                 }
@@ -923,6 +933,43 @@ mod tests {
         );
         assert_eq!(last(&running), "fatal: no camera");
         let _ = running[0].as_mut().unwrap().child.wait();
+    }
+
+    #[test]
+    fn ready_on_stdout_is_not_ready_and_the_error_says_where_it_goes() {
+        let child = Command::new("sleep").arg("5").spawn().unwrap();
+        let mut running = vec![Some(Running {
+            name: "my-sink".into(),
+            child,
+            status: None,
+            last_error: String::new(),
+            stopped_since: None,
+        })];
+        let mut st = LoopState {
+            profiles: HashMap::new(),
+            stdout_lines: Vec::new(),
+            ready: vec![false],
+            ready_on_stdout: vec![false],
+            failure: None,
+            verbose: false,
+        };
+        let (tx, rx) = unbounded();
+        tx.send(Event::Stdout(0, "ready".into())).unwrap();
+        let e = wait_ready(&rx, &mut running, &mut st, |_| true, Duration::from_secs(1))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("stage `my-sink` did not write `ready` on its control channel (fd 3")
+                && e.contains("it printed `ready` on stdout")
+                && e.contains("$FACETRACK_CONTROL_FD"),
+            "{e}"
+        );
+        // The same line on the control channel is ready.
+        tx.send(Event::Ready(0)).unwrap();
+        wait_ready(&rx, &mut running, &mut st, |_| true, Duration::from_secs(1)).unwrap();
+        let r = running[0].as_mut().unwrap();
+        let _ = r.child.kill();
+        let _ = r.child.wait();
     }
 
     #[test]
