@@ -197,8 +197,8 @@ pub struct ShapePredictor {
 
 impl ShapePredictor {
     /// Reads a dlib shape predictor file, or the binary copy an earlier load of the same
-    /// unchanged file left in the cache directory ([`cache`]; the same numbers, ~0.15 s
-    /// sooner), writing that copy when there is none.
+    /// unchanged file left in the cache directory ([`cache`]; the same numbers, read in
+    /// a quarter of the time), writing that copy when there is none.
     pub fn load(path: impl AsRef<Path>) -> Result<Self, LandmarkError> {
         Self::load_cached(path.as_ref(), cache::cache_dir().as_deref()).map(|(sp, _)| sp)
     }

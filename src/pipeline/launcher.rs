@@ -8,7 +8,8 @@
 //! 3. Starts every stage but the capture ([`super::process`] protocol: built-in kinds run
 //!    the `facetrack-<kind>` executables next to this program, or in
 //!    `FACETRACK_STAGE_DIR`; `exec` stages the graph's program), and waits until each has
-//!    written `ready` on its control channel ([`super::control`]); then starts the capture, so that frame 0 reaches every stage.
+//!    written `ready` on its control channel ([`super::control`]); then starts the
+//!    capture, so that frame 0 reaches every stage.
 //! 4. While the run goes, shows progress (frames, fps) from the sink's final states,
 //!    forwards every stage's output prefixed with its name, and watches the processes:
 //!    a stage that exits with an error, is killed, or stalls (busy on one message, or
