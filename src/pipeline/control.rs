@@ -96,6 +96,13 @@ enum Sink {
     Stdout,
 }
 
+/// The descriptor `value` names, if it is a number and an open descriptor.
+fn open_fd(value: &str) -> Option<i32> {
+    let fd = value.trim().parse::<i32>().ok().filter(|&fd| fd >= 0)?;
+    // SAFETY: fcntl(F_GETFD) only asks whether `fd` is open; it changes nothing.
+    (unsafe { libc::fcntl(fd, libc::F_GETFD) } != -1).then_some(fd)
+}
+
 fn sink() -> Result<&'static Mutex<Sink>, ControlError> {
     static SINK: OnceLock<Result<Mutex<Sink>, String>> = OnceLock::new();
     let s = SINK.get_or_init(|| {
@@ -103,11 +110,7 @@ fn sink() -> Result<&'static Mutex<Sink>, ControlError> {
             return Ok(Mutex::new(Sink::Stdout));
         };
         let value = value.to_string_lossy().into_owned();
-        let fd = value.trim().parse::<i32>().map_err(|_| value.clone())?;
-        // SAFETY: fcntl(F_GETFD) only asks whether `fd` is open; it changes nothing.
-        if fd < 0 || unsafe { libc::fcntl(fd, libc::F_GETFD) } == -1 {
-            return Err(value);
-        }
+        let fd = open_fd(&value).ok_or_else(|| value.clone())?;
         // SAFETY: the launcher gave this process `fd` for its control lines alone
         // ([`attach`]); it is open (checked above) and owned here from now on, once.
         let file = unsafe { <std::fs::File as std::os::fd::FromRawFd>::from_raw_fd(fd) };
@@ -200,6 +203,26 @@ mod tests {
         assert!(matches!(parse("ready "), Err(ControlError::Unknown(_))));
         assert!(matches!(parse("profile {"), Err(ControlError::Profile(_))));
         assert!(matches!(parse("hello"), Err(ControlError::Unknown(_))));
+    }
+
+    #[test]
+    fn a_control_fd_must_be_an_open_descriptor_and_the_error_names_the_variable() {
+        assert_eq!(open_fd("x"), None);
+        assert_eq!(open_fd("-1"), None);
+        // A descriptor this process does not have open.
+        assert_eq!(open_fd("98765"), None);
+        let f = std::fs::File::open("/dev/null").unwrap();
+        let fd = std::os::fd::AsRawFd::as_raw_fd(&f);
+        assert_eq!(open_fd(&format!(" {fd}\n")), Some(fd));
+        let e = ControlError::BadFd {
+            value: "98765".into(),
+        }
+        .to_string();
+        assert!(
+            e.contains("FACETRACK_CONTROL_FD=\"98765\" is not an open file descriptor")
+                && e.contains("unset it to run a stage by hand"),
+            "{e}"
+        );
     }
 
     #[test]

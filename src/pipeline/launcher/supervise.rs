@@ -894,17 +894,16 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_stages_info_lines_never_become_its_last_error() {
-        let child = Command::new("true").spawn().unwrap();
-        let mut running = vec![Some(Running {
-            name: "patch-warp".into(),
+    /// The launcher's view of one running stage `name` (process `child`), not ready yet.
+    fn one_stage(name: &str, child: std::process::Child) -> (Vec<Option<Running>>, LoopState) {
+        let running = vec![Some(Running {
+            name: name.into(),
             child,
             status: None,
             last_error: String::new(),
             stopped_since: None,
         })];
-        let mut st = LoopState {
+        let st = LoopState {
             profiles: HashMap::new(),
             stdout_lines: Vec::new(),
             ready: vec![false],
@@ -912,6 +911,13 @@ mod tests {
             failure: None,
             verbose: false,
         };
+        (running, st)
+    }
+
+    #[test]
+    fn a_stages_info_lines_never_become_its_last_error() {
+        let child = Command::new("true").spawn().unwrap();
+        let (mut running, mut st) = one_stage("patch-warp", child);
         let last = |running: &[Option<Running>]| running[0].as_ref().unwrap().last_error.clone();
         // A stage that removed another run's dead node, then was killed: no error to show.
         let info = "info: removed the resources of 1 dead node(s): facetrack/314c/pose-cca";
@@ -938,21 +944,7 @@ mod tests {
     #[test]
     fn ready_on_stdout_is_not_ready_and_the_error_says_where_it_goes() {
         let child = Command::new("sleep").arg("5").spawn().unwrap();
-        let mut running = vec![Some(Running {
-            name: "my-sink".into(),
-            child,
-            status: None,
-            last_error: String::new(),
-            stopped_since: None,
-        })];
-        let mut st = LoopState {
-            profiles: HashMap::new(),
-            stdout_lines: Vec::new(),
-            ready: vec![false],
-            ready_on_stdout: vec![false],
-            failure: None,
-            verbose: false,
-        };
+        let (mut running, mut st) = one_stage("my-sink", child);
         let (tx, rx) = unbounded();
         tx.send(Event::Stdout(0, "ready".into())).unwrap();
         let e = wait_ready(&rx, &mut running, &mut st, |_| true, Duration::from_secs(1))
