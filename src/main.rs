@@ -246,9 +246,14 @@ enum Cmd {
         #[arg(long)]
         out: Option<PathBuf>,
         /// Write DIR/report.json and DIR/trace.json (Chrome trace events, opens in
-        /// Perfetto); in process the same files, without waits, link hops and CPU time.
+        /// Perfetto), the same files in process and between processes.
         #[arg(long, value_name = "DIR")]
         profile: Option<PathBuf>,
+        /// Between processes: how long each stage process may take to say `ready`
+        /// (its model loads included) before the run stops, seconds.
+        #[arg(long, value_name = "SECONDS", default_value_t = 60.0,
+              value_parser = positive_seconds)]
+        ready_timeout: f64,
     },
     /// Pipeline benchmark: raw iceoryx2 ping-pong baseline, our per-hop overhead, and
     /// end-to-end latency / throughput of the seven-process, fused and in-process graphs
@@ -785,6 +790,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             init,
             out,
             profile,
+            ready_timeout,
         } => {
             let text = std::fs::read_to_string(&graph)
                 .with_context(|| format!("reading {}", graph.display()))?;
@@ -820,6 +826,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     stage_dir: None,
                     verbose: true,
                     idle_probe: None,
+                    ready_timeout: Some(std::time::Duration::from_secs_f64(ready_timeout)),
                 };
                 let r = match facetrack::pipeline::launcher::launch(&graph, &opts) {
                     Err(facetrack::pipeline::launcher::LaunchError::Interrupted(reason)) => {
@@ -889,6 +896,16 @@ fn parse_size(s: &str) -> Result<(usize, usize), String> {
         return Err(bad());
     }
     Ok((w, h))
+}
+
+/// Parses a positive number of seconds (at most a day).
+fn positive_seconds(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v > 0.0 && v <= 86_400.0 => Ok(v),
+        _ => Err(format!(
+            "`{s}`: expected a number of seconds above 0 and at most 86400, e.g. 120"
+        )),
+    }
 }
 
 /// A run stopped by Ctrl-C (exit status 130).

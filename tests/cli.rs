@@ -152,6 +152,12 @@ fn bad_inputs_give_one_clear_error() {
             .arg(&gt),
     );
     assert!(e.contains("gt.csv"), "{e}");
+    // A ready timeout that is no time at all.
+    let e = run_err(bin().args(["run", "pipeline.ron", "--ready-timeout", "0"]));
+    assert!(
+        e.contains("--ready-timeout") && e.contains("above 0 and at most 86400"),
+        "{e}"
+    );
     std::fs::remove_dir_all(&d).ok();
 }
 

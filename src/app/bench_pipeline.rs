@@ -430,6 +430,7 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
             stage_dir: None,
             verbose: false,
             idle_probe: (i == 0).then(|| Duration::from_secs(1)),
+            ready_timeout: None,
         };
         let r = launch(&path, &opts).map_err(|e| app_err(graph, e))?;
         if !r.idle_cpu.is_empty() {

@@ -122,8 +122,8 @@ pub enum LaunchError {
     NotReady {
         /// The stage.
         stage: String,
-        /// The timeout.
-        seconds: u64,
+        /// The timeout, seconds.
+        seconds: f64,
         /// What the stage did instead, if it is known (`ready` printed on stdout).
         hint: String,
     },
@@ -161,6 +161,9 @@ pub struct LaunchOptions {
     /// Before starting the capture, let the ready stages idle this long and measure the
     /// CPU time each uses meanwhile ([`LaunchReport::idle_cpu`]).
     pub idle_probe: Option<Duration>,
+    /// How long a stage process may take to say `ready` on its control channel (its
+    /// model loads included) before the run stops; `None`: 60 s.
+    pub ready_timeout: Option<Duration>,
 }
 
 /// What a multi-process run did.

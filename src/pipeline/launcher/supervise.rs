@@ -217,7 +217,6 @@ pub(super) fn supervise(
     sink: Option<usize>,
     run_dir: &Option<PathBuf>,
 ) -> Result<LaunchReport, LaunchError> {
-    let capture_name = graph.stages[capture].name.clone();
     // Progress: the sink's republished final states (one of the external subscribers).
     let progress: Option<Subscriber<FinalStateMsg>> = match sink {
         Some(i) => {
@@ -230,18 +229,100 @@ pub(super) fn supervise(
     let waiter = Waiter::new()?;
     let _w1 = progress.as_ref().map(|p| waiter.watch(p)).transpose()?;
     let _w2 = waiter.watch_shutdown(node)?;
+    let mut sv = Supervisor::new(
+        Setting {
+            graph_path,
+            graph,
+            opts,
+            stage_dir,
+            run,
+            node,
+            run_dir: run_dir.clone(),
+        },
+        progress.as_ref(),
+    );
+    let idle_cpu = match sv.start(capture) {
+        Ok(idle_cpu) => idle_cpu,
+        Err(e) => {
+            sv.state.failure.get_or_insert(e);
+            Vec::new()
+        }
+    };
+    let interrupted = sv.watch(&waiter)?;
+    let capture_name = graph.stages[capture].name.clone();
+    let ended = sv.end(interrupted, idle_cpu)?;
+    report(graph, opts, run, &capture_name, sink, ended)
+}
 
-    let (tx, rx) = unbounded::<Event>();
-    let mut running: Vec<Option<Running>> = (0..graph.stages.len()).map(|_| None).collect();
-    let mut readers = Vec::new();
-    let t_start = Instant::now();
-    let spawn = |i: usize,
-                 restarting: &Restarting,
-                 running: &mut Vec<Option<Running>>,
-                 readers: &mut Vec<std::thread::JoinHandle<()>>|
-     -> Result<(), LaunchError> {
-        let s = &graph.stages[i];
-        let mut cmd = stage_command(graph_path, graph, i, run, opts, stage_dir, restarting)?;
+/// What every stage process of a run is started from.
+struct Setting<'a> {
+    graph_path: &'a Path,
+    graph: &'a ValidGraph,
+    opts: &'a LaunchOptions,
+    stage_dir: &'a Path,
+    run: RunId,
+    node: &'a IpcNode,
+    run_dir: Option<PathBuf>,
+}
+
+/// The launcher's side of a run: the stage processes, the threads reading their
+/// output, their restart budgets and the progress seen so far.
+struct Supervisor<'a> {
+    set: Setting<'a>,
+    /// The sink's republished final states (the progress line, the restart's frame).
+    progress: Option<&'a Subscriber<FinalStateMsg>>,
+    tx: Sender<Event>,
+    rx: Receiver<Event>,
+    running: Vec<Option<Running>>,
+    readers: Vec<std::thread::JoinHandle<()>>,
+    state: LoopState,
+    budget: Vec<Budget>,
+    restarts: Vec<RestartRecord>,
+    live: Progress,
+    t_start: Instant,
+    ready_timeout: Duration,
+}
+
+impl<'a> Supervisor<'a> {
+    fn new(set: Setting<'a>, progress: Option<&'a Subscriber<FinalStateMsg>>) -> Self {
+        let n = set.graph.stages.len();
+        let (tx, rx) = unbounded::<Event>();
+        Self {
+            progress,
+            tx,
+            rx,
+            running: (0..n).map(|_| None).collect(),
+            readers: Vec::new(),
+            state: LoopState {
+                profiles: HashMap::new(),
+                stdout_lines: Vec::new(),
+                ready: vec![false; n],
+                ready_on_stdout: vec![false; n],
+                failure: None,
+                verbose: set.opts.verbose,
+            },
+            budget: (0..n).map(|_| Budget::default()).collect(),
+            restarts: Vec::new(),
+            live: Progress::default(),
+            t_start: Instant::now(),
+            ready_timeout: set.opts.ready_timeout.unwrap_or(DEFAULT_READY_TIMEOUT),
+            set,
+        }
+    }
+
+    /// Starts the process of stage `i`, with the readers of its three streams.
+    fn spawn(&mut self, i: usize, restarting: &Restarting) -> Result<(), LaunchError> {
+        let set = &self.set;
+        let s = &set.graph.stages[i];
+        let mut cmd = stage_command(
+            set.graph_path,
+            set.graph,
+            i,
+            set.run,
+            set.opts,
+            set.stage_dir,
+            restarting,
+        )?;
         let spawn_err = |cmd: &Command, source| LaunchError::Spawn {
             stage: s.name.clone(),
             path: PathBuf::from(cmd.get_program()),
@@ -249,14 +330,18 @@ pub(super) fn supervise(
         };
         let pipe = control::attach(&mut cmd).map_err(|e| spawn_err(&cmd, e))?;
         let mut child = cmd.spawn().map_err(|e| spawn_err(&cmd, e))?;
-        readers.push(reader(i, pipe.started(), tx.clone(), Stream::Control));
+        let tx = &self.tx;
+        self.readers
+            .push(reader(i, pipe.started(), tx.clone(), Stream::Control));
         if let Some(out) = child.stdout.take() {
-            readers.push(reader(i, out, tx.clone(), Stream::Stdout));
+            self.readers
+                .push(reader(i, out, tx.clone(), Stream::Stdout));
         }
         if let Some(err) = child.stderr.take() {
-            readers.push(reader(i, err, tx.clone(), Stream::Stderr));
+            self.readers
+                .push(reader(i, err, tx.clone(), Stream::Stderr));
         }
-        running[i] = Some(Running {
+        self.running[i] = Some(Running {
             name: s.name.clone(),
             child,
             status: None,
@@ -264,155 +349,33 @@ pub(super) fn supervise(
             stopped_since: None,
         });
         Ok(())
-    };
-    let first = Restarting {
-        run_dir: run_dir.clone(),
-        ..Restarting::default()
-    };
+    }
 
-    let mut state = LoopState {
-        profiles: HashMap::new(),
-        stdout_lines: Vec::new(),
-        ready: vec![false; graph.stages.len()],
-        ready_on_stdout: vec![false; graph.stages.len()],
-        failure: None,
-        verbose: opts.verbose,
-    };
-    let mut budget: Vec<Budget> = graph.stages.iter().map(|_| Budget::default()).collect();
-    let mut restarts: Vec<RestartRecord> = Vec::new();
-    let mut live = Progress::default();
-    // Restarts stage `i`, which just failed with `status`, if its policy allows; waits
-    // until the new process is ready, then raises the run's recovery event. Returns the
-    // error that ends the run otherwise.
-    let mut restart = |i: usize,
-                       status: String,
-                       running: &mut Vec<Option<Running>>,
-                       readers: &mut Vec<std::thread::JoinHandle<()>>,
-                       state: &mut LoopState,
-                       live: &mut Progress,
-                       restarts: &mut Vec<RestartRecord>|
-     -> Result<(), LaunchError> {
-        let policy = &graph.stages[i].restart;
-        let mut status = status;
-        loop {
-            // Its last words first.
-            std::thread::sleep(Duration::from_millis(50));
-            drain_events(&rx, running, state);
-            let (name, message) = running[i]
-                .as_ref()
-                .map(|r| (r.name.clone(), r.last_error.clone()))
-                .unwrap_or_default();
-            if !policy.restarts() {
-                return Err(LaunchError::StageFailed {
-                    stage: name,
-                    status,
-                    message,
-                });
-            }
-            let window = Duration::from_secs(policy.window_s);
-            let b = &mut budget[i];
-            b.times.retain(|t| t.elapsed() <= window);
-            if b.times.len() as u32 >= policy.max_restarts {
-                return Err(LaunchError::RestartBudget {
-                    stage: name,
-                    restarts: b.times.len() as u32,
-                    window_s: policy.window_s,
-                    status,
-                    message,
-                });
-            }
-            b.times.push(Instant::now());
-            b.total += 1;
-            let n = b.total;
-            if let Some(p) = &progress {
-                while let Ok(Some(m)) = p.receive() {
-                    live.add(&m, Instant::now());
-                }
-            }
-            let resume_frame = live.frames;
-            eprintln!(
-                "facetrack run: stage `{name}` failed ({status}){}; restart {} of {} within \
-                 {} s in {} ms, at frame {resume_frame}",
-                if message.is_empty() {
-                    String::new()
-                } else {
-                    format!(": {message}")
-                },
-                b.times.len(),
-                policy.max_restarts,
-                policy.window_s,
-                policy.backoff_ms
-            );
-            restarts.push(RestartRecord {
-                stage: name.clone(),
-                restart: n,
-                status: status.clone(),
-                last_error: message,
-                frame: resume_frame,
-                at_s: t_start.elapsed().as_secs_f64(),
-            });
-            std::thread::sleep(Duration::from_millis(policy.backoff_ms));
-            // The dead process's ports and shared memory go before its successor opens
-            // the same services.
-            match node.cleanup_dead_nodes() {
-                Ok(c) if c.removed > 0 => eprintln!(
-                    "facetrack run: removed the resources of {}",
-                    c.removed_names.join(", ")
-                ),
-                _ => {}
-            }
-            state.ready[i] = false;
-            let again = Restarting {
-                run_dir: run_dir.clone(),
-                restart: n,
-                resume_frame,
-            };
-            spawn(i, &again, running, readers)?;
-            match wait_ready(&rx, running, state, |j| j == i, READY_TIMEOUT) {
-                Ok(()) => break,
-                Err(LaunchError::StageFailed { stage, .. }) if stage == graph.stages[i].name => {
-                    if let Some(st) = running[i].as_ref().and_then(|r| r.status) {
-                        status = st.to_string();
-                    }
-                }
-                Err(e) => return Err(e),
-            }
-        }
-        node.request_recovery()?;
-        Ok(())
-    };
-
-    let mut idle_cpu = Vec::new();
-    let result = (|| -> Result<(), LaunchError> {
-        for i in (0..graph.stages.len()).filter(|&i| i != capture) {
-            spawn(i, &first, &mut running, &mut readers)?;
+    /// Starts every stage but the capture and waits until each is ready (restarting
+    /// those that fail on the way, as their policies allow), probes their idle CPU
+    /// when asked, then starts the capture. Returns the idle probe's figures.
+    fn start(&mut self, capture: usize) -> Result<Vec<(String, f64)>, LaunchError> {
+        let first = Restarting {
+            run_dir: self.set.run_dir.clone(),
+            ..Restarting::default()
+        };
+        for i in (0..self.running.len()).filter(|&i| i != capture) {
+            self.spawn(i, &first)?;
         }
         loop {
-            match wait_ready(
-                &rx,
-                &mut running,
-                &mut state,
+            let waited = wait_ready(
+                &self.rx,
+                &mut self.running,
+                &mut self.state,
                 |i| i != capture,
-                READY_TIMEOUT,
-            ) {
+                self.ready_timeout,
+            );
+            match waited {
                 Ok(()) => break,
                 Err(LaunchError::StageFailed { stage, .. }) => {
-                    let i = graph
-                        .stages
-                        .iter()
-                        .position(|s| s.name == stage)
-                        .unwrap_or(0);
-                    let status = running[i].as_ref().and_then(|r| r.status);
-                    match status {
-                        Some(st) => restart(
-                            i,
-                            st.to_string(),
-                            &mut running,
-                            &mut readers,
-                            &mut state,
-                            &mut live,
-                            &mut restarts,
-                        )?,
+                    let i = self.index_of(&stage);
+                    match self.running[i].as_ref().and_then(|r| r.status) {
+                        Some(st) => self.restart(i, st.to_string())?,
                         None => {
                             return Err(LaunchError::StageFailed {
                                 stage,
@@ -425,129 +388,256 @@ pub(super) fn supervise(
                 Err(e) => return Err(e),
             }
         }
-        if let Some(d) = opts.idle_probe {
-            idle_cpu = idle_probe(&running, d);
-        }
-        spawn(capture, &first, &mut running, &mut readers)?;
-        Ok(())
-    })();
-    let mut interrupted = None;
-    if let Err(e) = result {
-        state.failure.get_or_insert(e);
+        let idle_cpu = match self.set.opts.idle_probe {
+            Some(d) => idle_probe(&self.running, d),
+            None => Vec::new(),
+        };
+        self.spawn(capture, &first)?;
+        Ok(idle_cpu)
     }
 
-    // The run: wait for every process to end.
-    let mut last_print = Instant::now();
-    let mut shutdown_at: Option<Instant> = None;
-    let is_tty = std::io::stderr().is_terminal();
-    if state.failure.is_some() {
-        let _ = node.request_shutdown();
-        shutdown_at = Some(Instant::now());
+    /// The index of stage `name` in the graph.
+    fn index_of(&self, name: &str) -> usize {
+        self.set
+            .graph
+            .stages
+            .iter()
+            .position(|s| s.name == name)
+            .unwrap_or(0)
     }
-    let mut ending = false;
-    loop {
-        // Once the run's shutdown has been seen the waiter reports it at once on every
-        // call: then just give the stages a moment to exit (no spinning).
-        let wake = if ending {
-            std::thread::sleep(Duration::from_millis(20));
-            Wake::Deadline
-        } else {
-            waiter.wait(Some(Duration::from_millis(250)))?
-        };
-        if matches!(wake, Wake::Shutdown(_)) {
-            ending = true;
-        }
-        if let Wake::Shutdown(reason) = wake {
-            if reason != ShutdownReason::Requested && interrupted.is_none() {
-                interrupted = Some(reason);
-                let _ = node.request_shutdown();
-                shutdown_at.get_or_insert_with(Instant::now);
-            }
-        }
-        if let Some(p) = &progress {
+
+    /// Takes the final states the sink republished since the last look.
+    fn take_progress(&mut self) {
+        if let Some(p) = self.progress {
             while let Ok(Some(m)) = p.receive() {
-                live.add(&m, Instant::now());
+                self.live.add(&m, Instant::now());
             }
         }
-        drain_events(&rx, &mut running, &mut state);
-        // Every stage that failed since the last look (each is handled in turn).
-        let (mut failed, mut all_done) = reap(&mut running);
-        // Stalls: a stage busy on one message, or stopped, past its `stall_ms` is
-        // killed and handled as a failure.
-        if failed.is_empty() && state.failure.is_none() && interrupted.is_none() && !ending {
-            failed.extend(kill_stalled(&mut running, graph, run_dir.as_deref()));
-        }
-        for (i, st) in failed {
-            // A stage died mid-run: restart it unless the run is ending anyway.
-            if state.failure.is_none() && interrupted.is_none() && !ending {
-                match restart(
-                    i,
-                    st,
-                    &mut running,
-                    &mut readers,
-                    &mut state,
-                    &mut live,
-                    &mut restarts,
-                ) {
-                    Ok(()) => all_done = false,
-                    Err(e) => state.failure = Some(e),
-                }
-            } else if state.failure.is_none() && interrupted.is_none() {
-                let r = running[i].as_ref();
-                state.failure = Some(LaunchError::StageFailed {
-                    stage: r.map(|r| r.name.clone()).unwrap_or_default(),
-                    status: st,
-                    message: r.map(|r| r.last_error.clone()).unwrap_or_default(),
+    }
+
+    /// Restarts stage `i`, which just failed with `status`, if its policy allows; waits
+    /// until the new process is ready, then raises the run's recovery event. Returns the
+    /// error that ends the run otherwise.
+    fn restart(&mut self, i: usize, status: String) -> Result<(), LaunchError> {
+        let graph = self.set.graph;
+        let policy = &graph.stages[i].restart;
+        let mut status = status;
+        loop {
+            // Its last words first.
+            std::thread::sleep(Duration::from_millis(50));
+            drain_events(&self.rx, &mut self.running, &mut self.state);
+            let (name, message) = self.running[i]
+                .as_ref()
+                .map(|r| (r.name.clone(), r.last_error.clone()))
+                .unwrap_or_default();
+            if !policy.restarts() {
+                return Err(LaunchError::StageFailed {
+                    stage: name,
+                    status,
+                    message,
                 });
             }
+            let window = Duration::from_secs(policy.window_s);
+            let b = &mut self.budget[i];
+            b.times.retain(|t| t.elapsed() <= window);
+            if b.times.len() as u32 >= policy.max_restarts {
+                return Err(LaunchError::RestartBudget {
+                    stage: name,
+                    restarts: b.times.len() as u32,
+                    window_s: policy.window_s,
+                    status,
+                    message,
+                });
+            }
+            b.times.push(Instant::now());
+            b.total += 1;
+            let (n, in_window) = (b.total, b.times.len());
+            self.take_progress();
+            let resume_frame = self.live.frames;
+            eprintln!(
+                "facetrack run: stage `{name}` failed ({status}){}; restart {in_window} of {} \
+                 within {} s in {} ms, at frame {resume_frame}",
+                if message.is_empty() {
+                    String::new()
+                } else {
+                    format!(": {message}")
+                },
+                policy.max_restarts,
+                policy.window_s,
+                policy.backoff_ms
+            );
+            self.restarts.push(RestartRecord {
+                stage: name.clone(),
+                restart: n,
+                status: status.clone(),
+                last_error: message,
+                frame: resume_frame,
+                at_s: self.t_start.elapsed().as_secs_f64(),
+            });
+            std::thread::sleep(Duration::from_millis(policy.backoff_ms));
+            // The dead process's ports and shared memory go before its successor opens
+            // the same services.
+            match self.set.node.cleanup_dead_nodes() {
+                Ok(c) if c.removed > 0 => eprintln!(
+                    "facetrack run: removed the resources of {}",
+                    c.removed_names.join(", ")
+                ),
+                _ => {}
+            }
+            self.state.ready[i] = false;
+            let again = Restarting {
+                run_dir: self.set.run_dir.clone(),
+                restart: n,
+                resume_frame,
+            };
+            self.spawn(i, &again)?;
+            let waited = wait_ready(
+                &self.rx,
+                &mut self.running,
+                &mut self.state,
+                |j| j == i,
+                self.ready_timeout,
+            );
+            match waited {
+                Ok(()) => break,
+                Err(LaunchError::StageFailed { stage, .. }) if stage == name => {
+                    if let Some(st) = self.running[i].as_ref().and_then(|r| r.status) {
+                        status = st.to_string();
+                    }
+                }
+                Err(e) => return Err(e),
+            }
         }
-        if (state.failure.is_some() || interrupted.is_some()) && shutdown_at.is_none() {
+        self.set.node.request_recovery()?;
+        Ok(())
+    }
+
+    /// The run: waits until every process has ended, restarting the stages that fail
+    /// while it goes and stopping the run on a failure it cannot restart or a signal.
+    /// Returns the signal's reason, if one stopped the run.
+    fn watch(&mut self, waiter: &Waiter) -> Result<Option<ShutdownReason>, LaunchError> {
+        let node = self.set.node;
+        let mut interrupted = None;
+        let mut last_print = Instant::now();
+        let mut shutdown_at: Option<Instant> = None;
+        let is_tty = std::io::stderr().is_terminal();
+        if self.state.failure.is_some() {
             let _ = node.request_shutdown();
             shutdown_at = Some(Instant::now());
         }
-        if let Some(t) = shutdown_at {
-            if t.elapsed() > Duration::from_secs(5) {
-                for r in running.iter_mut().flatten() {
+        let mut ending = false;
+        loop {
+            // Once the run's shutdown has been seen the waiter reports it at once on
+            // every call: then just give the stages a moment to exit (no spinning).
+            let wake = if ending {
+                std::thread::sleep(Duration::from_millis(20));
+                Wake::Deadline
+            } else {
+                waiter.wait(Some(Duration::from_millis(250)))?
+            };
+            if let Wake::Shutdown(reason) = wake {
+                ending = true;
+                if reason != ShutdownReason::Requested && interrupted.is_none() {
+                    interrupted = Some(reason);
+                    let _ = node.request_shutdown();
+                    shutdown_at.get_or_insert_with(Instant::now);
+                }
+            }
+            self.take_progress();
+            drain_events(&self.rx, &mut self.running, &mut self.state);
+            // Every stage that failed since the last look (each is handled in turn).
+            let (mut failed, mut all_done) = reap(&mut self.running);
+            let quiet = self.state.failure.is_none() && interrupted.is_none();
+            // Stalls: a stage busy on one message, or stopped, past its `stall_ms` is
+            // killed and handled as a failure.
+            if failed.is_empty() && quiet && !ending {
+                let run_dir = self.set.run_dir.as_deref();
+                failed.extend(kill_stalled(&mut self.running, self.set.graph, run_dir));
+            }
+            for (i, st) in failed {
+                if !(self.state.failure.is_none() && interrupted.is_none()) {
+                    continue;
+                }
+                if ending {
+                    // The run is ending anyway: the failure is the run's.
+                    let r = self.running[i].as_ref();
+                    self.state.failure = Some(LaunchError::StageFailed {
+                        stage: r.map(|r| r.name.clone()).unwrap_or_default(),
+                        status: st,
+                        message: r.map(|r| r.last_error.clone()).unwrap_or_default(),
+                    });
+                    continue;
+                }
+                // A stage died mid-run: restart it.
+                match self.restart(i, st) {
+                    Ok(()) => all_done = false,
+                    Err(e) => self.state.failure = Some(e),
+                }
+            }
+            if (self.state.failure.is_some() || interrupted.is_some()) && shutdown_at.is_none() {
+                let _ = node.request_shutdown();
+                shutdown_at = Some(Instant::now());
+            }
+            if shutdown_at.is_some_and(|t| t.elapsed() > Duration::from_secs(5)) {
+                for r in self.running.iter_mut().flatten() {
                     if r.status.is_none() {
                         let _ = r.child.kill();
                     }
                 }
             }
+            if self.set.opts.verbose && is_tty && last_print.elapsed() > Duration::from_millis(500)
+            {
+                eprint!("\r{}", self.live.line());
+                let _ = std::io::stderr().flush();
+                last_print = Instant::now();
+            }
+            if all_done {
+                break;
+            }
         }
-        if opts.verbose && is_tty && last_print.elapsed() > Duration::from_millis(500) {
-            eprint!("\r{}", live.line());
-            let _ = std::io::stderr().flush();
-            last_print = Instant::now();
+        if self.set.opts.verbose && is_tty {
+            eprintln!();
         }
-        if all_done {
-            break;
-        }
-    }
-    if opts.verbose && is_tty {
-        eprintln!();
-    }
-    let wall_s = t_start.elapsed().as_secs_f64();
-    drop(tx);
-    for h in readers {
-        let _ = h.join();
-    }
-    drain_events(&rx, &mut running, &mut state);
-    // A stage killed before its error line: report what is known.
-    if let Some(reason) = interrupted {
-        return Err(LaunchError::Interrupted(reason));
-    }
-    if let Some(e) = state.failure.take() {
-        return Err(e);
+        Ok(interrupted)
     }
 
-    let ended = Ended {
-        profiles: state.profiles,
-        restarts,
-        wall_s,
-        stdout_lines: state.stdout_lines,
-        idle_cpu,
-    };
-    report(graph, opts, run, &capture_name, sink, ended)
+    /// After [`Supervisor::watch`]: the output readers joined and their last lines
+    /// handled; the run's error, or what its report is made of.
+    fn end(
+        self,
+        interrupted: Option<ShutdownReason>,
+        idle_cpu: Vec<(String, f64)>,
+    ) -> Result<Ended, LaunchError> {
+        let wall_s = self.t_start.elapsed().as_secs_f64();
+        let Supervisor {
+            tx,
+            rx,
+            mut running,
+            readers,
+            mut state,
+            restarts,
+            ..
+        } = self;
+        drop(tx);
+        for h in readers {
+            let _ = h.join();
+        }
+        drain_events(&rx, &mut running, &mut state);
+        // A stage killed before its error line: report what is known.
+        if let Some(reason) = interrupted {
+            return Err(LaunchError::Interrupted(reason));
+        }
+        if let Some(e) = state.failure.take() {
+            return Err(e);
+        }
+        Ok(Ended {
+            profiles: state.profiles,
+            restarts,
+            wall_s,
+            stdout_lines: state.stdout_lines,
+            idle_cpu,
+        })
+    }
 }
 
 /// What a run that ended without an error leaves for its report.
@@ -816,8 +906,9 @@ fn drain_events(rx: &Receiver<Event>, running: &mut [Option<Running>], st: &mut 
     }
 }
 
-/// How long a stage may take to say `ready` (its model loads included).
-const READY_TIMEOUT: Duration = Duration::from_secs(60);
+/// How long a stage may take to say `ready` (its model loads included), unless
+/// [`LaunchOptions::ready_timeout`] says otherwise.
+pub(super) const DEFAULT_READY_TIMEOUT: Duration = Duration::from_secs(60);
 
 /// Waits until every stage `want(i)` said `ready` on its control channel; fails if one
 /// exits first or `timeout` passes.
@@ -867,11 +958,13 @@ fn wait_ready(
                             which is its own output: write it to the file descriptor \
                             $FACETRACK_CONTROL_FD instead"
                             .to_string(),
-                        _ => String::new(),
+                        _ => "; if it is only slow to start (a large model to load), give \
+                            it longer with `facetrack run --ready-timeout SECONDS`"
+                            .to_string(),
                     };
                     return Err(LaunchError::NotReady {
                         stage,
-                        seconds: timeout.as_secs(),
+                        seconds: timeout.as_secs_f64(),
                         hint,
                     });
                 }
@@ -959,6 +1052,38 @@ mod tests {
         // The same line on the control channel is ready.
         tx.send(Event::Ready(0)).unwrap();
         wait_ready(&rx, &mut running, &mut st, |_| true, Duration::from_secs(1)).unwrap();
+        let r = running[0].as_mut().unwrap();
+        let _ = r.child.kill();
+        let _ = r.child.wait();
+    }
+
+    #[test]
+    fn a_stage_silent_past_the_timeout_is_named_with_the_option_that_gives_it_longer() {
+        let child = Command::new("sleep").arg("5").spawn().unwrap();
+        let (mut running, mut st) = one_stage("landmarks", child);
+        let (_tx, rx) = unbounded();
+        let t = Instant::now();
+        let e = wait_ready(
+            &rx,
+            &mut running,
+            &mut st,
+            |_| true,
+            Duration::from_millis(300),
+        )
+        .unwrap_err();
+        assert!(
+            t.elapsed() >= Duration::from_millis(300),
+            "{:?}",
+            t.elapsed()
+        );
+        assert!(matches!(e, LaunchError::NotReady { .. }), "{e:?}");
+        let e = e.to_string();
+        assert!(
+            e.contains("stage `landmarks` did not write `ready`")
+                && e.contains("within 0.3 s")
+                && e.contains("--ready-timeout SECONDS"),
+            "{e}"
+        );
         let r = running[0].as_mut().unwrap();
         let _ = r.child.kill();
         let _ = r.child.wait();
