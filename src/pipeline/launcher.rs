@@ -45,6 +45,7 @@ use super::profile::{ProfileError, RestartRecord, RunProfile, StageProfile};
 use super::recovery;
 use crate::graph::{GraphError, StageSource, ValidGraph, Value};
 
+mod progress;
 mod supervise;
 use supervise::{stage_program, supervise};
 
