@@ -4,7 +4,7 @@
 //! - [`synth_scenario`]: `facetrack synth` — a ground-truth synthetic sequence.
 //! - [`eval_files`]: `facetrack eval` — accuracy of states.csv against gt.csv.
 //! - [`sensitivity`]: the paper's pose-noise experiment.
-//! - [`bench`]: `facetrack bench` — the speed table.
+//! - [`bench`](mod@bench): `facetrack bench` — the speed table.
 
 pub mod batch;
 pub mod bench;

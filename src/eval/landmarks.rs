@@ -24,7 +24,7 @@
 //! # The measure
 //!
 //! The **NME** of a frame is the mean, over the 46 pairs of
-//! [`CORRESPONDENCES`](crate::fit::CORRESPONDENCES), of the distance between the
+//! [`CORRESPONDENCES`], of the distance between the
 //! estimate's point (the Candide vertex of the pair) and the reference's iBUG point,
 //! divided by the reference's outer-eye-corner distance (iBUG points 36 and 45), in
 //! percent. A frame is **scored** when the reference has a face there and the estimate a

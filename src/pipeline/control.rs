@@ -2,7 +2,7 @@
 //! not the stage's stdout, which stays the stage's to print on (the launcher forwards
 //! it, prefixed by the stage's name).
 //!
-//! The launcher ([`attach`]) gives every stage process the write end of a pipe as file
+//! The launcher (`attach`) gives every stage process the write end of a pipe as file
 //! descriptor [`CONTROL_FD`] (3) and says so in the environment ([`CONTROL_FD_ENV`]). The
 //! stage writes one line per message:
 //!

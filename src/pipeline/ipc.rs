@@ -358,7 +358,7 @@ pub struct CleanupReport {
 /// A node killed while it was starting (between creating a service or port tag file and
 /// finalising it) leaves a tag that iceoryx2 0.10 never lists, so its own clean-up fails
 /// with `InternalError` on that node forever. Such unfinished tags of a dead node are
-/// removed here first ([`remove_unfinished_tags`]).
+/// removed here first (`remove_unfinished_tags`).
 pub fn cleanup_dead_nodes(config: &Config) -> Result<CleanupReport, IpcError> {
     use iceoryx2::node::NodeView;
     let mut report = CleanupReport::default();

@@ -222,7 +222,7 @@ impl Sink {
         Ok(vertices_of(&mut self.projector, m))
     }
 
-    /// Projects the vertex columns with `projector` ([`vertices_of`]).
+    /// Projects the vertex columns with `projector` (`vertices_of`).
     pub fn with_projector(mut self, projector: Option<Tracker>) -> Self {
         self.projector = projector;
         self

@@ -1,7 +1,7 @@
 //! The stage runtime's one abstraction: a [`Stage`] is a kind of graph node written once,
 //! and hosted over either transport — a process over iceoryx2 shared memory
-//! ([`super::host::serve_ipc`], what `facetrack run` starts) or a thread over
-//! crossbeam channels ([`super::host::thread_body`], what `facetrack run --in-process`
+//! (`host::serve_ipc`, what `facetrack run` starts) or a thread over
+//! crossbeam channels (`host::thread_body`, what `facetrack run --in-process`
 //! starts). The runtime owns transport, waiting, profiling, de-duplication after a
 //! peer's restart, and the stage's checkpoint; the stage owns its logic.
 //!

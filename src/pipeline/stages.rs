@@ -125,7 +125,7 @@ impl FrameRef {
 /// [`FrameRef`]; between processes the shared-memory sample itself
 /// ([`super::ipc::Frame`]), read in place.
 pub trait FrameInput {
-    /// The header (never trusted: [`FrameInput::view`] checks it).
+    /// The header (never trusted: [`FrameInput::checked_view`] checks it).
     fn frame_header(&self) -> &FrameHeader;
     /// The pixel bytes that arrived.
     fn payload(&self) -> &[u8];
