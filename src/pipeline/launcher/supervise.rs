@@ -501,7 +501,7 @@ impl<'a> Supervisor<'a> {
             );
             match waited {
                 Ok(()) => break,
-                Err(LaunchError::StageFailed { stage, .. }) if stage == name => {
+                Err(LaunchError::StageFailed { stage, .. }) if stage == graph.stages[i].name => {
                     if let Some(st) = self.running[i].as_ref().and_then(|r| r.status) {
                         status = st.to_string();
                     }
