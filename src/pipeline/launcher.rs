@@ -45,9 +45,11 @@ use super::profile::{ProfileError, RestartRecord, RunProfile, StageProfile};
 use super::recovery;
 use crate::graph::{GraphError, StageSource, ValidGraph, Value};
 
+mod command;
 mod progress;
 mod supervise;
-use supervise::{stage_program, supervise};
+use command::stage_program;
+use supervise::supervise;
 
 /// Errors of a multi-process run.
 #[derive(Debug, Error)]
