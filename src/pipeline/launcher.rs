@@ -49,7 +49,7 @@ mod command;
 mod progress;
 mod supervise;
 use command::stage_program;
-use supervise::supervise;
+use supervise::{supervise, Setting};
 
 /// Errors of a multi-process run.
 #[derive(Debug, Error)]
@@ -296,12 +296,16 @@ pub fn launch(graph_path: &Path, opts: &LaunchOptions) -> Result<LaunchReport, L
         path: dir.clone(),
         source,
     })?;
-    let run_dir = Some(dir);
-    let result = supervise(
-        graph_path, &graph, opts, &stage_dir, run, &node, capture, sink, &run_dir,
-    );
-    if let Some(dir) = &run_dir {
-        let _ = std::fs::remove_dir_all(dir);
-    }
+    let set = Setting {
+        graph_path,
+        graph: &graph,
+        opts,
+        stage_dir: &stage_dir,
+        run,
+        node: &node,
+        run_dir: Some(dir.clone()),
+    };
+    let result = supervise(set, capture, sink);
+    let _ = std::fs::remove_dir_all(&dir);
     result
 }

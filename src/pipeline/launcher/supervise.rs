@@ -94,20 +94,14 @@ enum Stream {
     Control,
 }
 
-/// Starts the stages, watches them (restarting those whose policy says so), and
-/// gathers the report.
-#[allow(clippy::too_many_arguments)]
+/// Starts the stages of `set` (`capture`: the capture's index, `sink`: the sink's),
+/// watches them (restarting those whose policy says so), and gathers the report.
 pub(super) fn supervise(
-    graph_path: &Path,
-    graph: &ValidGraph,
-    opts: &LaunchOptions,
-    stage_dir: &Path,
-    run: RunId,
-    node: &IpcNode,
+    set: Setting<'_>,
     capture: usize,
     sink: Option<usize>,
-    run_dir: &Option<PathBuf>,
 ) -> Result<LaunchReport, LaunchError> {
+    let (graph, opts, run, node) = (set.graph, set.opts, set.run, set.node);
     // Progress: the sink's republished final states (one of the external subscribers).
     let progress: Option<Subscriber<FinalStateMsg>> = match sink {
         Some(i) => {
@@ -120,18 +114,7 @@ pub(super) fn supervise(
     let waiter = Waiter::new()?;
     let _w1 = progress.as_ref().map(|p| waiter.watch(p)).transpose()?;
     let _w2 = waiter.watch_shutdown(node)?;
-    let mut sv = Supervisor::new(
-        Setting {
-            graph_path,
-            graph,
-            opts,
-            stage_dir,
-            run,
-            node,
-            run_dir: run_dir.clone(),
-        },
-        progress.as_ref(),
-    );
+    let mut sv = Supervisor::new(set, progress.as_ref());
     let idle_cpu = match sv.start(capture) {
         Ok(idle_cpu) => idle_cpu,
         Err(e) => {
@@ -146,14 +129,21 @@ pub(super) fn supervise(
 }
 
 /// What every stage process of a run is started from.
-struct Setting<'a> {
-    graph_path: &'a Path,
-    graph: &'a ValidGraph,
-    opts: &'a LaunchOptions,
-    stage_dir: &'a Path,
-    run: RunId,
-    node: &'a IpcNode,
-    run_dir: Option<PathBuf>,
+pub(super) struct Setting<'a> {
+    /// The graph file (passed to every stage process).
+    pub(super) graph_path: &'a Path,
+    /// The graph, validated with the run's overrides.
+    pub(super) graph: &'a ValidGraph,
+    /// The run's options.
+    pub(super) opts: &'a LaunchOptions,
+    /// Where the built-in stage executables are.
+    pub(super) stage_dir: &'a Path,
+    /// The run id.
+    pub(super) run: RunId,
+    /// The launcher's node.
+    pub(super) node: &'a IpcNode,
+    /// The run folder (checkpoints, heartbeats, trained trackers).
+    pub(super) run_dir: Option<PathBuf>,
 }
 
 /// The launcher's side of a run: the stage processes, the threads reading their
