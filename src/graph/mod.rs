@@ -103,9 +103,9 @@
 //!   that are otherwise derived from the graph ([`Limits`]).
 //! - `permissions` (default `User`): [`Permissions`], who may read the files, folders and
 //!   shared memory the run creates: `User` (0600/0700), `Group` or `All`.
-//! - `waiting` (optional): [`Waiting`], `(spin_us: 100)`: how long a stage process polls
-//!   for a patch or patch request before it parks on the WaitSet (0..=10000 µs; 0 parks
-//!   at once).
+//! - `waiting` (optional): [`Waiting`], `(spin_us: 100)`: how long a stage polls for a
+//!   patch or patch request before it parks (0..=10000 µs; 0 parks at once), in both
+//!   runners.
 //!
 //! # Use
 //!
@@ -162,14 +162,13 @@ pub struct Graph {
     pub waiting: Waiting,
 }
 
-/// How a stage process waits, between processes, for a message due within microseconds
-/// (a patch after its request, in a CCA stage; the next request, in patch-warp): it polls
-/// the input for at most `spin_us` microseconds (yielding the core between polls), then
-/// parks on the iceoryx2 WaitSet until woken. A wake-up from the WaitSet costs 10–75 µs
-/// on a 2-core machine, a polled hop a few µs; 15 patch round trips make a frame.
-/// Waits that last about a frame period (the next state, a final state) park at once.
-/// `spin_us: 0` parks at once everywhere. The in-process transport's crossbeam channels
-/// spin briefly before parking by themselves and ignore this.
+/// How a stage waits for a message due within microseconds (a patch after its request,
+/// in a CCA stage; the next request, in patch-warp): it polls the input for at most
+/// `spin_us` microseconds (yielding the core between polls), then parks until woken (on
+/// the iceoryx2 WaitSet between processes, in the crossbeam channel in one process). A
+/// wake-up costs 10–75 µs on a 2-core machine, a polled hop a few µs; 15 patch round
+/// trips make a frame. Waits that last about a frame period (the next state, a final
+/// state) park at once. `spin_us: 0` parks at once everywhere.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Waiting {

@@ -358,6 +358,22 @@ impl Inbox {
         m
     }
 
+    /// [`Inbox::recv`] for a message due within microseconds (a patch after its
+    /// request): polls the channel for at most `spin`, yielding the core between polls,
+    /// before it blocks (the in-process half of [`crate::graph::Waiting`]).
+    fn recv_soon(&self, spin: std::time::Duration) -> Option<Msg> {
+        let m = metered_wait(|| {
+            spin_for(spin, || match self.rx.try_recv() {
+                Ok(m) => Some(Some(m)),
+                Err(crossbeam_channel::TryRecvError::Empty) => None,
+                Err(crossbeam_channel::TryRecvError::Disconnected) => Some(None),
+            })
+            .unwrap_or_else(|| self.rx.recv().ok())
+        });
+        meter_message(m.as_ref(), &self.link);
+        m
+    }
+
     /// The next message if one is queued.
     fn try_recv(&self) -> Option<Msg> {
         let m = self.rx.try_recv().ok();
@@ -410,13 +426,47 @@ impl Inbox {
 /// arrive on `frames` are taken and held (the newest `keep`): a stage that needs only
 /// some frames (patch-warp and the fused CCA stages skip those reference-update
 /// searches without tracking) never leaves the capture blocked on a full channel.
+/// `spin`: how long to poll both before blocking ([`Inbox::recv_soon`]), for a stage
+/// whose next message is due within microseconds (patch-warp's next request).
 fn recv_keeping_frames(
     primary: &Inbox,
     frames: Option<&mut Inbox>,
+    spin: std::time::Duration,
 ) -> Result<Option<Msg>, PipelineError> {
     let Some(frames) = frames else {
-        return Ok(primary.recv());
+        return Ok(primary.recv_soon(spin));
     };
+    let polled = metered_wait(|| {
+        spin_for(spin, || {
+            match primary.rx.try_recv() {
+                Ok(m) => {
+                    meter_message(Some(&m), &primary.link);
+                    return Some(Ok(Some(m)));
+                }
+                Err(crossbeam_channel::TryRecvError::Disconnected) => return Some(Ok(None)),
+                Err(crossbeam_channel::TryRecvError::Empty) => {}
+            }
+            if !frames.ended {
+                match frames.rx.try_recv() {
+                    Ok(m @ Msg::Frame(_)) => {
+                        meter_message(Some(&m), &frames.link);
+                        if let Msg::Frame(f) = m {
+                            frames.hold(f);
+                        }
+                    }
+                    Ok(other) => {
+                        return Some(Err(frames.protocol(format!("unexpected {other:?}"))))
+                    }
+                    Err(crossbeam_channel::TryRecvError::Disconnected) => frames.ended = true,
+                    Err(crossbeam_channel::TryRecvError::Empty) => {}
+                }
+            }
+            None
+        })
+    });
+    if let Some(got) = polled {
+        return got;
+    }
     loop {
         if frames.ended {
             return Ok(primary.recv());
@@ -437,6 +487,24 @@ fn recv_keeping_frames(
             Ok(other) => return Err(frames.protocol(format!("unexpected {other:?}"))),
             Err(_) => frames.ended = true,
         }
+    }
+}
+
+/// Polls `poll` until it gives something or `budget` has passed, yielding the core
+/// between polls (bounded: on two cores the thread that will answer may need this one).
+fn spin_for<T>(budget: std::time::Duration, mut poll: impl FnMut() -> Option<T>) -> Option<T> {
+    if budget.is_zero() {
+        return None;
+    }
+    let t = std::time::Instant::now();
+    loop {
+        if let Some(v) = poll() {
+            return Some(v);
+        }
+        if t.elapsed() >= budget {
+            return None;
+        }
+        std::thread::yield_now();
     }
 }
 
@@ -659,4 +727,81 @@ pub(crate) fn reference_config(stage: &crate::graph::ValidStage) -> TrackerConfi
         c.alpha = a;
     }
     c
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::{Duration, Instant};
+
+    fn inbox(rx: Receiver<Msg>) -> Inbox {
+        Inbox {
+            stage: "s".into(),
+            port: "p".into(),
+            link: Arc::from("t.o -> s.p"),
+            rx,
+            held: std::collections::VecDeque::new(),
+            keep: 1,
+            ended: false,
+        }
+    }
+
+    #[test]
+    fn a_spin_returns_what_comes_within_its_budget_and_gives_up_after_it() {
+        let mut polls = 0;
+        let none = spin_for(Duration::ZERO, || {
+            polls += 1;
+            Some(1)
+        });
+        assert_eq!((none, polls), (None, 0), "a zero budget polls nothing");
+        let mut n = 0;
+        let got = spin_for(Duration::from_secs(10), || {
+            n += 1;
+            (n == 3).then_some(7)
+        });
+        assert_eq!((got, n), (Some(7), 3));
+        let t = Instant::now();
+        assert_eq!(spin_for(Duration::from_millis(5), || None::<u8>), None);
+        assert!(t.elapsed() >= Duration::from_millis(5));
+    }
+
+    #[test]
+    fn recv_soon_takes_a_message_sent_while_it_spins_and_ends_with_its_senders() {
+        let (tx, rx) = crossbeam_channel::bounded(1);
+        let ib = inbox(rx);
+        let sender = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(2));
+            tx.send(Msg::State(StateMsg::new(
+                1,
+                5,
+                [0.0; crate::model::N_STATE],
+            )))
+            .expect("receiver alive");
+            tx
+        });
+        match ib.recv_soon(Duration::from_secs(10)) {
+            Some(Msg::State(s)) => assert_eq!(s.seq, 5),
+            other => panic!("expected the state, got {other:?}"),
+        }
+        let tx = sender.join().expect("sender thread");
+        let late = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(20));
+            tx.send(Msg::State(StateMsg::new(
+                1,
+                6,
+                [0.0; crate::model::N_STATE],
+            )))
+            .expect("receiver alive");
+        });
+        // A spin shorter than the wait: the blocking receive takes over.
+        match ib.recv_soon(Duration::from_micros(50)) {
+            Some(Msg::State(s)) => assert_eq!(s.seq, 6),
+            other => panic!("expected the late state, got {other:?}"),
+        }
+        late.join().expect("late sender");
+        assert!(
+            ib.recv_soon(Duration::from_millis(1)).is_none(),
+            "senders gone"
+        );
+    }
 }

@@ -3,6 +3,7 @@
 //! reference-update (the sink and the `landmarks` stage are hosted by `host.rs`).
 
 use super::*;
+use std::time::Duration;
 
 /// With `done` linked, the capture keeps at most `window` frames ahead of the final
 /// states coming back, as between processes (a decoded frame waits for room; a
@@ -73,12 +74,14 @@ pub(super) struct Follow {
 }
 
 /// `stage` is `None` when frame 0 had no face: the stage comes with the first state, of
-/// the first tracker reference-update trained.
+/// the first tracker reference-update trained. `spin`: how long it polls for a patch
+/// after its request before it blocks (the graph's `waiting`).
 pub(super) fn cca_body(
     mut stage: Option<CcaStage>,
     fused: bool,
     follow: Follow,
     window: u64,
+    spin: Duration,
 ) -> Body {
     Box::new(move |mut ports: Ports, mut st: Stats| {
         let states = required_input(&mut ports, "state")?;
@@ -97,7 +100,7 @@ pub(super) fn cca_body(
             f.keep = window as usize + 1;
         }
         let sfi = follow.k;
-        while let Some(msg) = recv_keeping_frames(&states, frames.as_mut())? {
+        while let Some(msg) = recv_keeping_frames(&states, frames.as_mut(), Duration::ZERO)? {
             let Msg::State(state) = msg else {
                 return Err(states.protocol(format!("unexpected {msg:?}")));
             };
@@ -162,7 +165,7 @@ pub(super) fn cca_body(
                     ports_ref
                         .send("requests", Msg::Request { sfi, state: req })
                         .map_err(|e| StageError::Protocol(e.to_string()))?;
-                    match patches.recv() {
+                    match patches.recv_soon(spin) {
                         Some(Msg::Patch(p)) => Ok(p),
                         Some(other) => Err(StageError::Protocol(format!(
                             "`patches`: unexpected {other:?}"
@@ -181,12 +184,14 @@ pub(super) fn cca_body(
     })
 }
 
-pub(super) fn patch_warp_body(mut pw: PatchWarp, window: u64) -> Body {
+/// `spin`: how long it polls for the next request before it blocks (the graph's
+/// `waiting`).
+pub(super) fn patch_warp_body(mut pw: PatchWarp, window: u64, spin: Duration) -> Body {
     Box::new(move |mut ports: Ports, mut st: Stats| {
         let requests = required_input(&mut ports, "requests")?;
         let mut frames = required_input(&mut ports, "frames")?;
         frames.keep = window as usize + 1;
-        while let Some(msg) = recv_keeping_frames(&requests, Some(&mut frames))? {
+        while let Some(msg) = recv_keeping_frames(&requests, Some(&mut frames), spin)? {
             let Msg::Request { sfi, state } = msg else {
                 return Err(requests.protocol(format!("unexpected {msg:?}")));
             };

@@ -473,6 +473,8 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
         .unwrap_or(1)
         .max(1) as u64;
     bodies[capture_i] = Some(capture_body(capture, window));
+    // Spin-then-park for the waits answered within microseconds, as between processes.
+    let spin = graph.graph.waiting.spin();
     bodies[ref_i] = Some(reference_update_body(ru, frame0.clone(), ru_tracker));
     for (k, ((i, _), stage)) in cca.iter().zip(cca_stages).enumerate() {
         let fused = graph.stages[*i].kind_name().ends_with("-fused");
@@ -483,7 +485,7 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
             config: configs[k].clone(),
             run_id,
         };
-        bodies[*i] = Some(cca_body(stage, fused, follow, window));
+        bodies[*i] = Some(cca_body(stage, fused, follow, window, spin));
     }
     // Stages of the kinds the running program registered, over the stage runtime.
     for (i, s) in graph.stages.iter().enumerate() {
@@ -529,7 +531,7 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
             let pw = PatchWarp::new(&model, p.as_ref(), TrackerConfig::default(), run_id)
                 .map_err(stage_err(&s.name))?
                 .with_acquisitions(acquisitions.clone());
-            bodies[i] = Some(patch_warp_body(pw, window));
+            bodies[i] = Some(patch_warp_body(pw, window, spin));
         }
     }
 
