@@ -101,6 +101,12 @@ pub struct PortSpec {
     pub many: bool,
     /// What the port carries and when.
     pub doc: &'static str,
+    /// Outputs only: the input whose messages this output answers, one answer each
+    /// (patch-warp's `patches` answer its `requests`). Between processes each linked
+    /// stage that sends on that input then gets the answers to its own messages only,
+    /// over a service of its own ([`crate::graph::ValidGraph::service_port`]); a linked
+    /// stage that sends none gets every answer.
+    pub answers: Option<&'static str>,
 }
 
 /// The type of a parameter value.
@@ -235,6 +241,7 @@ pub const fn input(name: &'static str, message: MessageType, doc: &'static str) 
         required: true,
         many: false,
         doc,
+        answers: None,
     }
 }
 
@@ -247,6 +254,7 @@ pub const fn output(name: &'static str, message: MessageType, doc: &'static str)
         required: false,
         many: false,
         doc,
+        answers: None,
     }
 }
 
@@ -316,12 +324,24 @@ pub fn register(spec: &'static KindSpec) -> Result<(), RegisterError> {
 /// define.
 pub const KINDS_ENV: &str = "FACETRACK_KINDS";
 
+/// A port in the launcher's kind list: name, direction, message, required, many, doc,
+/// answers ([`PortSpec`]).
+type PortDecl = (
+    String,
+    Direction,
+    MessageType,
+    bool,
+    bool,
+    String,
+    Option<String>,
+);
+
 /// An owned mirror of [`KindSpec`] for [`KINDS_ENV`].
 #[derive(Debug, Serialize, Deserialize)]
 struct KindDecl {
     name: String,
     doc: String,
-    ports: Vec<(String, Direction, MessageType, bool, bool, String)>,
+    ports: Vec<PortDecl>,
     params: Vec<ParamDecl>,
 }
 
@@ -362,6 +382,7 @@ pub fn export_registered() -> Option<String> {
                         p.required,
                         p.many,
                         p.doc.into(),
+                        p.answers.map(String::from),
                     )
                 })
                 .collect(),
@@ -435,14 +456,17 @@ fn specs_from_json(text: &str) -> Result<Vec<KindSpec>, String> {
         let ports: Vec<PortSpec> = d
             .ports
             .into_iter()
-            .map(|(name, direction, message, required, many, doc)| PortSpec {
-                name: leak(name),
-                direction,
-                message,
-                required,
-                many,
-                doc: leak(doc),
-            })
+            .map(
+                |(name, direction, message, required, many, doc, answers)| PortSpec {
+                    name: leak(name),
+                    direction,
+                    message,
+                    required,
+                    many,
+                    doc: leak(doc),
+                    answers: answers.map(leak),
+                },
+            )
             .collect();
         let mut params = Vec::new();
         for p in d.params {

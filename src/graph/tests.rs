@@ -978,3 +978,36 @@ fn non_ascii_text_is_located_by_characters() {
     assert_eq!(loc.line, line_of(&text, "capturé"));
     assert_eq!(loc.col, 13, "{e}");
 }
+
+#[test]
+fn patches_go_on_a_service_per_requester_and_a_watcher_gets_the_shared_one() {
+    let text = DEFAULT
+        .replacen(
+            "    ],\n    links: [\n",
+            "        (\n            name: \"patch-watch\",\n            exec: \"/bin/cat\",\n            \
+             ports: [(name: \"patches\", direction: In, message: Patch)],\n        ),\n    ],\n    links: [\n        \
+             (\"patch-warp.patches\", \"patch-watch.patches\"),\n",
+            1,
+        );
+    let g = parse(&text, "test.ron").expect("valid graph");
+    for cca in ["pose-cca", "upper-face-cca", "mouth-cca"] {
+        assert!(g.asks("patch-warp", "patches", cca));
+        assert_eq!(
+            g.service_port("patch-warp", "patches", cca),
+            format!("patches.{cca}")
+        );
+    }
+    // A stage that sends no request gets every patch, on the output's own service.
+    assert!(!g.asks("patch-warp", "patches", "patch-watch"));
+    assert_eq!(
+        g.service_port("patch-warp", "patches", "patch-watch"),
+        "patches"
+    );
+    // Outputs that answer nothing keep their name.
+    assert_eq!(g.service_port("capture", "frames", "patch-warp"), "frames");
+    assert_eq!(
+        g.service_port("pose-cca", "state", "upper-face-cca"),
+        "state"
+    );
+    assert!(!g.asks("pose-cca", "requests", "patch-warp"));
+}

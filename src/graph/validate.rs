@@ -59,6 +59,35 @@ impl ValidGraph {
             .iter()
             .filter(move |l| l.to.stage == stage && l.to.port == port)
     }
+
+    /// The port part of the name of the service that carries `from_stage.from_port` to
+    /// stage `to_stage` between processes ([`crate::pipeline::ipc::service_name`]).
+    ///
+    /// It is the output's name, except for an output that answers an input
+    /// ([`PortSpec::answers`](crate::graph::PortSpec::answers)) when `to_stage` sends on
+    /// that input: then `"{from_port}.{to_stage}"`, a service of `to_stage`'s answers
+    /// alone (stage names have no dots). patch-warp answers each CCA stage's patch
+    /// requests on its own service, so a patch wakes and reaches only the stage that
+    /// asked for it.
+    pub fn service_port(&self, from_stage: &str, from_port: &str, to_stage: &str) -> String {
+        if self.asks(from_stage, from_port, to_stage) {
+            format!("{from_port}.{to_stage}")
+        } else {
+            from_port.to_string()
+        }
+    }
+
+    /// Whether `to_stage` sends on the input that output `from_stage.from_port` answers.
+    pub fn asks(&self, from_stage: &str, from_port: &str, to_stage: &str) -> bool {
+        let answers = match self.stage(from_stage).map(|s| &s.source) {
+            Some(StageSource::Kind(k)) => k.port(from_port, Direction::Out).and_then(|p| p.answers),
+            _ => None,
+        };
+        answers.is_some_and(|input| {
+            self.links_to(from_stage, input)
+                .any(|l| l.from.stage == to_stage)
+        })
+    }
 }
 
 /// What runs a stage.

@@ -129,21 +129,24 @@ pub(super) fn serve_ipc(
         for l in ctx.graph.links_to(ctx.name(), p.name) {
             let name = ctx.link_name(&l.from.stage, p.name);
             let cfg = super::process::service_config(ctx.graph, &l.from.stage, &l.from.port);
+            let service = ctx
+                .graph
+                .service_port(&l.from.stage, &l.from.port, ctx.name());
             let sub = match p.message {
                 MessageType::Frame => {
                     Sub::Frames(ctx.frame_subscriber_of(&l.from.stage, &l.from.port)?)
                 }
                 MessageType::State => {
-                    Sub::State(ctx.node.subscriber(&l.from.stage, &l.from.port, &cfg)?)
+                    Sub::State(ctx.node.subscriber(&l.from.stage, &service, &cfg)?)
                 }
                 MessageType::FinalState => {
-                    Sub::Final(ctx.node.subscriber(&l.from.stage, &l.from.port, &cfg)?)
+                    Sub::Final(ctx.node.subscriber(&l.from.stage, &service, &cfg)?)
                 }
                 MessageType::Check => {
-                    Sub::Check(ctx.node.subscriber(&l.from.stage, &l.from.port, &cfg)?)
+                    Sub::Check(ctx.node.subscriber(&l.from.stage, &service, &cfg)?)
                 }
                 MessageType::Observation => {
-                    Sub::Observation(ctx.node.subscriber(&l.from.stage, &l.from.port, &cfg)?)
+                    Sub::Observation(ctx.node.subscriber(&l.from.stage, &service, &cfg)?)
                 }
                 m => return Err(unsupported(spec, p.name, Direction::In, m).into()),
             };

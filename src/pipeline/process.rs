@@ -381,9 +381,10 @@ impl CustomStage {
             .next()
             .ok_or_else(|| StageError::Protocol(format!("input `{port}` is not linked")))?;
         let cfg = service_config(&self.graph, &l.from.stage, &l.from.port);
-        Ok(self
-            .node
-            .subscriber::<T>(&l.from.stage, &l.from.port, &cfg)?)
+        let port = self
+            .graph
+            .service_port(&l.from.stage, &l.from.port, &self.args.stage);
+        Ok(self.node.subscriber::<T>(&l.from.stage, &port, &cfg)?)
     }
 
     /// Tells the launcher that every port exists (on the control channel,

@@ -201,11 +201,15 @@ pub static KINDS: &[KindSpec] = &[
                     "states to warp at, from every CCA stage (fan-in)",
                 )
             },
-            output(
-                "patches",
-                MessageType::Patch,
-                "one patch per request, tagged with its SFI, seq and iteration",
-            ),
+            PortSpec {
+                answers: Some("requests"),
+                ..output(
+                    "patches",
+                    MessageType::Patch,
+                    "one patch per request, tagged with its SFI, seq and iteration, to the \
+                     stage that asked",
+                )
+            },
         ],
         params: &[MODEL],
     },

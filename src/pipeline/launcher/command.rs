@@ -82,7 +82,8 @@ pub(super) fn stage_command(
             .filter(|p| p.direction == crate::graph::Direction::In)
         {
             for l in graph.links_to(&s.name, &p.name) {
-                let service = crate::pipeline::ipc::service_name(run, &l.from.stage, &l.from.port)?;
+                let port = graph.service_port(&l.from.stage, &l.from.port, &s.name);
+                let service = crate::pipeline::ipc::service_name(run, &l.from.stage, &port)?;
                 cmd.arg("--input").arg(format!("{}={service}", p.name));
             }
         }

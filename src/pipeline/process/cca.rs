@@ -231,8 +231,9 @@ pub(super) fn cca(ctx: &Ctx<'_>, mut rec: Recorder, fused: bool) -> Result<Recor
                         StageError::Protocol("the run ended while a patch was expected".into())
                     })?;
                     rec_ref.count_received(1);
-                    // Every CCA stage sees every patch: skip the other SFIs', and answers
-                    // to requests sent again after a restart.
+                    // Patches come on this stage's own service (`ValidGraph::service_port`):
+                    // skip answers to requests sent again after a restart (and, should a
+                    // graph share one requester's service, other SFIs').
                     if p.header.sfi as usize == k
                         && p.header.seq == seq
                         && p.header.stage_iter == iter

@@ -223,6 +223,18 @@ impl Ctx<'_> {
         Ok(self.node.publisher::<T>(port, &cfg)?)
     }
 
+    /// A publisher of output `port` (one that answers an input, `PortSpec::answers`) on
+    /// the service of stage `to`'s answers ([`ValidGraph::service_port`]).
+    pub(super) fn answer_publisher<T: Message>(
+        &self,
+        port: &str,
+        to: &str,
+    ) -> Result<Publisher<T>, ProcessError> {
+        let cfg = service_config(self.graph, &self.stage.name, port);
+        let service = self.graph.service_port(&self.stage.name, port, to);
+        Ok(self.node.publisher::<T>(&service, &cfg)?)
+    }
+
     /// Subscribers to every link into input `port`, with each link's source stage.
     pub(super) fn subscribers<T: Message>(
         &self,
@@ -233,8 +245,13 @@ impl Ctx<'_> {
             let cfg = service_config(self.graph, &l.from.stage, &l.from.port);
             subs.push((
                 l.from.stage.clone(),
-                self.node
-                    .subscriber::<T>(&l.from.stage, &l.from.port, &cfg)?,
+                self.node.subscriber::<T>(
+                    &l.from.stage,
+                    &self
+                        .graph
+                        .service_port(&l.from.stage, &l.from.port, &self.stage.name),
+                    &cfg,
+                )?,
             ));
         }
         Ok(subs)

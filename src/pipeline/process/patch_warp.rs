@@ -6,7 +6,30 @@ use super::*;
 pub(super) fn patch_warp(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, ProcessError> {
     let frames = ctx.frames("frames")?;
     let requests = ctx.subscribers::<StateMsg>("requests")?;
-    let patches = ctx.publisher::<PatchMsg>("patches")?;
+    // Each requester gets its patches on a service of its own (`ValidGraph::service_port`):
+    // a patch wakes only the stage that asked. Stages linked to `patches` that ask for
+    // none (a program watching them) get every patch on the port's own service.
+    let mut answer = Vec::new();
+    for (from, _) in &requests {
+        let linked = ctx
+            .graph
+            .links_from(ctx.name(), "patches")
+            .any(|l| l.to.stage == *from);
+        answer.push(if linked {
+            Some(ctx.answer_publisher::<PatchMsg>("patches", from)?)
+        } else {
+            None
+        });
+    }
+    let every = if ctx
+        .graph
+        .links_from(ctx.name(), "patches")
+        .any(|l| !ctx.graph.asks(ctx.name(), "patches", &l.to.stage))
+    {
+        Some(ctx.publisher::<PatchMsg>("patches")?)
+    } else {
+        None
+    };
     let sfis: Vec<usize> = requests
         .iter()
         .map(|(from, _)| {
@@ -94,7 +117,9 @@ pub(super) fn patch_warp(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, P
                 }
                 let header = pw.warp_into(sfis[i], &req, &held, &mut out.values)?;
                 out.header = header;
-                patches.send(*out)?;
+                for p in answer[i].iter().chain(every.iter()) {
+                    p.send(*out)?;
+                }
                 rec.record(
                     "request",
                     req.seq,
