@@ -567,10 +567,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 jsonl,
             })?;
             println!(
-                "tracked {} frames ({} lost, {} reacquired, shot cuts at {:?}): training {:.3} s, tracking {:.3} ms/frame",
+                "tracked {} frames ({} lost, {} reacquired, {} corrected, shot cuts at {:?}): training {:.3} s, tracking {:.3} ms/frame",
                 s.frames,
                 s.lost,
                 s.reacquired,
+                s.corrected,
                 s.cuts,
                 s.train_s,
                 s.track_s_per_frame * 1e3

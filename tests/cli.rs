@@ -26,7 +26,7 @@ fn synth_track_eval_round_trip() {
         &trk,
     ));
     assert!(
-        text.contains("tracked 40 frames (0 lost, 0 reacquired, shot cuts at [])"),
+        text.contains("tracked 40 frames (0 lost, 0 reacquired, 0 corrected, shot cuts at [])"),
         "{text}"
     );
     let states = std::fs::read_to_string(trk.join("states.csv")).unwrap();

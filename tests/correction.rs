@@ -4,7 +4,8 @@
 //! references back at their anchors); a session applies each check exactly `delay` frames
 //! after the frame checked, and the same checks given from outside (the pipeline's way)
 //! give the same states bit for bit; the reported state carries the output offset, the
-//! bias the last blend measured.
+//! bias the last blend measured; a frame a check resets, or re-acquires after judging the
+//! track lost, is `corrected`.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -14,6 +15,7 @@ use facetrack::app::{rendered_sequence, RenderedSequence};
 use facetrack::fit::CORRESPONDENCES;
 use facetrack::frame::FrameView;
 use facetrack::io::pts::N_PTS;
+use facetrack::io::states_csv::Status;
 use facetrack::model::{FaceModel, State, N_STATE};
 use facetrack::track::correct::{
     self, Action, CorrectError, CorrectionConfig, Landmarker, Observation, Outcome,
@@ -229,6 +231,7 @@ fn applying_a_check_moves_the_state_by_the_gain() {
 /// observations made outside (with `external`) and the session.
 struct Run {
     states: Vec<State>,
+    statuses: Vec<Status>,
     tracker_states: Vec<State>,
     observations: Vec<Observation>,
     session: Session,
@@ -255,6 +258,7 @@ fn run(
         .unwrap();
     let mut r = Run {
         states: vec![first.state],
+        statuses: vec![first.status],
         tracker_states: vec![first.tracker_state],
         observations: Vec::new(),
         session: s,
@@ -264,6 +268,7 @@ fn run(
         let v = f.view().unwrap();
         let out = s.step(&v, None).unwrap();
         r.states.push(out.state);
+        r.statuses.push(out.status);
         r.tracker_states.push(out.tracker_state);
         if let Some(l) = external {
             // The pipeline's way: the session asks, a landmarks stage answers (a check is
@@ -376,4 +381,67 @@ fn a_check_that_was_not_asked_for_is_refused() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("frame 7, which was not requested"), "{e}");
+}
+
+#[test]
+fn a_frame_the_landmarks_reset_or_reacquire_is_corrected() {
+    let (model, seq, mut t) = setup(30);
+    let oracle = Arc::new(Oracle::new(&seq, &mut t));
+    // Every check disagrees beyond a reset threshold this low: checks of frames 5, 10, …
+    // reset frames 8, 13, …, 28.
+    let reset = CorrectionConfig {
+        every: 5,
+        delay: 3,
+        dead_band: 0.0,
+        reset_above: 1e-9,
+        lost_above: 10.0,
+        ..CorrectionConfig::default()
+    };
+    let r = run(&seq, &model, &t, Some(oracle.clone()), None, &reset);
+    let counts = r.session.correction_counts();
+    assert_eq!((counts.checked, counts.reset), (5, 5), "{counts:?}");
+    let want: Vec<Status> = (0..30)
+        .map(|n| match n {
+            0 => Status::Init,
+            n if n >= 8 && (n - 8) % 5 == 0 => Status::Corrected,
+            _ => Status::Tracked,
+        })
+        .collect();
+    assert_eq!(r.statuses, want);
+    let corrected: Vec<String> = r
+        .session
+        .events()
+        .iter()
+        .map(|e| format!("{e:?}"))
+        .filter(|e| e.starts_with("Corrected"))
+        .collect();
+    assert_eq!(corrected.len(), 5, "{corrected:?}");
+    assert!(
+        corrected[0].contains("frame: 8") && corrected[0].contains("checked: 5"),
+        "{corrected:?}"
+    );
+    // The same checks from outside (the pipeline's way) label the same frames.
+    let outside = Oracle::new(&seq, &mut t);
+    let external = run(&seq, &model, &t, None, Some(&outside), &reset);
+    assert_eq!(external.statuses, want);
+
+    // Beyond `lost_above` the track is judged lost when frame 8 begins, and the face
+    // found again on it: `corrected` too, not `reacquired`. Each new track's checks
+    // count from its acquisition: 8 + 5 = 13 → 16, then 21 → 24 (29 → 32 is past the end).
+    let lost = CorrectionConfig {
+        reset_above: 1e-9,
+        lost_above: 2e-9,
+        ..reset
+    };
+    let r = run(&seq, &model, &t, Some(oracle), None, &lost);
+    let counts = r.session.correction_counts();
+    assert_eq!((counts.checked, counts.lost), (3, 3), "{counts:?}");
+    let want: Vec<Status> = (0..30)
+        .map(|n| match n {
+            0 => Status::Init,
+            8 | 16 | 24 => Status::Corrected,
+            _ => Status::Tracked,
+        })
+        .collect();
+    assert_eq!(r.statuses, want);
 }

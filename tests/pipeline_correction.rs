@@ -6,24 +6,29 @@
 //! landmarks process is restarted and the run ends with every frame; a SIGKILLed
 //! reference-update takes its outstanding checks over from its checkpoint and the states
 //! stay the library's; a missing landmark model is one error naming the file and the
-//! package.
+//! package. On Megamind.avi both runners label the frames the checks correct as the
+//! library does (`corrected`).
 
 mod common;
 
 use std::path::Path;
 
 use common::{bin, max_delta, root, run_ok, tmp};
-use facetrack::io::states_csv::{read_states, StateRow};
+use facetrack::io::states_csv::{read_states, StateRow, Status};
 
 fn clip() -> std::path::PathBuf {
     facetrack::io::samples_dir().join("single_face.mp4")
 }
 
 fn track(out: &Path, correct: bool) -> Vec<StateRow> {
+    track_clip(&clip(), out, correct)
+}
+
+fn track_clip(input: &Path, out: &Path, correct: bool) -> Vec<StateRow> {
     let mut c = bin();
     c.arg("track")
         .arg("--input")
-        .arg(clip())
+        .arg(input)
         .arg("--out")
         .arg(out);
     if !correct {
@@ -34,6 +39,10 @@ fn track(out: &Path, correct: bool) -> Vec<StateRow> {
 }
 
 fn run_cmd(out: &Path, in_process: bool) -> std::process::Command {
+    run_clip_cmd(&clip(), out, in_process)
+}
+
+fn run_clip_cmd(input: &Path, out: &Path, in_process: bool) -> std::process::Command {
     let mut c = bin();
     c.arg("run");
     if in_process {
@@ -41,7 +50,7 @@ fn run_cmd(out: &Path, in_process: bool) -> std::process::Command {
     }
     c.arg(root().join("pipeline.ron"))
         .arg("--input")
-        .arg(clip())
+        .arg(input)
         .arg("--out")
         .arg(out)
         .args(["--set", "sink.overlay=false"]);
@@ -68,6 +77,37 @@ fn the_landmarks_stage_gives_the_library_states_on_a_real_clip() {
         .flat_map(|(a, b)| a.state.iter().zip(&b.state).map(|(x, y)| (x - y).abs()))
         .fold(0.0f64, f64::max);
     assert!(moved > 1e-3, "the correction changed nothing ({moved})");
+}
+
+/// Megamind.avi, where the checks reset the mesh 18 times and judge the track lost once:
+/// both runners write the frames the library labels `corrected`, with its states.
+#[test]
+fn the_frames_the_checks_correct_are_labelled_as_the_library_labels_them() {
+    let input = facetrack::io::samples_dir().join("Megamind.avi");
+    let d = tmp("pipeline-corrected");
+    let library = track_clip(&input, &d.join("track"), true);
+    let corrected: Vec<u64> = library
+        .iter()
+        .filter(|r| r.status == Status::Corrected)
+        .map(|r| r.frame)
+        .collect();
+    assert!(corrected.len() >= 10, "corrected frames {corrected:?}");
+    for (name, in_process) in [("ipc", false), ("threads", true)] {
+        let out = d.join(name);
+        run_ok(&mut run_clip_cmd(&input, &out, in_process));
+        let rows = read_states(&out.join("states.csv")).unwrap();
+        let statuses = |rows: &[StateRow]| -> Vec<(u64, Status)> {
+            rows.iter().map(|r| (r.frame, r.status)).collect()
+        };
+        assert_eq!(statuses(&rows), statuses(&library), "{name}");
+        // The states too (a lost frame's are NaN in both).
+        for (a, b) in library.iter().zip(&rows) {
+            for (i, (p, q)) in a.state.iter().zip(&b.state).enumerate() {
+                let same = (p.is_nan() && q.is_nan()) || (p - q).abs() <= 1e-5;
+                assert!(same, "{name}: frame {} parameter {i}: {p} vs {q}", a.frame);
+            }
+        }
+    }
 }
 
 #[test]

@@ -82,7 +82,10 @@ fn status(rows: &[StateRow], f: u64) -> Status {
 }
 
 fn is_face(s: Status) -> bool {
-    matches!(s, Status::Init | Status::Tracked | Status::Reacquired)
+    matches!(
+        s,
+        Status::Init | Status::Tracked | Status::Reacquired | Status::Corrected
+    )
 }
 
 #[test]
@@ -156,16 +159,29 @@ fn each_shot_cut_is_found_and_its_face_acquired_within_three_frames() {
         // The track before the cut ended at the cut: the cut's frame is not `tracked`.
         assert_ne!(status(&rows, cut), Status::Tracked, "frame {cut}");
     }
-    // Statuses and events agree: an acquisition event for every init/reacquired row.
+    // Statuses and events agree: an acquisition event for every init/reacquired row, and
+    // each acquisition event's status is its row's (`corrected` where a landmark check
+    // ended the track there).
     let acquired: Vec<u64> = rows
         .iter()
         .filter(|r| matches!(r.status, Status::Init | Status::Reacquired))
         .map(|r| r.frame)
         .collect();
-    let from_events: Vec<u64> = events
+    let from_events: Vec<(u64, String)> = events
         .iter()
         .filter(|e| e["event"] == "acquired")
-        .map(|e| e["frame"].as_u64().unwrap())
+        .map(|e| {
+            let frame = e["frame"].as_u64().unwrap();
+            (frame, e["status"].as_str().unwrap().to_string())
+        })
+        .collect();
+    for (frame, st) in &from_events {
+        assert_eq!(status(&rows, *frame).as_str(), st, "frame {frame}");
+    }
+    let from_events: Vec<u64> = from_events
+        .iter()
+        .filter(|(_, st)| st != "corrected")
+        .map(|(f, _)| *f)
         .collect();
     assert_eq!(acquired, from_events);
     assert_eq!(acquired[0], 1);

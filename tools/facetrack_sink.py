@@ -77,7 +77,7 @@ PROG = "python-sink"
 # Wire status codes. They mirror facetrack's `pipeline::messages::status_code`
 # (src/pipeline/messages.rs: Init 0, Tracked 1, Lost 2, Reacquired 3, Gt 4); keep both in
 # step. An unknown code is printed raw.
-STATUS_NAMES = {0: "init", 1: "tracked", 2: "lost", 3: "reacquired", 4: "gt"}
+STATUS_NAMES = {0: "init", 1: "tracked", 2: "lost", 3: "reacquired", 4: "gt", 5: "corrected"}
 
 N_STATE = 15
 N_SFI = 3

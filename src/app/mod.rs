@@ -124,6 +124,9 @@ pub struct TrackSummary {
     pub lost: usize,
     /// Frames marked reacquired.
     pub reacquired: usize,
+    /// Frames marked corrected (the drift correction's landmarks disagreed with the
+    /// tracked mesh, `Status::Corrected`).
+    pub corrected: usize,
     /// Frames at which a shot cut was detected.
     pub cuts: Vec<u64>,
     /// Path of states.csv.
@@ -278,7 +281,7 @@ pub fn track_video_with(
         None => None,
     };
     let mut frames = 0usize;
-    let (mut lost, mut reacquired) = (0usize, 0usize);
+    let (mut lost, mut reacquired, mut corrected) = (0usize, 0usize, 0usize);
     let mut rng = SplitMix64::new(0xa11ce);
     let mut track_time = 0.0;
     let mut tracked_frames = 0usize;
@@ -308,6 +311,7 @@ pub fn track_video_with(
             match out.status {
                 Status::Lost => lost += 1,
                 Status::Reacquired => reacquired += 1,
+                Status::Corrected => corrected += 1,
                 _ => {}
             }
             writer.write(&row(
@@ -351,11 +355,19 @@ pub fn track_video_with(
         o.finish()?;
     }
     write_events(&events_path, session.events())?;
-    tracing::info!(frames, lost, reacquired, "tracked {}", opts.input.display());
+    tracing::info!(
+        frames,
+        lost,
+        reacquired,
+        corrected,
+        "tracked {}",
+        opts.input.display()
+    );
     Ok(TrackSummary {
         frames,
         lost,
         reacquired,
+        corrected,
         cuts: session.cuts(),
         states: states_path,
         events: events_path,

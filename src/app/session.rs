@@ -54,7 +54,8 @@ pub enum Event {
     Acquired {
         /// The frame.
         frame: u64,
-        /// `init` for the first acquisition, `reacquired` after.
+        /// `init` for the first acquisition, `reacquired` after (`corrected` where a
+        /// landmark check ended the track on this frame: the row's status).
         status: &'static str,
         /// The face box found, pixels (x, y, width, height); none when the tracker came
         /// from the initialisation (an init file, landmarks, a saved model).
@@ -93,7 +94,7 @@ pub enum Event {
 /// One frame's answer.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FrameOutcome {
-    /// `init`, `tracked`, `lost` or `reacquired`.
+    /// `init`, `tracked`, `corrected`, `lost` or `reacquired`.
     pub status: Status,
     /// The state reported (non-finite when lost): the tracker's plus the drift
     /// correction's output offset ([`crate::track::correct::Offset`]).
@@ -215,6 +216,9 @@ struct Correction {
     requested: Vec<u64>,
     /// A check judged the track lost from this frame on.
     lose_at: Option<(u64, LossReason)>,
+    /// The frame whose status is `corrected`: a check reset the state it starts from, or
+    /// judged the track lost when it begins (`Status::Corrected`).
+    corrected_at: Option<u64>,
     counts: CorrectionCounts,
     /// The output offset of the current track.
     offset: Offset,
@@ -275,6 +279,8 @@ pub struct CorrectionSnapshot {
     /// A loss a check judged, taking effect when frame `.0` begins: the frame checked,
     /// the disagreement and its limit (`LossReason::Landmarks`).
     pub lose_at: Option<(u64, u64, f64, f64)>,
+    /// The frame a check corrected, whose status will be `corrected`.
+    pub corrected_at: Option<u64>,
     /// The counts so far.
     pub counts: CorrectionCounts,
     /// The output offset of the current track.
@@ -313,6 +319,7 @@ impl Session {
             pending: Default::default(),
             requested: Vec::new(),
             lose_at: None,
+            corrected_at: None,
             counts: CorrectionCounts::default(),
             offset: Offset::default(),
         });
@@ -426,6 +433,10 @@ impl Session {
             if self.tracker.take().is_some() {
                 self.lose(seq, LossReason::Cut(cut));
             }
+            // The cut, not a check, ends the track here: the frame is not `corrected`.
+            if let Some(c) = self.correction.as_mut() {
+                c.corrected_at = None;
+            }
         }
         if let Some(reason) = self.correction.as_mut().and_then(|c| c.lose_at.take()) {
             if reason.0 == seq && self.tracker.take().is_some() {
@@ -494,6 +505,7 @@ impl Session {
         }
         let limit = c.config.lost_above;
         if matches!(action, Action::Reset | Action::Lost) {
+            c.corrected_at = Some(seq);
             self.events.push(Event::Corrected {
                 frame: seq,
                 checked: obs.frame,
@@ -650,10 +662,15 @@ impl Session {
                     let state = offset.applied_to(&res.state);
                     (state, t.project_vertices(&state))
                 };
+                let status = if self.corrected(seq) {
+                    Status::Corrected
+                } else {
+                    Status::Tracked
+                };
                 self.schedule_check(frame, seq, &res.state, pose_residual)?;
                 self.correct(seq + 1)?;
                 Ok(FrameOutcome {
-                    status: Status::Tracked,
+                    status,
                     state,
                     tracker_state: res.state,
                     residuals: res.residuals,
@@ -671,7 +688,25 @@ impl Session {
     /// The second half of [`Session::step`] on a frame without a tracker: the face
     /// detector searches it (see the module documentation).
     pub fn untracked(&mut self, frame: &FrameView<'_>) -> Result<FrameOutcome, AppError> {
-        self.search(self.frames.saturating_sub(1), frame)
+        let seq = self.frames.saturating_sub(1);
+        let mut out = self.search(seq, frame)?;
+        // A face found again where a check judged the track lost (or reset it): the row
+        // and its acquisition event say `corrected`.
+        if self.corrected(seq) && out.status == Status::Reacquired {
+            out.status = Status::Corrected;
+            if let Some(Event::Acquired { frame, status, .. }) = self.events.last_mut() {
+                if *frame == seq {
+                    *status = Status::Corrected.as_str();
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// Whether a landmark check corrected frame `seq` (its status is then `corrected`);
+    /// forgets the mark.
+    fn corrected(&mut self, seq: u64) -> bool {
+        self.correction.as_mut().and_then(|c| c.corrected_at.take()) == Some(seq)
     }
 
     /// How many trackers the session trained on a face it found (0 while it follows the
@@ -707,6 +742,7 @@ impl Session {
                     )) => Some((*at, *frame, *disagreement, *limit)),
                     _ => None,
                 },
+                corrected_at: c.corrected_at,
                 counts: c.counts,
                 offset: c.offset,
             }),
@@ -750,6 +786,7 @@ impl Session {
                         },
                     )
                 });
+                c.corrected_at = k.corrected_at;
                 c.counts = k.counts;
                 c.offset = k.offset;
                 c.subject = None;
@@ -927,6 +964,7 @@ mod tests {
         let c = snap.correction.as_mut().expect("a correction's part");
         c.requested = vec![5];
         c.lose_at = Some((9, 6, 0.3, 0.25));
+        c.corrected_at = Some(9);
         c.counts.blend = 2;
         // Taken back by a session with a correction: the same part comes out again.
         let mut again = Session::new(&model, camera, config.clone(), with);

@@ -517,6 +517,9 @@ pub struct LandmarkReport {
     pub non_finite: usize,
     /// Estimate rows with status `reacquired` (all rows, in the reference or not).
     pub reacquisitions: usize,
+    /// Estimate rows with status `corrected`: the drift correction's landmarks disagreed
+    /// with the tracked mesh and moved it (all rows).
+    pub corrections: usize,
     /// Reference frames with no face.
     pub ref_no_face: usize,
     /// Pairs scored per frame ([`CORRESPONDENCES`]).
@@ -597,6 +600,10 @@ pub fn score(reference: &Reference, est: &[EstFrame]) -> Result<LandmarkReport, 
             .iter()
             .filter(|e| e.status == Some(Status::Reacquired))
             .count(),
+        corrections: est
+            .iter()
+            .filter(|e| e.status == Some(Status::Corrected))
+            .count(),
         ref_no_face: no_face,
         n_pairs: CORRESPONDENCES.len(),
         per_frame,
@@ -622,6 +629,7 @@ fn lines(r: &LandmarkReport) -> Vec<(String, String)> {
         ),
         ("non-finite".into(), r.non_finite.to_string()),
         ("re-acquisitions".into(), r.reacquisitions.to_string()),
+        ("landmark corrections".into(), r.corrections.to_string()),
         ("no face in reference".into(), r.ref_no_face.to_string()),
     ]
 }
@@ -803,6 +811,7 @@ mod tests {
             state_row(4, Status::Lost, proj.clone()),
             // frame 5: no row
             state_row(9, Status::Reacquired, proj.clone()),
+            state_row(10, Status::Corrected, proj.clone()),
         ];
         let rep = score(&r, &estimate_from_states(&est)).unwrap();
         assert_eq!(rep.frames_scored, 2); // 0 and 2
@@ -810,6 +819,7 @@ mod tests {
         assert_eq!(rep.missing_in_estimate, 1);
         assert_eq!(rep.non_finite, 1);
         assert_eq!(rep.reacquisitions, 2);
+        assert_eq!(rep.corrections, 1);
         assert_eq!(rep.ref_no_face, 1);
         assert_eq!(rep.ref_frames, 6);
         let t = format_reports(&[("tracker", &rep)]);

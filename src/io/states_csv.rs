@@ -1172,7 +1172,7 @@ mod tests {
         assert_eq!(
             e.to_string(),
             "states.csv:3: column `status`: expected one of `init`, `tracked`, `lost`, \
-             `reacquired`, `gt`, found `Tracked`"
+             `reacquired`, `gt`, `corrected`, found `Tracked`"
         );
     }
 

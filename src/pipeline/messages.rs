@@ -173,7 +173,8 @@ pub fn monotonic_ns() -> u64 {
         .saturating_add(ts.tv_nsec as u64)
 }
 
-/// The wire code of a status: `Init` 0, `Tracked` 1, `Lost` 2, `Reacquired` 3, `Gt` 4.
+/// The wire code of a status: `Init` 0, `Tracked` 1, `Lost` 2, `Reacquired` 3, `Gt` 4,
+/// `Corrected` 5.
 pub fn status_code(s: Status) -> u32 {
     match s {
         Status::Init => 0,
@@ -181,6 +182,7 @@ pub fn status_code(s: Status) -> u32 {
         Status::Lost => 2,
         Status::Reacquired => 3,
         Status::Gt => 4,
+        Status::Corrected => 5,
     }
 }
 

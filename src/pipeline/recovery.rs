@@ -467,6 +467,13 @@ impl Enc {
                 self.f64(limit);
             }
         }
+        match c.corrected_at {
+            None => self.u8(0),
+            Some(at) => {
+                self.u8(1);
+                self.u64(at);
+            }
+        }
         let n = &c.counts;
         for v in [n.checked, n.gated, n.agreed, n.blend, n.reset, n.lost] {
             self.u64(v);
@@ -742,6 +749,11 @@ impl ReferenceCheckpoint {
             } else {
                 None
             };
+            let corrected_at = if flag(d.u8())? {
+                Some(d.u64().ok_or_else(short)?)
+            } else {
+                None
+            };
             let mut n = [0u64; 6];
             for v in &mut n {
                 *v = d.u64().ok_or_else(short)?;
@@ -756,6 +768,7 @@ impl ReferenceCheckpoint {
                 requested,
                 pending,
                 lose_at,
+                corrected_at,
                 counts: CorrectionCounts {
                     checked: n[0],
                     gated: n[1],
@@ -916,6 +929,7 @@ mod tests {
                 .chain([(22, obs(19, Outcome::Untrusted { fit_nme: 0.2 }))])
                 .collect(),
             lose_at: Some((23, 20, 0.3, 0.25)),
+            corrected_at: Some(23),
             counts: CorrectionCounts {
                 checked: 6,
                 gated: 1,

@@ -36,6 +36,8 @@ fn colour(status: Status) -> Scalar {
     match status {
         Status::Tracked | Status::Gt => Scalar::new(60.0, 220.0, 60.0, 0.0),
         Status::Init | Status::Reacquired => Scalar::new(40.0, 220.0, 240.0, 0.0),
+        // Orange: the landmarks moved the mesh.
+        Status::Corrected => Scalar::new(0.0, 140.0, 255.0, 0.0),
         Status::Lost => Scalar::new(40.0, 40.0, 230.0, 0.0),
     }
 }
