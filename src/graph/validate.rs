@@ -67,8 +67,7 @@ impl ValidGraph {
     /// ([`PortSpec::answers`](crate::graph::PortSpec::answers)) when `to_stage` sends on
     /// that input: then `"{from_port}.{to_stage}"`, a service of `to_stage`'s answers
     /// alone (stage names have no dots). patch-warp answers each CCA stage's patch
-    /// requests on its own service, so a patch wakes and reaches only the stage that
-    /// asked for it.
+    /// requests on its own service, so a patch reaches only the stage that asked for it.
     pub fn service_port(&self, from_stage: &str, from_port: &str, to_stage: &str) -> String {
         if self.asks(from_stage, from_port, to_stage) {
             format!("{from_port}.{to_stage}")

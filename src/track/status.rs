@@ -1,7 +1,6 @@
 //! The tracking status of a frame (`init`, `tracked`, `corrected`, `lost`, `reacquired`,
-//! and `gt`
-//! for ground truth): what the tracker says of each frame, written in the `status`
-//! column of states.csv ([`crate::io::states_csv`] re-exports it).
+//! and `gt` for ground truth): what the tracker says of each frame, written in the
+//! `status` column of states.csv ([`crate::io::states_csv`] re-exports it).
 
 use std::str::FromStr;
 

@@ -7,7 +7,7 @@ pub(super) fn patch_warp(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, P
     let frames = ctx.frames("frames")?;
     let requests = ctx.subscribers::<StateMsg>("requests")?;
     // Each requester gets its patches on a service of its own (`ValidGraph::service_port`):
-    // a patch wakes only the stage that asked. Stages linked to `patches` that ask for
+    // a patch reaches only the stage that asked. Stages linked to `patches` that ask for
     // none (a program watching them) get every patch on the port's own service.
     let mut answer = Vec::new();
     for (from, _) in &requests {
