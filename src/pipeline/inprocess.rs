@@ -26,6 +26,7 @@ use crossbeam_channel::{bounded, Receiver, Sender};
 use thiserror::Error;
 
 use super::messages::{monotonic_ns, FinalStateMsg, StateMsg, LINEAGE_CAPTURE, LINEAGE_FINAL};
+use super::process::spin_for;
 use super::profile::{Recorder, RunProfile};
 use super::sink::SinkStage;
 use super::stages::{
@@ -381,6 +382,18 @@ impl Inbox {
         m
     }
 
+    /// Takes a message received on this frames input (`None`: every sender is gone):
+    /// meters it and holds its frame; anything else than a frame is an error.
+    fn take_frame(&mut self, m: Option<Msg>) -> Result<(), PipelineError> {
+        meter_message(m.as_ref(), &self.link);
+        match m {
+            Some(Msg::Frame(f)) => self.hold(f),
+            Some(other) => return Err(self.protocol(format!("unexpected {other:?}"))),
+            None => self.ended = true,
+        }
+        Ok(())
+    }
+
     /// Keeps frame `f`, dropping the oldest beyond `keep`.
     fn hold(&mut self, f: FrameRef) {
         self.held.push_back(f);
@@ -448,14 +461,10 @@ fn recv_keeping_frames(
             }
             if !frames.ended {
                 match frames.rx.try_recv() {
-                    Ok(m @ Msg::Frame(_)) => {
-                        meter_message(Some(&m), &frames.link);
-                        if let Msg::Frame(f) = m {
-                            frames.hold(f);
+                    Ok(m) => {
+                        if let Err(e) = frames.take_frame(Some(m)) {
+                            return Some(Err(e));
                         }
-                    }
-                    Ok(other) => {
-                        return Some(Err(frames.protocol(format!("unexpected {other:?}"))))
                     }
                     Err(crossbeam_channel::TryRecvError::Disconnected) => frames.ended = true,
                     Err(crossbeam_channel::TryRecvError::Empty) => {}
@@ -480,31 +489,7 @@ fn recv_keeping_frames(
             meter_message(m.as_ref(), &primary.link);
             return Ok(m);
         }
-        let m = op.recv(&frames.rx);
-        meter_message(m.as_ref().ok(), &frames.link);
-        match m {
-            Ok(Msg::Frame(f)) => frames.hold(f),
-            Ok(other) => return Err(frames.protocol(format!("unexpected {other:?}"))),
-            Err(_) => frames.ended = true,
-        }
-    }
-}
-
-/// Polls `poll` until it gives something or `budget` has passed, yielding the core
-/// between polls (bounded: on two cores the thread that will answer may need this one).
-fn spin_for<T>(budget: std::time::Duration, mut poll: impl FnMut() -> Option<T>) -> Option<T> {
-    if budget.is_zero() {
-        return None;
-    }
-    let t = std::time::Instant::now();
-    loop {
-        if let Some(v) = poll() {
-            return Some(v);
-        }
-        if t.elapsed() >= budget {
-            return None;
-        }
-        std::thread::yield_now();
+        frames.take_frame(op.recv(&frames.rx).ok())?;
     }
 }
 

@@ -432,16 +432,31 @@ pub fn spin(
     budget: std::time::Duration,
     ready: impl Fn() -> Result<bool, IpcError>,
 ) -> Result<bool, IpcError> {
+    spin_for(budget, || match ready() {
+        Ok(false) => None,
+        got => Some(got),
+    })
+    .unwrap_or(Ok(false))
+}
+
+/// The loop of every spin, between processes ([`spin`]) and in one process: polls
+/// `poll` until it gives something or `budget` has passed, yielding the core between
+/// polls (bounded: on two cores the stage that will answer may need this one). A zero
+/// budget polls nothing.
+pub(crate) fn spin_for<T>(
+    budget: std::time::Duration,
+    mut poll: impl FnMut() -> Option<T>,
+) -> Option<T> {
     if budget.is_zero() {
-        return Ok(false);
+        return None;
     }
     let t = std::time::Instant::now();
     loop {
-        if ready()? {
-            return Ok(true);
+        if let Some(v) = poll() {
+            return Some(v);
         }
         if t.elapsed() >= budget {
-            return Ok(false);
+            return None;
         }
         std::thread::yield_now();
     }
