@@ -16,7 +16,7 @@ use facetrack::fit::CORRESPONDENCES;
 use facetrack::frame::FrameView;
 use facetrack::io::pts::N_PTS;
 use facetrack::io::states_csv::Status;
-use facetrack::model::{FaceModel, State, N_STATE};
+use facetrack::model::{FaceModel, State, N_STATE, N_VERTICES};
 use facetrack::track::correct::{
     self, Action, CorrectError, CorrectionConfig, Landmarker, Observation, Outcome,
 };
@@ -113,12 +113,13 @@ fn landmarks_of_a_known_state_are_fitted_back() {
     let oracle = Oracle::new(&seq, &mut t);
     let start = offset(&truth);
     let subject = correct::Subject::of(&t);
-    let obs =
-        correct::observe(&oracle, &subject, &seq.frames[1].view().unwrap(), 1, &start).unwrap();
+    let frame = seq.frames[1].view().unwrap();
+    let obs = correct::observe(&oracle, &subject, &frame, 1, &start, true).unwrap();
     let Outcome::Fitted {
         fitted,
         disagreement,
         fit_nme,
+        shape_units,
     } = obs.outcome
     else {
         panic!("{:?}", obs.outcome)
@@ -148,6 +149,36 @@ fn landmarks_of_a_known_state_are_fitted_back() {
         "the eyeball yaw is not fitted: it keeps the start's"
     );
     assert!(fit_nme < 1e-3, "exact points fit exactly: {fit_nme}");
+    // The shape units are fitted too: near the person's (the fit's prior pulls them
+    // toward the neutral shape): at the true state, their 46 scored vertices are less
+    // than half as far from the person's as the neutral shape's are. Not fitted when the
+    // check does not learn the shape.
+    assert_eq!(shape_units.len(), seq.texture.shape_units.len());
+    let m = t.model().clone();
+    let error = |units: &[f64]| {
+        let (mut got, mut want) = (vec![[0.0; 2]; N_VERTICES], vec![[0.0; 2]; N_VERTICES]);
+        m.project(&m.shape(units), &truth, &seq.camera, &mut got);
+        m.project(
+            &m.shape(&seq.texture.shape_units),
+            &truth,
+            &seq.camera,
+            &mut want,
+        );
+        CORRESPONDENCES
+            .iter()
+            .map(|&(_, v)| (got[v][0] - want[v][0]).hypot(got[v][1] - want[v][1]))
+            .sum::<f64>()
+            / CORRESPONDENCES.len() as f64
+    };
+    let (neutral, fitted_shape) = (error(&vec![0.0; shape_units.len()]), error(&shape_units));
+    assert!(
+        fitted_shape < 0.5 * neutral,
+        "{fitted_shape} px vs {neutral} px"
+    );
+    let without = correct::observe(&oracle, &subject, &frame, 1, &start, false).unwrap();
+    assert!(
+        matches!(without.outcome, Outcome::Fitted { shape_units, .. } if shape_units.is_empty())
+    );
     // The disagreement, computed independently: the 46 vertices at the start vs the truth.
     let (a, b) = (t.project_vertices(&start), t.project_vertices(&truth));
     let lm = landmarks_of(&mut t, &truth);
@@ -178,6 +209,7 @@ fn applying_a_check_moves_the_state_by_the_gain() {
             fitted,
             disagreement,
             fit_nme: 0.03,
+            shape_units: Vec::new(),
         },
     };
     // The state has moved on since the frame checked.
@@ -233,6 +265,8 @@ struct Run {
     states: Vec<State>,
     statuses: Vec<Status>,
     tracker_states: Vec<State>,
+    /// The vertices reported.
+    pts: Vec<Vec<[f64; 2]>>,
     observations: Vec<Observation>,
     session: Session,
 }
@@ -260,6 +294,7 @@ fn run(
         states: vec![first.state],
         statuses: vec![first.status],
         tracker_states: vec![first.tracker_state],
+        pts: vec![first.pts],
         observations: Vec::new(),
         session: s,
     };
@@ -270,14 +305,17 @@ fn run(
         r.states.push(out.state);
         r.statuses.push(out.status);
         r.tracker_states.push(out.tracker_state);
+        r.pts.push(out.pts.clone());
         if let Some(l) = external {
             // The pipeline's way: the session asks, a landmarks stage answers (a check is
             // of the tracker's own state).
             let asked = s.requested_checks().to_vec();
             for frame in asked {
                 assert_eq!(frame, n as u64, "a check is asked for on its own frame");
-                let subject = s.subject().unwrap();
-                let obs = correct::observe(l, &subject, &v, frame, &out.tracker_state).unwrap();
+                let subject = s.check_subject(frame).expect("the person checked").clone();
+                let learn = config.learn_shape;
+                let obs =
+                    correct::observe(l, &subject, &v, frame, &out.tracker_state, learn).unwrap();
                 r.observations.push(obs.clone());
                 s.submit_check(obs).unwrap();
             }
@@ -361,6 +399,105 @@ fn a_session_applies_each_check_delay_frames_later_and_outside_checks_agree() {
         }
     }
     assert_ne!(external.states[8], external.tracker_states[8]);
+}
+
+#[test]
+fn the_checks_learn_the_person_s_shape_and_the_vertices_use_it() {
+    let (model, seq, mut t) = setup(40);
+    let person = seq.texture.shape_units.clone();
+    assert!(
+        person.iter().map(|v| v * v).sum::<f64>().sqrt() > 0.3,
+        "{person:?}"
+    );
+    // Landmarks of the person's shape; a tracker that starts from the neutral shape.
+    let outside = Oracle::new(&seq, &mut t);
+    let frame0 = seq.frames[0].view().unwrap();
+    let neutral_units = vec![0.0; person.len()];
+    let neutral = Tracker::train(
+        &model,
+        &frame0,
+        &seq.states[0],
+        &neutral_units,
+        seq.camera,
+        TrackerConfig::default(),
+    )
+    .unwrap();
+    let config = CorrectionConfig {
+        every: 5,
+        delay: 3,
+        dead_band: 0.0,
+        learn_shape: true,
+        ..CorrectionConfig::default()
+    };
+    let learned = run(&seq, &model, &neutral, None, Some(&outside), &config);
+    let held_config = CorrectionConfig {
+        learn_shape: false,
+        ..config.clone()
+    };
+    let held = run(&seq, &model, &neutral, None, Some(&outside), &held_config);
+    let counts = learned.session.correction_counts();
+    assert_eq!((counts.checked, counts.blend), (7, 7), "{counts:?}");
+    let project = |units: &[f64], b: &State| {
+        let mut p = vec![[0.0; 2]; N_VERTICES];
+        model.project(&model.shape(units), b, &seq.camera, &mut p);
+        p
+    };
+    let worst = |a: &[[f64; 2]], b: &[[f64; 2]]| {
+        a.iter()
+            .zip(b)
+            .map(|(p, q)| (p[0] - q[0]).hypot(p[1] - q[1]))
+            .fold(0.0f64, f64::max)
+    };
+    // Until the first check applies (frame 8), the vertices are the tracker's shape's.
+    for m in 0..8 {
+        assert!(
+            worst(
+                &learned.pts[m],
+                &project(&neutral_units, &learned.states[m])
+            ) < 1e-9
+        );
+    }
+    // From frame n + 3 of the k-th check on, the vertices are the reported state's with
+    // the mean of the acquisition's shape units and the k checks' (computed here as a
+    // sum: the session's running mean agrees to rounding).
+    let mut sum = neutral_units.clone();
+    for (k, obs) in learned.observations.iter().enumerate() {
+        let Outcome::Fitted { shape_units, .. } = &obs.outcome else {
+            panic!("the oracle always finds the face");
+        };
+        assert_eq!(shape_units.len(), person.len());
+        for (a, v) in sum.iter_mut().zip(shape_units) {
+            *a += v;
+        }
+        let mean: Vec<f64> = sum.iter().map(|v| v / (k + 2) as f64).collect();
+        let from = (obs.frame + 3) as usize;
+        for m in from..(from + 5).min(40) {
+            let d = worst(&learned.pts[m], &project(&mean, &learned.states[m]));
+            assert!(d < 1e-9, "frame {m}: {d} px from the mean shape's vertices");
+        }
+    }
+    // Holding the shape, the vertices stay the tracker's shape's.
+    for m in 0..40 {
+        assert!(worst(&held.pts[m], &project(&neutral_units, &held.states[m])) < 1e-9);
+    }
+    // And the learned shape is the person's: its vertices, at the true states, are much
+    // nearer the person's than the neutral shape's are.
+    let mean_error = |units: &[f64]| {
+        let truth = project(&person, &seq.states[39]);
+        let got = project(units, &seq.states[39]);
+        CORRESPONDENCES
+            .iter()
+            .map(|&(_, v)| (got[v][0] - truth[v][0]).hypot(got[v][1] - truth[v][1]))
+            .sum::<f64>()
+            / CORRESPONDENCES.len() as f64
+    };
+    let last: Vec<f64> = sum.iter().map(|v| v / 8.0).collect();
+    let (before, after) = (mean_error(&neutral_units), mean_error(&last));
+    println!("mean vertex error of the shape: neutral {before:.3} px, learned {after:.3} px");
+    assert!(
+        after < 0.5 * before,
+        "neutral {before} px, learned {after} px"
+    );
 }
 
 #[test]

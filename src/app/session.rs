@@ -28,8 +28,9 @@
 //! checked against 68 landmarks, and the check of frame `n` is applied when frame
 //! `n + delay` begins ([`crate::track::correct`]): a blend or a reset of the state, or the
 //! track judged lost (then the frame is searched as above). The state a frame reports
-//! ([`FrameOutcome::state`]) carries the correction's output offset; the tracker keeps its
-//! own ([`FrameOutcome::tracker_state`]).
+//! ([`FrameOutcome::state`]) carries the correction's output offset, and its vertices
+//! ([`FrameOutcome::pts`]) the shape the checks learned; the tracker keeps its own state
+//! ([`FrameOutcome::tracker_state`]) and shape.
 
 use serde::Serialize;
 
@@ -39,7 +40,8 @@ use crate::frame::FrameView;
 use crate::io::states_csv::Status;
 use crate::model::{Camera, FaceModel, State, N_STATE, N_VERTICES};
 use crate::track::correct::{
-    self, Action, CheckWorker, CorrectionConfig, Landmarker, Observation, Offset, Outcome, Subject,
+    self, Action, CheckWorker, CorrectionConfig, Landmarker, LearnedShape, Observation, Offset,
+    Outcome, Subject,
 };
 use crate::track::health::{judge, CutDetector, HealthConfig, LossReason};
 use crate::track::{PoseNoise, SplitMix64, Tracker, TrackerConfig};
@@ -107,7 +109,8 @@ pub struct FrameOutcome {
     pub tracker_state: State,
     /// Per-SFI residuals (0 at an acquisition, NaN when lost).
     pub residuals: Vec<f64>,
-    /// The projected vertices (NaN when lost).
+    /// The projected vertices of `state` (NaN when lost), with the shape the drift
+    /// correction learned ([`crate::track::correct::LearnedShape`]) when it learned one.
     pub pts: Vec<[f64; 2]>,
 }
 
@@ -207,7 +210,8 @@ struct Correction {
     landmarker: Option<std::sync::Arc<dyn Landmarker>>,
     /// The thread that runs the session's checks (started at the first).
     worker: Option<CheckWorker>,
-    /// The person of the current track, as the checks need it.
+    /// The person of the current track, as the checks need it: with the learned shape
+    /// (built again when it changes).
     subject: Option<std::sync::Arc<Subject>>,
     /// The current track's number: answers of an earlier track's checks are void.
     track: u64,
@@ -225,6 +229,25 @@ struct Correction {
     counts: CorrectionCounts,
     /// The output offset of the current track.
     offset: Offset,
+    /// The current track's learned shape.
+    shape: LearnedShape,
+    /// The last check asked for, with the person it is of.
+    last_request: Option<(u64, std::sync::Arc<Subject>)>,
+}
+
+impl Correction {
+    /// The person of the current track followed by `t`, with the shape learned so far.
+    fn subject(&mut self, t: &Tracker) -> std::sync::Arc<Subject> {
+        let shape = &self.shape;
+        self.subject
+            .get_or_insert_with(|| {
+                std::sync::Arc::new(match shape.units() {
+                    Some(su) => Subject::new(t.model(), su, *t.camera()),
+                    None => Subject::of(t),
+                })
+            })
+            .clone()
+    }
 }
 
 /// A clip being tracked (see the module documentation).
@@ -281,6 +304,8 @@ impl Session {
             corrected_at: None,
             counts: CorrectionCounts::default(),
             offset: Offset::default(),
+            shape: LearnedShape::default(),
+            last_request: None,
         });
         Self {
             correction,
@@ -443,6 +468,9 @@ impl Session {
             Action::Gated
         });
         c.offset.update(&c.config, &obs, action);
+        if c.shape.update(&c.config, t.shape_units(), &obs, action) {
+            c.subject = None;
+        }
         let disagreement = match obs.outcome {
             Outcome::Fitted { disagreement, .. } => disagreement,
             _ => f64::NAN,
@@ -495,6 +523,8 @@ impl Session {
             c.requested.clear();
             c.lose_at = None;
             c.offset = Offset::default();
+            c.shape = LearnedShape::default();
+            c.last_request = None;
         }
     }
 
@@ -513,22 +543,21 @@ impl Session {
         if !c.config.wants(seq - c.acquired_at, pose_residual) {
             return Ok(());
         }
+        let subject = c.subject(t);
         if let Some(lm) = &c.landmarker {
             let err = |e: correct::CorrectError| AppError::Other(format!("frame {seq}: {e}"));
             if c.worker.is_none() {
                 c.worker = Some(CheckWorker::spawn(lm.clone()).map_err(err)?);
             }
-            let subject = c
-                .subject
-                .get_or_insert_with(|| std::sync::Arc::new(Subject::of(t)))
-                .clone();
+            let learn = c.config.learn_shape;
             c.worker
                 .as_ref()
                 .expect("started above")
-                .request(c.track, subject, frame, seq, state)
+                .request(c.track, learn, subject.clone(), frame, seq, state)
                 .map_err(err)?;
         }
         c.requested.push(seq);
+        c.last_request = Some((seq, subject));
         Ok(())
     }
 
@@ -543,9 +572,14 @@ impl Session {
         }
     }
 
-    /// The person of the face followed now, as a landmark check needs it.
-    pub fn subject(&self) -> Option<Subject> {
-        self.tracker.as_ref().map(Subject::of)
+    /// The person the check of frame `seq` is of, when the last frame closed asked for
+    /// that check ([`Session::requested_checks`]): the tracker's model and camera, and the
+    /// shape the checks learned until then (else the tracker's).
+    pub fn check_subject(&self, seq: u64) -> Option<&Subject> {
+        match self.correction.as_ref()?.last_request.as_ref()? {
+            (n, s) if *n == seq => Some(s),
+            _ => None,
+        }
     }
 
     /// The answer of a check made outside the session ([`correct::observe`] on the frame
@@ -615,12 +649,20 @@ impl Session {
                     .as_ref()
                     .map(|c| c.offset)
                     .unwrap_or_default();
-                let (state, pts) = if offset.is_zero() {
+                let (state, mut pts) = if offset.is_zero() {
                     (res.state, pts)
                 } else {
                     let state = offset.applied_to(&res.state);
                     (state, t.project_vertices(&state))
                 };
+                // The shape learned so far, for the vertices reported.
+                if let Some(c) = self
+                    .correction
+                    .as_mut()
+                    .filter(|c| c.shape.units().is_some())
+                {
+                    pts = c.subject(t).project(&state);
+                }
                 let status = if self.corrected(seq) {
                     Status::Corrected
                 } else {

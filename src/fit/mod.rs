@@ -411,11 +411,7 @@ pub fn fit_to_state(
     opts: &FitOptions,
 ) -> Result<Fit, FitError> {
     check_input(pts, camera)?;
-    if !(start.iter().all(|v| v.is_finite()) && start[5] > 0.0) {
-        return Err(FitError::Degenerate(
-            "the start state is not finite or lies behind the camera",
-        ));
-    }
+    check_start(start)?;
     let prob = Problem::new(
         (model, pts, camera, opts),
         start,
@@ -430,6 +426,58 @@ pub fn fit_to_state(
     let mut fit = prob.finish(&p)?;
     fit.shape_units = shape_units.to_vec();
     Ok(fit)
+}
+
+/// [`fit_to_state`] with the shape units fitted too, starting from `shape_units`: pose,
+/// the 14 shape units and the animation parameters `anim`, from `start`, with the
+/// priors of `opts` (the shape units' ridge pulls toward the neutral shape, as in
+/// [`fit_landmarks`]). The drift correction's checks learn the person's shape with it
+/// ([`crate::track::correct::LearnedShape`]); started from the pose-only fit's answer it
+/// converges in a few iterations, where [`fit_landmarks`] starts from a similarity
+/// guess. `opts.fit_shape` and `opts.fit_animation` are ignored.
+pub fn fit_shape_to_state(
+    model: &FaceModel,
+    shape_units: &[f64],
+    start: &State,
+    anim: &[usize],
+    pts: &[[f64; 2]],
+    camera: &Camera,
+    opts: &FitOptions,
+) -> Result<Fit, FitError> {
+    check_input(pts, camera)?;
+    check_start(start)?;
+    if shape_units.len() != model.n_shape() || !shape_units.iter().all(|v| v.is_finite()) {
+        return Err(FitError::Degenerate(
+            "the start shape is not one finite value per shape unit of the model",
+        ));
+    }
+    let opts = FitOptions {
+        fit_shape: true,
+        ..opts.clone()
+    };
+    let prob = Problem::new(
+        (model, pts, camera, &opts),
+        start,
+        *start,
+        None,
+        anim.iter().copied().filter(|&a| a < N_ANIM).collect(),
+    );
+    let mut p: Vec<f64> = start[..N_POSE].to_vec();
+    p.extend_from_slice(shape_units);
+    p.extend(prob.anim.iter().map(|&a| start[N_POSE + a]));
+    let n = p.len();
+    prob.solve(&mut p, n);
+    prob.finish(&p)
+}
+
+/// The check of a fit's start state: finite and in front of the camera.
+fn check_start(start: &State) -> Result<(), FitError> {
+    if !(start.iter().all(|v| v.is_finite()) && start[5] > 0.0) {
+        return Err(FitError::Degenerate(
+            "the start state is not finite or lies behind the camera",
+        ));
+    }
+    Ok(())
 }
 
 /// The checks every fit makes on its input.
@@ -553,6 +601,84 @@ mod tests {
             );
         }
         assert!(fit.rms_px < 0.05, "rms {}", fit.rms_px);
+    }
+
+    #[test]
+    fn the_shape_is_fitted_from_a_tracked_start() {
+        let m = model();
+        let cam = Camera::for_image(640, 480);
+        let mut b = [0.0; N_STATE];
+        b[1] = -0.2;
+        b[5] = 5.0;
+        b[N_POSE + 1] = 0.3;
+        // The units that move a scored vertex (the others cannot be seen in landmarks:
+        // their fit stays at the start).
+        let neutral = m.shape(&vec![0.0; m.n_shape()]);
+        let seen = |k: usize| {
+            let mut e = vec![0.0; m.n_shape()];
+            e[k] = 1.0;
+            let gs = m.shape(&e);
+            CORRESPONDENCES
+                .iter()
+                .any(|&(_, v)| (gs[v] - neutral[v]).norm() > 1e-6)
+        };
+        let sigma: Vec<f64> = (0..m.n_shape())
+            .map(|k| {
+                if seen(k) {
+                    0.3 * ((k as f64) * 1.7).sin()
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let pts = synthetic_points(&m, &b, &sigma, &cam);
+        // A start as a tracker gives it: a few degrees and a little depth off, the jaw
+        // off, the neutral shape.
+        let mut start = b;
+        start[1] += 0.05;
+        start[5] *= 1.04;
+        start[N_POSE + 1] = 0.1;
+        let exact = FitOptions {
+            shape_prior: 1e-4,
+            anim_prior: 1e-4,
+            jaw_weight: 1.0,
+            max_iter: 30,
+            ..FitOptions::default()
+        };
+        let neutral = vec![0.0; m.n_shape()];
+        assert!((0..m.n_shape()).filter(|&k| seen(k)).count() >= 10);
+        let fit = fit_shape_to_state(
+            &m,
+            &neutral,
+            &start,
+            &LANDMARK_ANIMATION,
+            &pts,
+            &cam,
+            &exact,
+        )
+        .unwrap();
+        for (k, (f, t)) in fit.shape_units.iter().zip(&sigma).enumerate() {
+            assert!((f - t).abs() < 0.02, "shape unit {k}: {f} vs {t}");
+        }
+        assert!((fit.state[1] - b[1]).abs().to_degrees() < 0.1);
+        assert!((fit.state[N_POSE + 1] - 0.3).abs() < 0.01);
+        assert!(fit.rms_px < 0.05, "rms {}", fit.rms_px);
+        // With the priors it is the minimum the acquisition's fit finds from scratch.
+        let opts = FitOptions {
+            fit_animation: true,
+            ..FitOptions::default()
+        };
+        let all: Vec<usize> = (0..N_ANIM).collect();
+        let warm = fit_shape_to_state(&m, &neutral, &start, &all, &pts, &cam, &opts).unwrap();
+        let cold = fit_landmarks(&m, &pts, &cam, &opts).unwrap();
+        for (k, (w, c)) in warm.shape_units.iter().zip(&cold.shape_units).enumerate() {
+            assert!((w - c).abs() < 0.01, "shape unit {k}: {w} vs {c}");
+        }
+        // A start shape of the wrong length is refused.
+        assert!(matches!(
+            fit_shape_to_state(&m, &[0.0; 3], &start, &all, &pts, &cam, &opts),
+            Err(FitError::Degenerate(_))
+        ));
     }
 
     #[test]

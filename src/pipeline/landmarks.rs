@@ -125,8 +125,10 @@ pub struct Landmarks {
     frames: VecDeque<(u64, Frame)>,
     /// Checks whose frame has not come yet.
     waiting: Vec<CheckMsg>,
-    /// The person of the last check (the same for every check of a track).
+    /// The person of the last check (the same until the track's learned shape changes).
     subject: Option<(Vec<f64>, [f64; 3], Arc<Subject>)>,
+    /// Its `learn_shape` parameter: whether a check fits the shape units too.
+    learn_shape: bool,
     /// Its `nice` parameter.
     nice: i32,
 }
@@ -172,7 +174,8 @@ impl Landmarks {
         let view = frame
             .view()
             .map_err(|e| StageError::Protocol(format!("frame {}: {e}", c.seq)))?;
-        let obs = observe(self.landmarker.as_ref(), &subject, &view, c.seq, &c.b)?;
+        let lm = self.landmarker.as_ref();
+        let obs = observe(lm, &subject, &view, c.seq, &c.b, self.learn_shape)?;
         out.send(
             "observations",
             super::stage::Outbound::Observation(ObservationMsg::of(&obs, c)),
@@ -188,7 +191,7 @@ impl Stage for Landmarks {
     }
 
     fn new(p: LandmarksParams, ctx: &StageContext) -> Result<Self, StageError> {
-        p.correction(&ctx.name)?;
+        let correction = p.correction(&ctx.name)?;
         let model = FaceModel::load_default(p.model.as_deref())?;
         let landmarker = match &p.landmarks {
             Some(path) => ShapePredictor::load(path).map(Arc::new),
@@ -200,6 +203,7 @@ impl Stage for Landmarks {
             frames: VecDeque::with_capacity(KEEP_FRAMES + 1),
             waiting: Vec::new(),
             subject: None,
+            learn_shape: correction.learn_shape,
             nice: p.nice,
         })
     }

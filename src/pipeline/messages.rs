@@ -18,7 +18,7 @@
 //! | [`RefUpdateHeader`] | `RefUpdate` | run, seq, SFI, length, α | new `x_ref` (`f32`) | reference-update → the CCA stage of that SFI |
 //! | [`FinalStateMsg`] | `FinalState` | a [`StateMsg`] + the 113 projected vertices | – | reference-update → sink → custom subscribers |
 //! | [`CheckMsg`] | `Check` | run, frame, track, `b[15]`, the person's 14 shape units and camera | – | reference-update → landmarks (a frame the drift correction checks) |
-//! | [`ObservationMsg`] | `Observation` | run, frame, track, outcome, tracked and fitted `b[15]`, disagreement, fit error | – | landmarks → reference-update (the check's answer) |
+//! | [`ObservationMsg`] | `Observation` | run, frame, track, outcome, tracked and fitted `b[15]`, disagreement, fit error, the shape units fitted too | – | landmarks → reference-update (the check's answer) |
 //!
 //! # Sequence numbers and frame 0
 //!
@@ -556,6 +556,8 @@ pub struct ObservationMsg {
     pub disagreement: f64,
     /// The fit's normalised mean point error (NaN when no face was found).
     pub fit_nme: f64,
+    /// The shape units fitted too (all NaN when the check did not fit them).
+    pub shape_units: [f64; N_SHAPE_UNITS],
     /// `CLOCK_MONOTONIC` ns when it was sent.
     pub sent_ns: u64,
 }
@@ -564,6 +566,7 @@ impl ObservationMsg {
     /// The message of `obs`, for the check `check`.
     pub fn of(obs: &crate::track::correct::Observation, check: &CheckMsg) -> Self {
         use crate::track::correct::Outcome;
+        let mut shape_units = [f64::NAN; N_SHAPE_UNITS];
         let (outcome, fitted, disagreement, fit_nme) = match &obs.outcome {
             Outcome::NoFace => (OUTCOME_NO_FACE, [f64::NAN; N_STATE], f64::NAN, f64::NAN),
             Outcome::Untrusted { fit_nme } => {
@@ -573,7 +576,15 @@ impl ObservationMsg {
                 fitted,
                 disagreement,
                 fit_nme,
-            } => (OUTCOME_FITTED, *fitted, *disagreement, *fit_nme),
+                shape_units: su,
+            } => {
+                // A shape of another length than the message's is not sent (the
+                // pipeline's person has 14 shape units: `CheckMsg`).
+                if su.len() == N_SHAPE_UNITS {
+                    shape_units.copy_from_slice(su);
+                }
+                (OUTCOME_FITTED, *fitted, *disagreement, *fit_nme)
+            }
         };
         Self {
             run_id: check.run_id,
@@ -585,12 +596,13 @@ impl ObservationMsg {
             fitted,
             disagreement,
             fit_nme,
+            shape_units,
             sent_ns: monotonic_ns(),
         }
     }
 
     /// The observation, checked: same run, a known outcome, finite values where the
-    /// outcome has them.
+    /// outcome has them (the shape units all finite, or all NaN for none).
     pub fn observation(
         &self,
         run_id: u64,
@@ -618,10 +630,20 @@ impl ObservationMsg {
                 {
                     return Err(bad("a fitted outcome with non-finite values".into()));
                 }
+                let shape_units = if self.shape_units.iter().all(|v| v.is_nan()) {
+                    Vec::new()
+                } else if self.shape_units.iter().all(|v| v.is_finite()) {
+                    self.shape_units.to_vec()
+                } else {
+                    return Err(bad(
+                        "shape units that are neither all finite nor all NaN".into()
+                    ));
+                };
                 Outcome::Fitted {
                     fitted: self.fitted,
                     disagreement: self.disagreement,
                     fit_nme: self.fit_nme,
+                    shape_units,
                 }
             }
             c => return Err(bad(format!("unknown outcome code {c}"))),

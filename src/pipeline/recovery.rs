@@ -31,11 +31,11 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use super::ipc::RunId;
-use super::messages::{FinalStateMsg, StateMsg, N_LINEAGE, N_SFI};
+use super::messages::{FinalStateMsg, StateMsg, N_LINEAGE, N_SFI, N_SHAPE_UNITS};
 use crate::app::session::{CorrectionCounts, CorrectionSnapshot, SessionSnapshot};
 use crate::io::init::Init;
 use crate::model::{N_STATE, N_VERTICES};
-use crate::track::correct::{Observation, Offset, Outcome};
+use crate::track::correct::{LearnedShape, Observation, Offset, Outcome};
 use crate::track::health::CutSnapshot;
 
 /// The run folder of a run with restartable stages (set by the launcher).
@@ -434,13 +434,19 @@ impl Enc {
                 fitted,
                 disagreement,
                 fit_nme,
+                shape_units,
             } => {
                 self.u8(2);
                 fitted.iter().for_each(|v| self.f64(*v));
                 self.f64(*disagreement);
                 self.f64(*fit_nme);
+                self.f64s(shape_units);
             }
         }
+    }
+    fn f64s(&mut self, list: &[f64]) {
+        self.u32(list.len() as u32);
+        list.iter().for_each(|v| self.f64(*v));
     }
     fn correction(&mut self, c: &Option<CorrectionSnapshot>) {
         let Some(c) = c else {
@@ -479,6 +485,8 @@ impl Enc {
             self.u64(v);
         }
         c.offset.0.iter().for_each(|v| self.f64(*v));
+        self.f64s(&c.shape.units);
+        self.u32(c.shape.samples);
     }
     fn state(&mut self, s: &StateMsg) {
         self.u64(s.run_id);
@@ -525,6 +533,17 @@ impl Dec<'_> {
         }
         Some(b)
     }
+    /// At most `MAX_SHAPE_UNITS` values, after their count; `Err` for more.
+    fn f64s(&mut self) -> Option<Result<Vec<f64>, String>> {
+        let n = self.u32()? as usize;
+        if n > MAX_SHAPE_UNITS {
+            return Some(Err(format!("{n} shape units, at most {MAX_SHAPE_UNITS}")));
+        }
+        (0..n)
+            .map(|_| self.f64())
+            .collect::<Option<Vec<_>>>()
+            .map(Ok)
+    }
     /// An observation; `Err` names what is wrong with a well-formed but bad one.
     fn observation(&mut self) -> Option<Result<Observation, String>> {
         let frame = self.u64()?;
@@ -534,11 +553,18 @@ impl Dec<'_> {
             1 => Outcome::Untrusted {
                 fit_nme: self.f64()?,
             },
-            2 => Outcome::Fitted {
-                fitted: self.array()?,
-                disagreement: self.f64()?,
-                fit_nme: self.f64()?,
-            },
+            2 => {
+                let (fitted, disagreement, fit_nme) = (self.array()?, self.f64()?, self.f64()?);
+                match self.f64s()? {
+                    Ok(shape_units) => Outcome::Fitted {
+                        fitted,
+                        disagreement,
+                        fit_nme,
+                        shape_units,
+                    },
+                    Err(e) => return Some(Err(e)),
+                }
+            }
             t => return Some(Err(format!("a landmark check's outcome of tag {t}"))),
         };
         Some(Ok(Observation {
@@ -576,9 +602,21 @@ impl ReferenceCheckpoint {
     /// and, with a drift correction, at most `checks` checks in flight
     /// ([`ReferenceCheckpoint::checks_in_flight`]; `None`: no correction).
     pub fn max_len(lens: &[usize], finals: usize, thumb: usize, checks: Option<usize>) -> usize {
-        let observation = 8 + 8 * N_STATE + 1 + 8 * N_STATE + 16;
+        // A shape: its count and the pipeline's 14 shape units.
+        let shape = 4 + 8 * N_SHAPE_UNITS;
+        let observation = 8 + 8 * N_STATE + 1 + 8 * N_STATE + 16 + shape;
         let correction = checks.map_or(0, |n| {
-            8 + 8 + 4 + 8 * n + 4 + n * (8 + observation) + 1 + 32 + 8 * 6 + 8 * N_STATE
+            let (lose_at, corrected_at, learned) = (1 + 32, 1 + 8, shape + 4);
+            8 + 8
+                + 4
+                + 8 * n
+                + 4
+                + n * (8 + observation)
+                + lose_at
+                + corrected_at
+                + 8 * 6
+                + 8 * N_STATE
+                + learned
         });
         let state = 8 + 8 + 8 * N_STATE + 4 + 4 + 8 * N_SFI + 8 * N_LINEAGE + 4;
         let patches = 4 + lens.iter().map(|n| 4 + 4 * n).sum::<usize>();
@@ -762,6 +800,11 @@ impl ReferenceCheckpoint {
             for v in &mut offset.0 {
                 *v = d.f64().ok_or_else(short)?;
             }
+            let units = d.f64s().ok_or_else(short)?.map_err(|e| corrupt(&e))?;
+            let shape = LearnedShape {
+                units,
+                samples: d.u32().ok_or_else(short)?,
+            };
             Some(CorrectionSnapshot {
                 track,
                 acquired_at,
@@ -778,6 +821,7 @@ impl ReferenceCheckpoint {
                     lost: n[5],
                 },
                 offset,
+                shape,
             })
         } else {
             None
@@ -806,6 +850,10 @@ impl ReferenceCheckpoint {
 
 /// The most checks in flight a checkpoint may hold (a corrupt count beyond it is refused).
 const MAX_CHECKS: usize = 1024;
+
+/// The most shape units a checkpoint's shape may have (a corrupt count beyond it is
+/// refused; Candide-3 has 14).
+const MAX_SHAPE_UNITS: usize = 64;
 
 #[cfg(test)]
 mod tests {
@@ -921,6 +969,7 @@ mod tests {
                             fitted: [0.5; N_STATE],
                             disagreement: 0.04,
                             fit_nme: 0.03,
+                            shape_units: vec![0.1 * i as f64 - 0.3; N_SHAPE_UNITS],
                         },
                     );
                     (13 + i, o)
@@ -939,6 +988,10 @@ mod tests {
                 lost: 1,
             },
             offset: Offset(std::array::from_fn(|i| 0.01 * i as f64 - 0.02)),
+            shape: LearnedShape {
+                units: (0..N_SHAPE_UNITS).map(|i| 0.02 * i as f64 - 0.1).collect(),
+                samples: 4,
+            },
         };
         let mut c = ReferenceCheckpoint {
             seq: 22,
@@ -975,6 +1028,16 @@ mod tests {
         bad[tag] = 7;
         let err = ReferenceCheckpoint::decode(&bad, Path::new("x.ckpt")).unwrap_err();
         assert!(err.to_string().contains("outcome of tag 7"), "{err}");
+        // So is the count of an answer's shape units.
+        let mut bad = bytes.clone();
+        let count = tag + 1 + 8 * N_STATE + 16;
+        assert_eq!(bad[count..count + 4], (N_SHAPE_UNITS as u32).to_le_bytes());
+        bad[count..count + 4].copy_from_slice(&5000u32.to_le_bytes());
+        let err = ReferenceCheckpoint::decode(&bad, Path::new("x.ckpt")).unwrap_err();
+        assert!(
+            err.to_string().contains("5000 shape units, at most 64"),
+            "{err}"
+        );
         // A count beyond what a checkpoint may hold is refused before anything is read.
         let mut bad = bytes.clone();
         bad[at + 1 + 16..at + 1 + 16 + 4].copy_from_slice(&5000u32.to_le_bytes());

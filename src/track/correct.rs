@@ -46,6 +46,18 @@
 //! reported state is the tracker's plus `o`; the tracker itself (the start of the next
 //! frame, the SFIs' warps, the reference update) keeps its own state, so the offset cannot
 //! feed back into the tracking. A new track starts at `o = 0`.
+//!
+//! The **learned shape** ([`LearnedShape`], [`CorrectionConfig::learn_shape`]) corrects
+//! what the offset cannot: the person's shape. The tracker holds the shape units of its
+//! acquisition, fitted to one frame's landmarks, and its SFIs were trained with them. With
+//! [`CorrectionConfig::learn_shape`] (off by default: it harms a shape that was given,
+//! docs/correction.md) a check also fits the shape units afresh to its landmarks
+//! ([`crate::fit::fit_shape_to_state`], the `shape_units` of [`Outcome::Fitted`]), and each check
+//! that agreed or blended adds them to a running mean that starts from the acquisition's.
+//! The reported vertices, and the next checks, use the mean; the tracker keeps its own
+//! shape (its SFIs and warps are unchanged), so, like the offset, the learned shape cannot
+//! feed back into the tracking. Resets and losses do not add to it (landmarks that far off
+//! are often those of an occluded face). A new track starts from its acquisition's shape.
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -53,7 +65,9 @@ use thiserror::Error;
 use nalgebra::Vector3;
 
 use super::{TrackError, Tracker};
-use crate::fit::{fit_to_state, FitError, FitOptions, CORRESPONDENCES, LANDMARK_ANIMATION};
+use crate::fit::{
+    fit_shape_to_state, fit_to_state, FitError, FitOptions, CORRESPONDENCES, LANDMARK_ANIMATION,
+};
 use crate::frame::FrameView;
 use crate::model::{Camera, FaceModel, State, N_POSE};
 
@@ -141,6 +155,12 @@ pub struct CorrectionConfig {
     /// a blend measured, toward 0 after an agreed check or a reset; in [0, 1]; 0: no
     /// offset (the reported state is the tracker's). Default 1: the last blend's bias.
     pub offset_gain: f64,
+    /// Whether the checks learn the person's shape ([`LearnedShape`], module
+    /// documentation): each check also fits the shape units, and the reported vertices
+    /// use their running mean. `false`: the acquisition's shape throughout. Default
+    /// false: it helps a shape fitted to one frame's landmarks (the public clips), and
+    /// harms one that was given (docs/correction.md, "The learned shape").
+    pub learn_shape: bool,
 }
 
 impl Default for CorrectionConfig {
@@ -155,6 +175,7 @@ impl Default for CorrectionConfig {
             lost_above: 0.25,
             max_fit_nme: 0.12,
             offset_gain: 1.0,
+            learn_shape: false,
         }
     }
 }
@@ -230,6 +251,11 @@ pub enum Outcome {
         disagreement: f64,
         /// The fit's normalised mean point error (the model's misfit to the points).
         fit_nme: f64,
+        /// The person's shape units fitted to these landmarks too
+        /// ([`crate::fit::fit_shape_to_state`], from the fitted state and the subject's
+        /// shape), what [`LearnedShape`] averages; empty when the check does not learn
+        /// the shape or that fit failed.
+        shape_units: Vec<f64>,
     },
 }
 
@@ -309,6 +335,12 @@ fn fit_options() -> FitOptions {
     }
 }
 
+/// Levenberg–Marquardt iterations of a check's shape fit, from where its pose fit ended.
+/// Measured on the four public clips (docs/correction.md): 3, 5 and 30 give the same NME
+/// within 0.04 points (30: 4.56 % on single_face.mp4, 5: 4.57 %), and 30 cost about
+/// 0.5 ms per tracked frame more than holding the shape, 5 about a third of that.
+const SHAPE_FIT_ITERATIONS: usize = 5;
+
 /// What a check needs of the person tracked: the model, the person's shape units and
 /// shape, the camera. Cheap to share between threads ([`Subject::of`] a tracker).
 #[derive(Debug, Clone)]
@@ -344,6 +376,16 @@ impl Subject {
         }
     }
 
+    /// The person's shape units.
+    pub fn shape_units(&self) -> &[f64] {
+        &self.shape_units
+    }
+
+    /// The camera.
+    pub fn camera(&self) -> &Camera {
+        &self.camera
+    }
+
     /// The 113 projected vertices at `b`.
     pub fn project(&self, b: &State) -> Vec<[f64; 2]> {
         let mut out = vec![[0.0; 2]; self.gs.len()];
@@ -353,18 +395,20 @@ impl Subject {
 }
 
 /// The check of a tracked frame `seq` at `state`: the landmarks in the box of `state`,
-/// fitted from it (module documentation).
+/// fitted from it (module documentation); with `learn_shape`
+/// ([`CorrectionConfig::learn_shape`]) the shape units are fitted too.
 pub fn observe(
     landmarker: &dyn Landmarker,
     subject: &Subject,
     frame: &FrameView<'_>,
     seq: u64,
     state: &State,
+    learn_shape: bool,
 ) -> Result<Observation, CorrectError> {
     let tracked_pts = subject.project(state);
     let outcome = match landmarker.locate(frame, &expected_landmarks(&tracked_pts))? {
         None => Outcome::NoFace,
-        Some(lm) => fitted_outcome(subject, state, &tracked_pts, &lm)?,
+        Some(lm) => fitted_outcome(subject, state, &tracked_pts, &lm, learn_shape)?,
     };
     Ok(Observation {
         frame: seq,
@@ -378,6 +422,7 @@ fn fitted_outcome(
     state: &State,
     tracked_pts: &[[f64; 2]],
     lm: &[[f64; 2]],
+    learn_shape: bool,
 ) -> Result<Outcome, CorrectError> {
     if lm.len() != crate::io::pts::N_PTS {
         return Err(CorrectError::Landmarker(format!(
@@ -412,10 +457,31 @@ fn fitted_outcome(
     let fit_nme = fit.per_point_px.iter().sum::<f64>() / fit.per_point_px.len() as f64 / eye;
     let fitted_pts = subject.project(&fit.state);
     let disagreement = mean_vertex_distance(tracked_pts, &fitted_pts) / eye;
+    // The shape, from where the pose fit ended: a few iterations. A failed shape fit
+    // leaves the check's answer as it is, without a shape.
+    let shape_units = if learn_shape {
+        fit_shape_to_state(
+            &subject.model,
+            &subject.shape_units,
+            &fit.state,
+            &LANDMARK_ANIMATION,
+            lm,
+            &subject.camera,
+            &FitOptions {
+                max_iter: SHAPE_FIT_ITERATIONS,
+                ..fit_options()
+            },
+        )
+        .map(|f| f.shape_units)
+        .unwrap_or_default()
+    } else {
+        Vec::new()
+    };
     Ok(Outcome::Fitted {
         fitted: fit.state,
         disagreement,
         fit_nme,
+        shape_units,
     })
 }
 
@@ -431,6 +497,7 @@ pub struct CheckWorker {
 
 struct CheckJob {
     tag: u64,
+    learn_shape: bool,
     subject: std::sync::Arc<Subject>,
     frame: crate::frame::Frame,
     seq: u64,
@@ -457,7 +524,8 @@ impl CheckWorker {
                         .view()
                         .map_err(|e| CorrectError::Landmarker(e.to_string()))
                         .and_then(|v| {
-                            observe(landmarker.as_ref(), &j.subject, &v, j.seq, &j.state)
+                            let lm = landmarker.as_ref();
+                            observe(lm, &j.subject, &v, j.seq, &j.state, j.learn_shape)
                         });
                     if done.send((j.tag, answer)).is_err() {
                         break;
@@ -473,10 +541,12 @@ impl CheckWorker {
     }
 
     /// Queues the check of frame `seq` at `state` (a copy of the frame is taken), tagged
-    /// `tag` (answers come back with it, in the order asked).
+    /// `tag` (answers come back with it, in the order asked); `learn_shape` as in
+    /// [`observe`].
     pub fn request(
         &self,
         tag: u64,
+        learn_shape: bool,
         subject: std::sync::Arc<Subject>,
         frame: &FrameView<'_>,
         seq: u64,
@@ -484,6 +554,7 @@ impl CheckWorker {
     ) -> Result<(), CorrectError> {
         let job = CheckJob {
             tag,
+            learn_shape,
             subject,
             frame: frame.to_owned_frame(),
             seq,
@@ -618,6 +689,56 @@ impl Offset {
     }
 }
 
+/// The person's shape as a track's checks learn it (module documentation): the running
+/// mean of the shape units of the acquisition and of every check that agreed or blended.
+/// Empty at the start of every track (the tracker's own shape is the one reported).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LearnedShape {
+    /// The mean shape units (empty: nothing learned yet).
+    pub units: Vec<f64>,
+    /// How many shapes the mean holds, the acquisition's included (0: nothing learned).
+    pub samples: u32,
+}
+
+impl LearnedShape {
+    /// Adds the shape units `obs` fitted, when `action` is a check that agreed or
+    /// blended and `config.learn_shape`; `acquired` (the tracker's shape units) is the
+    /// mean's first sample. Returns whether the mean changed.
+    pub fn update(
+        &mut self,
+        config: &CorrectionConfig,
+        acquired: &[f64],
+        obs: &Observation,
+        action: Action,
+    ) -> bool {
+        let Outcome::Fitted { shape_units, .. } = &obs.outcome else {
+            return false;
+        };
+        if !(config.learn_shape && matches!(action, Action::Agreed | Action::Blend))
+            || shape_units.len() != acquired.len()
+            || !shape_units.iter().all(|v| v.is_finite())
+        {
+            return false;
+        }
+        if self.samples == 0 {
+            self.units = acquired.to_vec();
+            self.samples = 1;
+        }
+        self.samples += 1;
+        let n = f64::from(self.samples);
+        for (m, v) in self.units.iter_mut().zip(shape_units) {
+            *m += (v - *m) / n;
+        }
+        true
+    }
+
+    /// The learned shape units, or `None` while no check added one (the tracker's shape
+    /// is the person's).
+    pub fn units(&self) -> Option<&[f64]> {
+        (self.samples > 1).then_some(self.units.as_slice())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -630,6 +751,7 @@ mod tests {
                 fitted: [0.0; crate::model::N_STATE],
                 disagreement,
                 fit_nme,
+                shape_units: Vec::new(),
             },
         }
     }
@@ -666,6 +788,7 @@ mod tests {
             fitted: b_fit,
             disagreement: 0.05,
             fit_nme: 0.03,
+            shape_units: Vec::new(),
         };
         let half = CorrectionConfig {
             offset_gain: 0.5,
@@ -703,6 +826,44 @@ mod tests {
         // A reset moved the tracker itself: the offset goes back to 0.
         o.update(&CorrectionConfig::default(), &obs, Action::Reset);
         assert!(o.is_zero());
+    }
+
+    #[test]
+    fn the_learned_shape_is_the_mean_of_the_acquisition_and_the_checks_that_agree() {
+        let c = CorrectionConfig::default();
+        let with = |su: Vec<f64>| Observation {
+            outcome: Outcome::Fitted {
+                fitted: [0.0; crate::model::N_STATE],
+                disagreement: 0.05,
+                fit_nme: 0.03,
+                shape_units: su,
+            },
+            ..fitted(0.05, 0.03)
+        };
+        let acquired = [1.0, -2.0];
+        let mut l = LearnedShape::default();
+        assert_eq!(l.units(), None);
+        // Resets, losses and gated checks add nothing, nor a check without a shape.
+        for a in [Action::Reset, Action::Lost, Action::Gated] {
+            assert!(!l.update(&c, &acquired, &with(vec![3.0, 0.0]), a));
+        }
+        assert!(!l.update(&c, &acquired, &with(Vec::new()), Action::Blend));
+        assert!(!l.update(&c, &acquired, &with(vec![f64::NAN, 0.0]), Action::Blend));
+        assert_eq!(l.units(), None);
+        // A blend: the mean of the acquisition's and the check's.
+        assert!(l.update(&c, &acquired, &with(vec![3.0, 0.0]), Action::Blend));
+        assert_eq!(l.units(), Some(&[2.0, -1.0][..]));
+        // A check that agreed: the mean of the three.
+        assert!(l.update(&c, &acquired, &with(vec![5.0, 2.0]), Action::Agreed));
+        assert_eq!(l.units(), Some(&[3.0, 0.0][..]));
+        assert_eq!(l.samples, 3);
+        // Not learning: nothing moves.
+        let off = CorrectionConfig {
+            learn_shape: false,
+            ..c
+        };
+        assert!(!l.update(&off, &acquired, &with(vec![9.0, 9.0]), Action::Blend));
+        assert_eq!(l.samples, 3);
     }
 
     #[test]

@@ -4,7 +4,7 @@
 //! `crate::pipeline::recovery`).
 
 use super::{AppError, CorrectionCounts, Observation, Session};
-use crate::track::correct::Offset;
+use crate::track::correct::{LearnedShape, Offset};
 use crate::track::health::{CutSnapshot, LossReason};
 use crate::track::Tracker;
 
@@ -51,6 +51,8 @@ pub struct CorrectionSnapshot {
     pub counts: CorrectionCounts,
     /// The output offset of the current track.
     pub offset: Offset,
+    /// The shape the current track's checks learned.
+    pub shape: LearnedShape,
 }
 
 impl Session {
@@ -83,6 +85,7 @@ impl Session {
                 corrected_at: c.corrected_at,
                 counts: c.counts,
                 offset: c.offset,
+                shape: c.shape.clone(),
             }),
         }
     }
@@ -127,7 +130,9 @@ impl Session {
                 c.corrected_at = k.corrected_at;
                 c.counts = k.counts;
                 c.offset = k.offset;
+                c.shape = k.shape;
                 c.subject = None;
+                c.last_request = None;
             }
             (None, None) => {}
             (mine, theirs) => {

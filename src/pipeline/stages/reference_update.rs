@@ -277,13 +277,13 @@ impl ReferenceUpdate {
         }
         self.last_seq = seq;
         // The check of this frame, when the session just asked for one.
-        let check = match (self.delay, self.session.tracker()) {
-            (Some(_), Some(t)) if self.session.requested_checks().last() == Some(&seq) => {
+        let check = match (self.delay, self.session.check_subject(seq)) {
+            (Some(_), Some(subject)) if self.session.requested_checks().last() == Some(&seq) => {
                 let mut shape_units = [0.0; crate::pipeline::messages::N_SHAPE_UNITS];
-                for (o, v) in shape_units.iter_mut().zip(t.shape_units()) {
+                for (o, v) in shape_units.iter_mut().zip(subject.shape_units()) {
                     *o = *v;
                 }
-                let c = t.camera();
+                let c = subject.camera();
                 Some(crate::pipeline::messages::CheckMsg {
                     run_id: self.run_id,
                     seq,
