@@ -300,11 +300,11 @@ pub(crate) struct CorrectArgs {
     /// blend measured, in [0, 1] (0: no offset, the reported state is the tracker's).
     #[arg(long, default_value_t = facetrack::track::correct::CorrectionConfig::default().offset_gain)]
     pub(crate) correct_offset_gain: f64,
-    /// Drift correction: each check also fits the person's shape units, and the reported
-    /// vertices use the running mean of those fits (by default the acquisition's shape is
-    /// held).
+    /// Drift correction: keep the acquisition's shape units for the reported vertices (by
+    /// default each check also fits the person's shape and the vertices use the running
+    /// mean of those fits, unless the init file gave the shape).
     #[arg(long)]
-    pub(crate) correct_learn_shape: bool,
+    pub(crate) correct_hold_shape: bool,
 }
 
 impl CorrectArgs {
@@ -317,7 +317,7 @@ impl CorrectArgs {
                 every: self.correct_every,
                 delay: self.correct_delay,
                 offset_gain: self.correct_offset_gain,
-                learn_shape: self.correct_learn_shape,
+                learn_shape: !self.correct_hold_shape,
                 ..Default::default()
             });
         if let Some(c) = &correction {

@@ -283,6 +283,18 @@ fn run(
         correction: Some(config.clone()),
         ..SessionOptions::default()
     };
+    run_with(seq, model, tracker, (landmarker, external), opts)
+}
+
+/// [`run`] with the session's options `opts` (their correction's config).
+fn run_with(
+    seq: &RenderedSequence,
+    model: &FaceModel,
+    tracker: &Tracker,
+    (landmarker, external): (Option<Arc<dyn Landmarker>>, Option<&dyn Landmarker>),
+    opts: SessionOptions,
+) -> Run {
+    let config = opts.correction.clone().expect("a correction");
     let mut s = Session::new(model, seq.camera, TrackerConfig::default(), opts);
     if let Some(l) = landmarker {
         s = s.with_landmarker(l);
@@ -476,10 +488,20 @@ fn the_checks_learn_the_person_s_shape_and_the_vertices_use_it() {
             assert!(d < 1e-9, "frame {m}: {d} px from the mean shape's vertices");
         }
     }
-    // Holding the shape, the vertices stay the tracker's shape's.
-    for m in 0..40 {
-        assert!(worst(&held.pts[m], &project(&neutral_units, &held.states[m])) < 1e-9);
+    // Holding the shape, the vertices stay the tracker's shape's; and so they do when
+    // the start shape was given (an init file's): the same checks, nothing learned.
+    let given = SessionOptions {
+        correction: Some(config.clone()),
+        given_start_shape: true,
+        ..SessionOptions::default()
+    };
+    let given = run_with(&seq, &model, &neutral, (None, Some(&outside)), given);
+    for r in [&held, &given] {
+        for m in 0..40 {
+            assert!(worst(&r.pts[m], &project(&neutral_units, &r.states[m])) < 1e-9);
+        }
     }
+    assert_eq!(given.states, held.states);
     // And the learned shape is the person's: its vertices, at the true states, are much
     // nearer the person's than the neutral shape's are.
     let mean_error = |units: &[f64]| {

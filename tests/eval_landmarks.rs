@@ -10,16 +10,16 @@ use facetrack::io::samples_dir;
 
 /// NME against MediaPipe that `track` with its defaults gave on single_face.mp4, percent:
 /// the landmark-fitted initialisation and the drift correction (checks every 5 frames,
-/// delay 3, output offset; docs/correction.md). Without the correction
-/// ([`MEASURED_UNCORRECTED_NME_PCT`]) 5.93; with the learned shape
-/// ([`MEASURED_LEARNED_SHAPE_NME_PCT`]) 4.57; with the eye-based b0 of the paper 8.76.
-pub const MEASURED_NME_PCT: f64 = 4.73;
+/// delay 3, output offset, learned shape; docs/correction.md). Without the correction
+/// ([`MEASURED_UNCORRECTED_NME_PCT`]) 5.93; with the shape held
+/// ([`MEASURED_HELD_SHAPE_NME_PCT`]) 4.73; with the eye-based b0 of the paper 8.76.
+pub const MEASURED_NME_PCT: f64 = 4.57;
 /// The bound asserted: today's number with a margin for decoder and libm differences
 /// (the issue's target is 4.5 %).
-pub const NME_BOUND_PCT: f64 = 5.2;
-/// NME against MediaPipe of `track --correct-learn-shape` (the checks also learn the
-/// person's shape) on single_face.mp4, percent.
-pub const MEASURED_LEARNED_SHAPE_NME_PCT: f64 = 4.57;
+pub const NME_BOUND_PCT: f64 = 4.9;
+/// NME against MediaPipe of `track --correct-hold-shape` (the correction without the
+/// learned shape) on single_face.mp4, percent.
+pub const MEASURED_HELD_SHAPE_NME_PCT: f64 = 4.73;
 /// NME against MediaPipe of `track --correct-every 0` (the landmark initialisation, no
 /// drift correction) on single_face.mp4, percent.
 pub const MEASURED_UNCORRECTED_NME_PCT: f64 = 5.93;
@@ -85,30 +85,30 @@ fn single_face_against_mediapipe() {
 }
 
 /// The drift correction's output offset removes most of what the mouth SFI gets wrong on
-/// the smile: with its defaults (checks every 5 frames) the NME is at least 0.8 points
-/// below the same tracker's without it, in the same run; and learning the shape
-/// (`--correct-learn-shape`, measured 4.57 %) takes at least 0.1 more off.
+/// the smile: with its defaults (checks every 5 frames) the NME is at least 1 point
+/// below the same tracker's without it, in the same run; and learning the shape (the
+/// default) takes at least 0.1 of it (against `--correct-hold-shape`, measured 4.73 %).
 #[test]
 fn the_drift_correction_lowers_the_nme_on_single_face() {
     let (_, plain) = track_and_score("evlm-plain", &["--correct-every", "0"]);
     let (_, corrected) = track_and_score("evlm-corrected", &[]);
-    let (_, learned) = track_and_score("evlm-learned", &["--correct-learn-shape"]);
-    let (p, c, l) = (
+    let (_, held) = track_and_score("evlm-held", &["--correct-hold-shape"]);
+    let (p, c, h) = (
         number(&plain, "nme_mean_pct"),
         number(&corrected, "nme_mean_pct"),
-        number(&learned, "nme_mean_pct"),
+        number(&held, "nme_mean_pct"),
     );
     println!(
-        "NME {p:.2} % without, {c:.2} % with the correction, {l:.2} % learning the shape \
+        "NME {p:.2} % without, {c:.2} % with the correction, {h:.2} % with its shape held \
          (measured {MEASURED_UNCORRECTED_NME_PCT} / {MEASURED_NME_PCT} / \
-         {MEASURED_LEARNED_SHAPE_NME_PCT} %)"
+         {MEASURED_HELD_SHAPE_NME_PCT} %)"
     );
-    assert!(c <= p - 0.8, "corrected {c:.2} % is not 0.8 below {p:.2} %");
+    assert!(c <= p - 1.0, "corrected {c:.2} % is not 1 below {p:.2} %");
     assert!(
-        l <= c - 0.1,
-        "learning the shape: {l:.2} %, holding it {c:.2} %"
+        c <= h - 0.1,
+        "learning the shape: {c:.2} %, holding it {h:.2} %"
     );
-    assert_eq!(learned["lost_with_face"], 0, "{learned}");
+    assert_eq!(held["lost_with_face"], 0, "{held}");
     assert_eq!(plain["lost_with_face"], 0, "{plain}");
 }
 

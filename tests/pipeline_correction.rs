@@ -2,10 +2,9 @@
 //! `landmarks` stage, on the stage runtime) on the real clip `single_face.mp4`, initialised
 //! automatically, gives the states of `facetrack track` with its defaults (the correction
 //! on: the library's worker thread) — between processes and in one process — and they
-//! differ from the paper's tracker's (`--correct-every 0`; the checks act); with the
-//! checks learning the person's shape (`--correct-learn-shape`, `landmarks.learn_shape`)
-//! the processes give the library's states and vertices too, and the vertices move. A
-//! SIGKILLed landmarks process is restarted and the run ends with every frame; a SIGKILLed
+//! differ from the paper's tracker's (`--correct-every 0`; the checks act), their
+//! vertices too (the checks learn the person's shape: `--correct-hold-shape` moves them).
+//! A SIGKILLed landmarks process is restarted and the run ends with every frame; a SIGKILLed
 //! reference-update takes its outstanding checks over from its checkpoint and the states
 //! stay the library's; a missing landmark model is one error naming the file and the
 //! package. On Megamind.avi both runners label the frames the checks correct as the
@@ -72,23 +71,18 @@ fn the_landmarks_stage_gives_the_library_states_on_a_real_clip() {
         let worst = max_delta(&library, &rows);
         println!("{name}: largest difference to the library {worst:e}");
     }
-    // With the learned shape (`learn_shape`), between processes: the library's states and
-    // vertices too, and the vertices are not those of the shape held.
+    // The learned shape is in the vertices (the runs above match the library's to 1e-3
+    // px): holding the acquisition's moves them.
     let mut c = bin();
-    c.args(["track", "--correct-learn-shape", "--input"])
+    c.args(["track", "--correct-hold-shape", "--input"])
         .arg(clip())
         .arg("--out")
-        .arg(d.join("learned"));
+        .arg(d.join("held"));
     run_ok(&mut c);
-    let learned = read_states(&d.join("learned/states.csv")).unwrap();
-    let out = d.join("ipc-learned");
-    run_ok(run_cmd(&out, false).args(["--set", "landmarks.learn_shape=true"]));
-    let rows = read_states(&out.join("states.csv")).unwrap();
-    let worst = max_delta(&learned, &rows);
-    println!("learned shape: largest difference to the library {worst:e}");
+    let held = read_states(&d.join("held/states.csv")).unwrap();
     let shift = library
         .iter()
-        .zip(&learned)
+        .zip(&held)
         .flat_map(|(a, b)| a.vertices.iter().zip(&b.vertices))
         .map(|(p, q)| (p[0] - q[0]).hypot(p[1] - q[1]))
         .fold(0.0f64, f64::max);

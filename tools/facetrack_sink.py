@@ -14,7 +14,7 @@ What it subscribes to
 - ``facetrack/<run>/control/shutdown`` (event): the run is ending; the sink drains what
   is still queued and exits 0. SIGINT/SIGTERM also end it cleanly (exit 0).
 
-Payload layout (``#[repr(C)]``, 8-byte aligned, no implicit padding, 1144 bytes)::
+Payload layout (``#[repr(C)]``, 8-byte aligned, no implicit padding, 1256 bytes)::
 
     StateMsg (240 bytes):
       u64 run_id; u64 seq;
@@ -23,7 +23,9 @@ Payload layout (``#[repr(C)]``, 8-byte aligned, no implicit padding, 1144 bytes)
       f64 residuals[3];     per-SFI RMS residuals
       u64 lineage[8];       CLOCK_MONOTONIC ns; slot 0 capture, 5 final, 6 sink
       u32 stage_iter; u32 _pad1;
-    FinalStateMsg = StateMsg state; f32 vertices[113][2]   (240 + 904 = 1144)
+    FinalStateMsg = StateMsg state; f32 vertices[113][2]; f64 shape_units[14]
+                    (240 + 904 + 112 = 1256: the shape units the vertices were
+                    projected with, NaN when lost)
 
 Output
 ------
@@ -87,7 +89,7 @@ LINEAGE_CAPTURE = 0
 LINEAGE_FINAL = 5
 LINEAGE_SINK = 6
 TYPE_NAME = "facetrack::FinalStateMsg"
-MSG_SIZE = 1144
+MSG_SIZE = 1256
 RUN_RE = re.compile(r"^[0-9a-f]{16}$")
 KNOWN_PARAMS = ("out", "every", "wait")
 
@@ -109,11 +111,12 @@ class StateMsg(ctypes.Structure):
 
 
 class FinalStateMsg(ctypes.Structure):
-    """`pipeline::messages::FinalStateMsg` (1144 bytes)."""
+    """`pipeline::messages::FinalStateMsg` (1256 bytes)."""
 
     _fields_ = [
         ("state", StateMsg),
         ("vertices", (ctypes.c_float * 2) * N_VERTICES),
+        ("shape_units", ctypes.c_double * 14),
     ]
 
     @staticmethod
@@ -136,6 +139,7 @@ def check_layout():
         and ctypes.sizeof(StateMsg) == 240
         and ctypes.sizeof(FinalStateMsg) == MSG_SIZE
         and FinalStateMsg.vertices.offset == 240
+        and FinalStateMsg.shape_units.offset == 1144
         and ctypes.alignment(FinalStateMsg) == 8
     )
     if not ok:
@@ -328,7 +332,7 @@ class Sink:
         self.buf = FinalStateMsg()
 
     def handle(self, sample):
-        # Copy the 1144 bytes out of shared memory and give the sample back at once.
+        # Copy the 1256 bytes out of shared memory and give the sample back at once.
         ctypes.memmove(ctypes.addressof(self.buf), sample.payload_ptr, MSG_SIZE)
         sample.delete()
         s = self.buf.state

@@ -249,8 +249,14 @@ pub fn track_video_with(
     if let (Some(p), Some(t)) = (&opts.save_model, &tracker) {
         store::save(t, p)?;
     }
-    let mut session =
-        session::Session::new(&model, camera, opts.config.clone(), opts.session.clone());
+    // A start shape from an init file or a trained model was given; the others are
+    // fitted to frame 0's landmarks (the drift correction may learn those).
+    let session_opts = session::SessionOptions {
+        given_start_shape: matches!(opts.init, initialise::InitSource::File(_))
+            || opts.load_model.is_some(),
+        ..opts.session.clone()
+    };
+    let mut session = session::Session::new(&model, camera, opts.config.clone(), session_opts);
     if opts.session.correction.is_some() {
         let predictor = crate::landmarks::shared().map_err(|e| {
             AppError::Other(format!(

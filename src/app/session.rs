@@ -112,6 +112,9 @@ pub struct FrameOutcome {
     /// The projected vertices of `state` (NaN when lost), with the shape the drift
     /// correction learned ([`crate::track::correct::LearnedShape`]) when it learned one.
     pub pts: Vec<[f64; 2]>,
+    /// The person's shape units `pts` were projected with: the learned shape's, else the
+    /// tracker's (empty when lost).
+    pub shape_units: Vec<f64>,
 }
 
 impl FrameOutcome {
@@ -122,6 +125,7 @@ impl FrameOutcome {
             tracker_state: [f64::NAN; N_STATE],
             residuals: vec![f64::NAN; n_sfi],
             pts: vec![[f64::NAN; 2]; N_VERTICES],
+            shape_units: Vec::new(),
         }
     }
 }
@@ -140,6 +144,11 @@ pub struct SessionOptions {
     pub correction: Option<CorrectionConfig>,
     /// Which frames without a face are searched.
     pub search: SearchSchedule,
+    /// Whether the shape units of the tracker given to [`Session::start`] were given (an
+    /// init file's, a trained model's) rather than fitted to one frame's landmarks: then
+    /// the drift correction does not learn the shape on that first track
+    /// ([`CorrectionConfig::learn_shape`]; later acquisitions fit theirs and learn).
+    pub given_start_shape: bool,
 }
 
 impl Default for SessionOptions {
@@ -149,6 +158,7 @@ impl Default for SessionOptions {
             reacquire: true,
             correction: None,
             search: SearchSchedule::default(),
+            given_start_shape: false,
         }
     }
 }
@@ -229,6 +239,9 @@ struct Correction {
     counts: CorrectionCounts,
     /// The output offset of the current track.
     offset: Offset,
+    /// Whether the current track learns its shape (`learn_shape`, and not a given start
+    /// shape).
+    learning: bool,
     /// The current track's learned shape.
     shape: LearnedShape,
     /// The last check asked for, with the person it is of.
@@ -304,6 +317,7 @@ impl Session {
             corrected_at: None,
             counts: CorrectionCounts::default(),
             offset: Offset::default(),
+            learning: false,
             shape: LearnedShape::default(),
             last_request: None,
         });
@@ -351,9 +365,17 @@ impl Session {
                 t.set_state(b0);
                 let pts = t.project_vertices(&b0);
                 let n = t.sfis().len();
+                let shape_units = t.shape_units().to_vec();
                 self.tracker = Some(t);
                 self.acquired = true;
                 self.restart_correction(0);
+                if let Some(c) = self
+                    .correction
+                    .as_mut()
+                    .filter(|_| self.opts.given_start_shape)
+                {
+                    c.learning = false;
+                }
                 self.events.push(Event::Acquired {
                     frame: 0,
                     status: Status::Init.as_str(),
@@ -365,6 +387,7 @@ impl Session {
                     tracker_state: b0,
                     residuals: vec![0.0; n],
                     pts,
+                    shape_units,
                 })
             }
             None => {
@@ -468,7 +491,7 @@ impl Session {
             Action::Gated
         });
         c.offset.update(&c.config, &obs, action);
-        if c.shape.update(&c.config, t.shape_units(), &obs, action) {
+        if c.learning && c.shape.update(&c.config, t.shape_units(), &obs, action) {
             c.subject = None;
         }
         let disagreement = match obs.outcome {
@@ -524,6 +547,7 @@ impl Session {
             c.lose_at = None;
             c.offset = Offset::default();
             c.shape = LearnedShape::default();
+            c.learning = c.config.learn_shape;
             c.last_request = None;
         }
     }
@@ -549,7 +573,7 @@ impl Session {
             if c.worker.is_none() {
                 c.worker = Some(CheckWorker::spawn(lm.clone()).map_err(err)?);
             }
-            let learn = c.config.learn_shape;
+            let learn = c.learning;
             c.worker
                 .as_ref()
                 .expect("started above")
@@ -656,12 +680,15 @@ impl Session {
                     (state, t.project_vertices(&state))
                 };
                 // The shape learned so far, for the vertices reported.
+                let mut shape_units = t.shape_units().to_vec();
                 if let Some(c) = self
                     .correction
                     .as_mut()
                     .filter(|c| c.shape.units().is_some())
                 {
-                    pts = c.subject(t).project(&state);
+                    let subject = c.subject(t);
+                    pts = subject.project(&state);
+                    shape_units = subject.shape_units().to_vec();
                 }
                 let status = if self.corrected(seq) {
                     Status::Corrected
@@ -676,6 +703,7 @@ impl Session {
                     tracker_state: res.state,
                     residuals: res.residuals,
                     pts,
+                    shape_units,
                 })
             }
             Some(reason) => {
@@ -823,6 +851,7 @@ impl Session {
             status: status.as_str(),
             face: Some(det.face),
         });
+        let shape_units = t.shape_units().to_vec();
         self.tracker = Some(t);
         self.restart_correction(seq);
         Ok(FrameOutcome {
@@ -831,6 +860,7 @@ impl Session {
             tracker_state: b0,
             residuals: vec![0.0; n_sfi],
             pts,
+            shape_units,
         })
     }
 }

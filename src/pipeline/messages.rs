@@ -16,7 +16,7 @@
 //! | [`StateMsg`] | `State` | run, seq, `b[15]`, status, residuals, lineage, iteration | – | reference-update → pose → upper → mouth → reference-update; CCA → patch-warp (`requests`) |
 //! | [`PatchHeader`] | `Patch` | run, seq, SFI, iteration, length, outside samples | patch (`f32`) | patch-warp → the requesting CCA stage |
 //! | [`RefUpdateHeader`] | `RefUpdate` | run, seq, SFI, length, α | new `x_ref` (`f32`) | reference-update → the CCA stage of that SFI |
-//! | [`FinalStateMsg`] | `FinalState` | a [`StateMsg`] + the 113 projected vertices | – | reference-update → sink → custom subscribers |
+//! | [`FinalStateMsg`] | `FinalState` | a [`StateMsg`] + the 113 projected vertices + the 14 shape units they were projected with | – | reference-update → sink → custom subscribers |
 //! | [`CheckMsg`] | `Check` | run, frame, track, `b[15]`, the person's 14 shape units and camera | – | reference-update → landmarks (a frame the drift correction checks) |
 //! | [`ObservationMsg`] | `Observation` | run, frame, track, outcome, tracked and fitted `b[15]`, disagreement, fit error, the shape units fitted too | – | landmarks → reference-update (the check's answer) |
 //!
@@ -465,6 +465,9 @@ pub struct FinalStateMsg {
     pub state: StateMsg,
     /// Projected vertices, pixels (NaN where a vertex is behind the camera).
     pub vertices: [[f32; 2]; N_VERTICES],
+    /// The person's shape units the vertices were projected with (the drift
+    /// correction's learned shape, else the tracker's; NaN when lost).
+    pub shape_units: [f64; N_SHAPE_UNITS],
 }
 
 impl FinalStateMsg {
@@ -763,7 +766,7 @@ mod tests {
         let mut r = RefUpdateMsg::zeroed();
         r.header.len = u32::MAX;
         assert!(r.values().is_err());
-        assert_eq!(std::mem::size_of::<FinalStateMsg>(), 1144);
+        assert_eq!(std::mem::size_of::<FinalStateMsg>(), 1256);
         assert_eq!(std::mem::size_of::<StateMsg>(), 240);
     }
 
@@ -792,7 +795,7 @@ mod tests {
         assert_eq!(size_of::<RefUpdateHeader>(), 32);
         assert_eq!(
             size_of::<FinalStateMsg>(),
-            size_of::<StateMsg>() + 113 * 2 * 4
+            size_of::<StateMsg>() + 113 * 2 * 4 + 14 * 8
         );
     }
 
@@ -867,6 +870,7 @@ mod tests {
         let f = FinalStateMsg {
             state: StateMsg::new(7, 1, [0.0; N_STATE]),
             vertices: [[0.0; 2]; N_VERTICES],
+            shape_units: [0.0; N_SHAPE_UNITS],
         };
         assert_eq!(f.validate(7), Ok(Status::Tracked));
     }

@@ -485,6 +485,7 @@ impl Enc {
             self.u64(v);
         }
         c.offset.0.iter().for_each(|v| self.f64(*v));
+        self.u8(u8::from(c.learning));
         self.f64s(&c.shape.units);
         self.u32(c.shape.samples);
     }
@@ -606,7 +607,7 @@ impl ReferenceCheckpoint {
         let shape = 4 + 8 * N_SHAPE_UNITS;
         let observation = 8 + 8 * N_STATE + 1 + 8 * N_STATE + 16 + shape;
         let correction = checks.map_or(0, |n| {
-            let (lose_at, corrected_at, learned) = (1 + 32, 1 + 8, shape + 4);
+            let (lose_at, corrected_at, learned) = (1 + 32, 1 + 8, 1 + shape + 4);
             8 + 8
                 + 4
                 + 8 * n
@@ -623,7 +624,7 @@ impl ReferenceCheckpoint {
         8 + 8 * N_STATE
             + 2 * patches
             + 4
-            + finals * (state + 8 * N_VERTICES)
+            + finals * (state + 8 * N_VERTICES + 8 * N_SHAPE_UNITS)
             + (8 + 4 + 3 + 8)
             + (4 + 4 + 4 + thumb + 8 * 32)
             + 1
@@ -652,6 +653,7 @@ impl ReferenceCheckpoint {
                 e.f32(v[0]);
                 e.f32(v[1]);
             }
+            f.shape_units.iter().for_each(|v| e.f64(*v));
         }
         let s = &self.session;
         e.u64(s.frames);
@@ -717,7 +719,15 @@ impl ReferenceCheckpoint {
             for v in &mut vertices {
                 *v = [d.f32().ok_or_else(short)?, d.f32().ok_or_else(short)?];
             }
-            finals.push(FinalStateMsg { state, vertices });
+            let mut shape_units = [0.0; N_SHAPE_UNITS];
+            for v in &mut shape_units {
+                *v = d.f64().ok_or_else(short)?;
+            }
+            finals.push(FinalStateMsg {
+                state,
+                vertices,
+                shape_units,
+            });
         }
         let frames = d.u64().ok_or_else(short)?;
         let epoch = d.u32().ok_or_else(short)?;
@@ -800,6 +810,7 @@ impl ReferenceCheckpoint {
             for v in &mut offset.0 {
                 *v = d.f64().ok_or_else(short)?;
             }
+            let learning = flag(d.u8())?;
             let units = d.f64s().ok_or_else(short)?.map_err(|e| corrupt(&e))?;
             let shape = LearnedShape {
                 units,
@@ -821,6 +832,7 @@ impl ReferenceCheckpoint {
                     lost: n[5],
                 },
                 offset,
+                learning,
                 shape,
             })
         } else {
@@ -901,6 +913,7 @@ mod tests {
         let mut f = FinalStateMsg {
             state: StateMsg::new(7, 41, [0.25; N_STATE]),
             vertices: [[1.5, -2.0]; N_VERTICES],
+            shape_units: std::array::from_fn(|i| 0.05 * i as f64 - 0.3),
         };
         f.state.residuals = [0.1, 0.2, f64::NAN];
         f.state.lineage[3] = 99;
@@ -988,6 +1001,7 @@ mod tests {
                 lost: 1,
             },
             offset: Offset(std::array::from_fn(|i| 0.01 * i as f64 - 0.02)),
+            learning: true,
             shape: LearnedShape {
                 units: (0..N_SHAPE_UNITS).map(|i| 0.02 * i as f64 - 0.1).collect(),
                 samples: 4,

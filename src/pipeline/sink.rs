@@ -32,6 +32,7 @@ use crate::frame::FrameView;
 use crate::graph::catalogue::{self, KindSpec};
 use crate::io::states_csv::StatesWriter;
 use crate::model::FaceModel;
+use crate::track::correct::Subject;
 use crate::track::Tracker;
 use crate::video::VideoReader;
 
@@ -75,10 +76,31 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> StageError + '_ {
 }
 
 /// The vertices of final state `m`: projected again in f64 by `projector` when there is
-/// one (the rows then match `facetrack track`'s exactly), else the message's f32 ones.
-fn vertices_of(projector: &mut Option<Tracker>, m: &FinalStateMsg) -> Vec<[f64; 2]> {
+/// one, with the shape units of the message (the drift correction's learned shape, kept
+/// in `learned` while it stays the same) where they are not the tracker's, so the rows
+/// match `facetrack track`'s exactly; else the message's f32 ones.
+fn vertices_of(
+    projector: &mut Option<Tracker>,
+    learned: &mut Option<Subject>,
+    m: &FinalStateMsg,
+) -> Vec<[f64; 2]> {
     match projector.as_mut() {
-        Some(t) => t.project_vertices(&m.state.b),
+        Some(t) => {
+            let su = &m.shape_units;
+            if !(su.iter().all(|v| v.is_finite()) && su.as_slice() != t.shape_units()) {
+                return t.project_vertices(&m.state.b);
+            }
+            if learned
+                .as_ref()
+                .is_none_or(|s| s.shape_units() != su.as_slice())
+            {
+                *learned = Some(Subject::new(t.model(), su, *t.camera()));
+            }
+            match learned {
+                Some(s) => s.project(&m.state.b),
+                None => t.project_vertices(&m.state.b),
+            }
+        }
         None => m
             .vertices
             .iter()
@@ -94,6 +116,8 @@ pub struct Sink {
     overlay: Option<OverlayPlan>,
     jsonl: Option<(PathBuf, BufWriter<File>)>,
     projector: Option<Tracker>,
+    /// The person with the last learned shape a message carried ([`vertices_of`]).
+    learned: Option<Subject>,
     path: PathBuf,
     rows: u64,
     next_seq: u64,
@@ -157,6 +181,7 @@ impl Sink {
             jsonl,
             overlay: None,
             projector,
+            learned: None,
             path,
             rows: n,
             next_seq: n,
@@ -219,7 +244,7 @@ impl Sink {
                 self.epoch = epoch;
             }
         }
-        Ok(vertices_of(&mut self.projector, m))
+        Ok(vertices_of(&mut self.projector, &mut self.learned, m))
     }
 
     /// Projects the vertex columns with `projector` (`vertices_of`).
@@ -617,6 +642,7 @@ mod tests {
         let fin = |seq: u64| FinalStateMsg {
             state: StateMsg::new(9, seq, [0.1 * seq as f64; crate::model::N_STATE]),
             vertices: [[1.0, 2.0]; N_VERTICES],
+            shape_units: [0.0; crate::pipeline::messages::N_SHAPE_UNITS],
         };
         let mut sink = Sink::create(&out, true, None).unwrap().durable(true);
         for seq in 0..3 {
@@ -696,6 +722,7 @@ mod tests {
         FinalStateMsg {
             state,
             vertices: [[10.0, 12.0]; N_VERTICES],
+            shape_units: [0.0; crate::pipeline::messages::N_SHAPE_UNITS],
         }
     }
 

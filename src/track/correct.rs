@@ -50,8 +50,8 @@
 //! The **learned shape** ([`LearnedShape`], [`CorrectionConfig::learn_shape`]) corrects
 //! what the offset cannot: the person's shape. The tracker holds the shape units of its
 //! acquisition, fitted to one frame's landmarks, and its SFIs were trained with them. With
-//! [`CorrectionConfig::learn_shape`] (off by default: it harms a shape that was given,
-//! docs/correction.md) a check also fits the shape units afresh to its landmarks
+//! [`CorrectionConfig::learn_shape`] (the default; a track whose shape was given, an init
+//! file's, holds it) a check also fits the shape units afresh to its landmarks
 //! ([`crate::fit::fit_shape_to_state`], the `shape_units` of [`Outcome::Fitted`]), and each check
 //! that agreed or blended adds them to a running mean that starts from the acquisition's.
 //! The reported vertices, and the next checks, use the mean; the tracker keeps its own
@@ -157,9 +157,10 @@ pub struct CorrectionConfig {
     pub offset_gain: f64,
     /// Whether the checks learn the person's shape ([`LearnedShape`], module
     /// documentation): each check also fits the shape units, and the reported vertices
-    /// use their running mean. `false`: the acquisition's shape throughout. Default
-    /// false: it helps a shape fitted to one frame's landmarks (the public clips), and
-    /// harms one that was given (docs/correction.md, "The learned shape").
+    /// use their running mean. `false`: the acquisition's shape throughout. Default true.
+    /// A shape that was given (an init file's: `SessionOptions::given_start_shape`) is
+    /// held all the same: learning helps a shape fitted to one frame's landmarks and
+    /// harms a given one (docs/correction.md, "The learned shape").
     pub learn_shape: bool,
 }
 
@@ -175,7 +176,7 @@ impl Default for CorrectionConfig {
             lost_above: 0.25,
             max_fit_nme: 0.12,
             offset_gain: 1.0,
-            learn_shape: false,
+            learn_shape: true,
         }
     }
 }
@@ -336,10 +337,10 @@ fn fit_options() -> FitOptions {
 }
 
 /// Levenberg–Marquardt iterations of a check's shape fit, from where its pose fit ended.
-/// Measured on the four public clips (docs/correction.md): 3, 5 and 30 give the same NME
-/// within 0.04 points (30: 4.56 % on single_face.mp4, 5: 4.57 %), and 30 cost about
-/// 0.5 ms per tracked frame more than holding the shape, 5 about a third of that.
-const SHAPE_FIT_ITERATIONS: usize = 5;
+/// Measured on the four public clips (docs/correction.md): 2, 3, 5 and 30 give the same
+/// NME within 0.04 points (single_face.mp4: 4.57, 4.57, 4.57 and 4.56 %); 30 cost about
+/// 0.5 ms per tracked frame more than holding the shape.
+const SHAPE_FIT_ITERATIONS: usize = 2;
 
 /// What a check needs of the person tracked: the model, the person's shape units and
 /// shape, the camera. Cheap to share between threads ([`Subject::of`] a tracker).
@@ -830,7 +831,10 @@ mod tests {
 
     #[test]
     fn the_learned_shape_is_the_mean_of_the_acquisition_and_the_checks_that_agree() {
-        let c = CorrectionConfig::default();
+        let c = CorrectionConfig {
+            learn_shape: true,
+            ..CorrectionConfig::default()
+        };
         let with = |su: Vec<f64>| Observation {
             outcome: Outcome::Fitted {
                 fitted: [0.0; crate::model::N_STATE],

@@ -51,6 +51,8 @@ pub struct CorrectionSnapshot {
     pub counts: CorrectionCounts,
     /// The output offset of the current track.
     pub offset: Offset,
+    /// Whether the current track learns its shape.
+    pub learning: bool,
     /// The shape the current track's checks learned.
     pub shape: LearnedShape,
 }
@@ -85,6 +87,7 @@ impl Session {
                 corrected_at: c.corrected_at,
                 counts: c.counts,
                 offset: c.offset,
+                learning: c.learning,
                 shape: c.shape.clone(),
             }),
         }
@@ -130,6 +133,7 @@ impl Session {
                 c.corrected_at = k.corrected_at;
                 c.counts = k.counts;
                 c.offset = k.offset;
+                c.learning = k.learning;
                 c.shape = k.shape;
                 c.subject = None;
                 c.last_request = None;

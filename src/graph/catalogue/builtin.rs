@@ -8,7 +8,7 @@
 //! | `pose-cca`, `upper-face-cca`, `mouth-cca` | `state: State`, `patches: Patch`, `reference: RefUpdate` (optional) | `state: State`, `requests: State` | `model` Path, `init` Path (`auto`), `trained` Path, `iterations` Int (5) |
 //! | `pose-cca-fused`, `upper-face-cca-fused`, `mouth-cca-fused` | `state: State`, `frames: Frame`, `reference: RefUpdate` (optional) | `state: State` | as the unfused kinds |
 //! | `reference-update` | `state: State`, `frames: Frame`, `observations: Observation` (optional) | `state: State`, `final: FinalState`, `reference: RefUpdate`, `checks: Check` | `model` Path, `alpha` Float (0.99), `reacquire` Bool (true) |
-//! | `landmarks` | `frames: Frame`, `checks: Check` | `observations: Observation` | `model`, `landmarks` Path, `every` Int (5), `delay` Int (3), `on_residual`, `gain` (0.5), `dead_band` (0.03), `reset_above` (0.08), `lost_above` (0.25), `max_fit_nme` (0.12), `offset_gain` (1.0) Float, `learn_shape` Bool (false), `nice` Int (10) |
+//! | `landmarks` | `frames: Frame`, `checks: Check` | `observations: Observation` | `model`, `landmarks` Path, `every` Int (5), `delay` Int (3), `on_residual`, `gain` (0.5), `dead_band` (0.03), `reset_above` (0.08), `lost_above` (0.25), `max_fit_nme` (0.12), `offset_gain` (1.0) Float, `learn_shape` Bool (true), `nice` Int (10) |
 //! | `sink` | `final: FinalState`, `frames: Frame` (optional, for the overlay) | `final: FinalState` | `out` Path (required), `jsonl` Bool (false), `overlay` Bool (false) |
 
 use super::*;
@@ -418,9 +418,10 @@ pub static KINDS: &[KindSpec] = &[
             param(
                 "learn_shape",
                 ParamType::Bool,
-                ParamDefault::Bool(false),
+                ParamDefault::Bool(true),
                 "whether each check also fits the person's shape units, the reported \
-                 vertices using their running mean (false: the acquisition's shape)",
+                 vertices using their running mean, unless the init file gave the shape \
+                 (false: the acquisition's shape)",
             ),
             param(
                 "nice",

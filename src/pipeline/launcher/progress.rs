@@ -88,6 +88,7 @@ mod tests {
         FinalStateMsg {
             state,
             vertices: [[0.0; 2]; crate::model::N_VERTICES],
+            shape_units: [0.0; crate::pipeline::messages::N_SHAPE_UNITS],
         }
     }
 

@@ -57,6 +57,9 @@ pub(super) fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recor
     let acquisitions = ctx.acquisitions();
     let opts = SessionOptions {
         reacquire: reacquire_param(ctx.stage),
+        // As `facetrack track`: an init file's or a trained model's shape was given.
+        given_start_shape: matches!(ctx.graph_init()?, InitSource::File(_))
+            || ctx.trained_file().is_some(),
         ..SessionOptions::default()
     };
     let new_ru = |f0: &Frame0Person| {

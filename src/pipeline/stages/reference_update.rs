@@ -275,6 +275,10 @@ impl ReferenceUpdate {
         for (o, p) in vertices.iter_mut().zip(&outcome.pts) {
             *o = [p[0] as f32, p[1] as f32];
         }
+        let mut shape_units = [f64::NAN; crate::pipeline::messages::N_SHAPE_UNITS];
+        if outcome.shape_units.len() == shape_units.len() {
+            shape_units.copy_from_slice(&outcome.shape_units);
+        }
         self.last_seq = seq;
         // The check of this frame, when the session just asked for one.
         let check = match (self.delay, self.session.check_subject(seq)) {
@@ -310,7 +314,11 @@ impl ReferenceUpdate {
         self.early.retain(|&f, _| f > seq);
         Ok(FrameOutputs {
             references,
-            final_state: FinalStateMsg { state, vertices },
+            final_state: FinalStateMsg {
+                state,
+                vertices,
+                shape_units,
+            },
             check,
         })
     }
