@@ -39,6 +39,13 @@ pub enum InitSource {
 }
 
 impl InitSource {
+    /// Whether the tracker started from this source (or from a trained model, `trained`)
+    /// has a shape that was given rather than fitted to frame 0's landmarks: an init
+    /// file's, a trained model's ([`crate::app::session::SessionOptions::given_start_shape`]).
+    pub fn gives_shape(&self, trained: bool) -> bool {
+        trained || matches!(self, InitSource::File(_))
+    }
+
     /// `auto`, a `.pts` / `.csv` landmark file, or an init file.
     pub fn parse(s: &str) -> Self {
         if s == "auto" {

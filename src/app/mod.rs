@@ -252,8 +252,7 @@ pub fn track_video_with(
     // A start shape from an init file or a trained model was given; the others are
     // fitted to frame 0's landmarks (the drift correction may learn those).
     let session_opts = session::SessionOptions {
-        given_start_shape: matches!(opts.init, initialise::InitSource::File(_))
-            || opts.load_model.is_some(),
+        given_start_shape: opts.init.gives_shape(opts.load_model.is_some()),
         ..opts.session.clone()
     };
     let mut session = session::Session::new(&model, camera, opts.config.clone(), session_opts);

@@ -410,22 +410,7 @@ pub fn fit_to_state(
     camera: &Camera,
     opts: &FitOptions,
 ) -> Result<Fit, FitError> {
-    check_input(pts, camera)?;
-    check_start(start)?;
-    let prob = Problem::new(
-        (model, pts, camera, opts),
-        start,
-        *start,
-        Some(model.shape(shape_units)),
-        anim.iter().copied().filter(|&a| a < N_ANIM).collect(),
-    );
-    let mut p: Vec<f64> = start[..N_POSE].to_vec();
-    p.extend(prob.anim.iter().map(|&a| start[N_POSE + a]));
-    let n = p.len();
-    prob.solve(&mut p, n);
-    let mut fit = prob.finish(&p)?;
-    fit.shape_units = shape_units.to_vec();
-    Ok(fit)
+    fit_from_state(model, shape_units, false, start, anim, pts, camera, opts)
 }
 
 /// [`fit_to_state`] with the shape units fitted too, starting from `shape_units`: pose,
@@ -444,30 +429,54 @@ pub fn fit_shape_to_state(
     camera: &Camera,
     opts: &FitOptions,
 ) -> Result<Fit, FitError> {
+    fit_from_state(model, shape_units, true, start, anim, pts, camera, opts)
+}
+
+/// [`fit_to_state`] (`free_shape` false: the shape held at `shape_units`) and
+/// [`fit_shape_to_state`] (true: fitted from `shape_units`).
+#[allow(clippy::too_many_arguments)]
+fn fit_from_state(
+    model: &FaceModel,
+    shape_units: &[f64],
+    free_shape: bool,
+    start: &State,
+    anim: &[usize],
+    pts: &[[f64; 2]],
+    camera: &Camera,
+    opts: &FitOptions,
+) -> Result<Fit, FitError> {
     check_input(pts, camera)?;
     check_start(start)?;
-    if shape_units.len() != model.n_shape() || !shape_units.iter().all(|v| v.is_finite()) {
+    if free_shape
+        && (shape_units.len() != model.n_shape() || !shape_units.iter().all(|v| v.is_finite()))
+    {
         return Err(FitError::Degenerate(
             "the start shape is not one finite value per shape unit of the model",
         ));
     }
     let opts = FitOptions {
-        fit_shape: true,
+        fit_shape: free_shape,
         ..opts.clone()
     };
     let prob = Problem::new(
         (model, pts, camera, &opts),
         start,
         *start,
-        None,
+        (!free_shape).then(|| model.shape(shape_units)),
         anim.iter().copied().filter(|&a| a < N_ANIM).collect(),
     );
     let mut p: Vec<f64> = start[..N_POSE].to_vec();
-    p.extend_from_slice(shape_units);
+    if free_shape {
+        p.extend_from_slice(shape_units);
+    }
     p.extend(prob.anim.iter().map(|&a| start[N_POSE + a]));
     let n = p.len();
     prob.solve(&mut p, n);
-    prob.finish(&p)
+    let mut fit = prob.finish(&p)?;
+    if !free_shape {
+        fit.shape_units = shape_units.to_vec();
+    }
+    Ok(fit)
 }
 
 /// The check of a fit's start state: finite and in front of the camera.

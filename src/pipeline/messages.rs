@@ -757,6 +757,43 @@ mod tests {
     use super::*;
 
     #[test]
+    fn an_observation_carries_its_shape_units_and_refuses_a_partial_shape() {
+        use crate::track::correct::{Observation, Outcome};
+        let check = CheckMsg {
+            run_id: 3,
+            seq: 12,
+            track: 1,
+            b: [0.1; N_STATE],
+            shape_units: [0.0; N_SHAPE_UNITS],
+            camera: [500.0, 320.0, 240.0],
+            sent_ns: 0,
+        };
+        let fitted = |shape_units: Vec<f64>| Observation {
+            frame: 12,
+            tracked: [0.1; N_STATE],
+            outcome: Outcome::Fitted {
+                fitted: [0.2; N_STATE],
+                disagreement: 0.05,
+                fit_nme: 0.03,
+                shape_units,
+            },
+        };
+        // A shape and no shape both come back as they went.
+        let su: Vec<f64> = (0..N_SHAPE_UNITS).map(|i| 0.01 * i as f64).collect();
+        for obs in [fitted(su), fitted(Vec::new())] {
+            assert_eq!(ObservationMsg::of(&obs, &check).observation(3), Ok(obs));
+        }
+        // A shape neither all finite nor all NaN is refused, naming the frame.
+        let mut m = ObservationMsg::of(&fitted(vec![0.5; N_SHAPE_UNITS]), &check);
+        m.shape_units[4] = f64::NAN;
+        let e = m.observation(3).unwrap_err().to_string();
+        assert!(
+            e.contains("frame 12") && e.contains("neither all finite nor all NaN"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn shared_memory_messages_never_trust_their_length() {
         let mut p = PatchMsg::zeroed();
         p.header.len = 10;

@@ -456,7 +456,7 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
     let ru_opts = SessionOptions {
         reacquire,
         // As `facetrack track`: an init file's or a trained model's shape was given.
-        given_start_shape: matches!(cca[0].1, InitSource::File(_)) || loads,
+        given_start_shape: cca[0].1.gives_shape(loads),
         ..SessionOptions::default()
     };
     let ru = match crate::pipeline::landmarks::correction_of(graph, &ref_stage.name)

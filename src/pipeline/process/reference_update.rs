@@ -58,8 +58,7 @@ pub(super) fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recor
     let opts = SessionOptions {
         reacquire: reacquire_param(ctx.stage),
         // As `facetrack track`: an init file's or a trained model's shape was given.
-        given_start_shape: matches!(ctx.graph_init()?, InitSource::File(_))
-            || ctx.trained_file().is_some(),
+        given_start_shape: ctx.graph_init()?.gives_shape(ctx.trained_file().is_some()),
         ..SessionOptions::default()
     };
     let new_ru = |f0: &Frame0Person| {
