@@ -5,8 +5,10 @@
 //! integers ([`super::dat`]): decoding the 99.7 MB file takes ~0.1–0.2 s of CPU, in every
 //! process that loads it (`track`, each pipeline stage that initialises, each video of a
 //! batch). The first load writes what it parsed, as the little-endian numbers the predictor
-//! holds, to `<cache dir>/shape-predictor-<key>.bin`; a later load of the same file reads
-//! that copy back. The predictions are the same, bit for bit (the same numbers).
+//! holds, to `<cache dir>/shape-predictor-<key>.bin`; a later load of the same file maps
+//! that copy into memory and reads its 65 MB of leaf values in place
+//! ([`super::leaves`]: no copy of them is made, the operating system brings in the pages
+//! a prediction reads). The predictions are the same, bit for bit (the same numbers).
 //!
 //! - **Which file:** the key is a hash of the model's absolute path; the copy also records
 //!   the model file's size, modification time and inode, and is used only when all three
@@ -18,18 +20,24 @@
 //! - **Where:** `$FACETRACK_CACHE_DIR`, else `$XDG_CACHE_HOME/facetrack`, else
 //!   `$HOME/.cache/facetrack`; `FACETRACK_CACHE_DIR=` (empty) turns the copy off. A copy
 //!   takes 66 MB. It is written to a temporary file and renamed, so processes that load
-//!   the model at once never read a half-written copy. A cache that cannot be written
-//!   costs nothing but the time: the model is parsed as before.
+//!   the model at once never read a half-written copy, and a process that maps the old
+//!   copy keeps reading the old file's pages. (Changing a copy in place, which no
+//!   facetrack program does, while a process maps it would change or cut that process's
+//!   model under it: delete or rename a copy, never edit it.) A cache that cannot be
+//!   written costs nothing but the time: the model is parsed as before.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use std::sync::Arc;
+
+use super::leaves::{decode_f32s, LeafStore, Mapping};
 use super::{Cascade, ShapePredictor, Split, Tree};
 
 /// Environment variable naming the cache directory (empty: no cache).
 pub const CACHE_DIR_ENV: &str = "FACETRACK_CACHE_DIR";
 
-const MAGIC: &[u8; 8] = b"FTSP\x00\x01\r\n";
+const MAGIC: &[u8; 8] = b"FTSP\x00\x02\r\n";
 
 /// The cache directory, or `None` when the cache is off or no directory is known.
 pub fn cache_dir() -> Option<PathBuf> {
@@ -88,30 +96,46 @@ fn fnv1a(bytes: &[u8]) -> u64 {
     })
 }
 
-/// The checksum of a copy: over 8-byte words (the tail zero-padded), each mixed in with a
-/// multiply and a rotation, ~10 ms for 66 MB.
+/// The checksum of a copy: over 32-byte blocks (the tail zero-padded), four 8-byte lanes
+/// each mixed in with a multiply and a rotation and then folded together; four
+/// independent chains, so ~4 ms for 66 MB here instead of the ~20 ms of one chain.
 fn checksum(bytes: &[u8]) -> u64 {
-    let mut h = 0x9e37_79b9_7f4a_7c15u64 ^ bytes.len() as u64;
-    let mut words = bytes.chunks_exact(8);
-    for w in &mut words {
-        let v = u64::from_le_bytes(w.try_into().expect("8 bytes"));
-        h = (h ^ v).wrapping_mul(0xff51_afd7_ed55_8ccd).rotate_left(29);
+    const K: u64 = 0xff51_afd7_ed55_8ccd;
+    let seed = 0x9e37_79b9_7f4a_7c15u64 ^ bytes.len() as u64;
+    let mut h = [seed, seed ^ 1, seed ^ 2, seed ^ 3];
+    let mut mix = |block: &[u8]| {
+        for (lane, w) in h.iter_mut().zip(block.chunks_exact(8)) {
+            let v = u64::from_le_bytes(w.try_into().expect("8 bytes"));
+            *lane = (*lane ^ v).wrapping_mul(K).rotate_left(29);
+        }
+    };
+    let mut blocks = bytes.chunks_exact(32);
+    for b in &mut blocks {
+        mix(b);
     }
-    let mut tail = [0u8; 8];
-    tail[..words.remainder().len()].copy_from_slice(words.remainder());
-    h = (h ^ u64::from_le_bytes(tail)).wrapping_mul(0xc4ce_b9fe_1a85_ec53);
-    h ^ (h >> 33)
+    let mut tail = [0u8; 32];
+    tail[..blocks.remainder().len()].copy_from_slice(blocks.remainder());
+    mix(&tail);
+    let mut out = 0u64;
+    for lane in h {
+        out = (out ^ lane)
+            .wrapping_mul(0xc4ce_b9fe_1a85_ec53)
+            .rotate_left(31);
+    }
+    out ^ (out >> 33)
 }
 
-/// The bytes of the copy of `sp`, parsed from a file of identity `src`.
+/// Where the leaf values start in a copy: the first multiple of this many bytes after the
+/// rest of the structure (so that they can be read in place, [`read`]).
+const LEAF_ALIGN: usize = 64;
+
+/// The bytes of the copy of `sp`, parsed from a file of identity `src`. The layout (all
+/// little-endian): the magic, `src`, the counts, the mean shape, each level's pixels and
+/// each tree's splits, the number of leaf values (u64), zero bytes up to a multiple of
+/// [`LEAF_ALIGN`], the leaf values of every tree back to back, the checksum.
 pub(super) fn encode(sp: &ShapePredictor, src: Source) -> Vec<u8> {
-    let leaves: usize = sp
-        .cascades
-        .iter()
-        .flat_map(|c| &c.trees)
-        .map(|t| t.leaves.len())
-        .sum();
-    let mut out = Vec::with_capacity(4 * leaves + (1 << 20));
+    let leaves = sp.leaves.as_slice();
+    let mut out = Vec::with_capacity(4 * leaves.len() + (1 << 20));
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&src.size.to_le_bytes());
     out.extend_from_slice(&src.mtime_ns.to_le_bytes());
@@ -141,8 +165,21 @@ pub(super) fn encode(sp: &ShapePredictor, src: Source) -> Vec<u8> {
                 u32s(&mut out, s.b as usize);
                 f32s(&mut out, &[s.thresh]);
             }
-            f32s(&mut out, &t.leaves);
         }
+    }
+    // The trees' leaves in tree order: a predictor from the `.dat` or a copy holds them so.
+    let n = sp.mean.len();
+    let mut at = 0;
+    let mut in_order = Vec::new();
+    for t in sp.cascades.iter().flat_map(|c| &c.trees) {
+        let len = (t.splits.len() + 1) * n;
+        in_order.push((t.leaves, len));
+        at += len;
+    }
+    out.extend_from_slice(&(at as u64).to_le_bytes());
+    out.resize(out.len().next_multiple_of(LEAF_ALIGN), 0);
+    for (start, len) in in_order {
+        f32s(&mut out, &leaves[start..start + len]);
     }
     let sum = checksum(&out);
     out.extend_from_slice(&sum.to_le_bytes());
@@ -181,14 +218,28 @@ impl Cursor<'_> {
     }
     fn f32s(&mut self, n: usize) -> Result<Vec<f32>, Unusable> {
         let b = self.take(n.checked_mul(4).ok_or(Unusable::Malformed("size"))?)?;
-        Ok(b.chunks_exact(4)
-            .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
-            .collect())
+        Ok(decode_f32s(b))
     }
 }
 
-/// The predictor in the copy `bytes`, if it is an intact copy of the file `src`.
-pub(super) fn decode(bytes: &[u8], src: Source) -> Result<ShapePredictor, Unusable> {
+/// The predictor in the copy `bytes`, if it is an intact copy of the file `src`; its
+/// leaf values decoded into memory.
+#[cfg(test)]
+fn decode(bytes: &[u8], src: Source) -> Result<ShapePredictor, Unusable> {
+    decode_with(bytes, src, |start, len| {
+        Some(LeafStore::Owned(decode_f32s(
+            &bytes[start..start + 4 * len],
+        )))
+    })
+}
+
+/// [`decode`] with the leaf values, `len` floats at byte `start` of `bytes` (checked to
+/// lie before the checksum), given by `leaves`.
+fn decode_with(
+    bytes: &[u8],
+    src: Source,
+    leaves: impl FnOnce(usize, usize) -> Option<LeafStore>,
+) -> Result<ShapePredictor, Unusable> {
     if bytes.len() < MAGIC.len() + 8 || &bytes[..MAGIC.len()] != MAGIC {
         return Err(Unusable::Damaged);
     }
@@ -218,6 +269,8 @@ pub(super) fn decode(bytes: &[u8], src: Source) -> Result<ShapePredictor, Unusab
     }
     let mean = r.f32s(n_coords)?;
     let mut cascades = Vec::with_capacity(n_levels.min(64));
+    // Where the next tree's leaves start among the leaf values.
+    let mut at = 0usize;
     for _ in 0..n_levels {
         let n_pixels = r.u32()?;
         let n_trees = r.u32()?;
@@ -253,8 +306,11 @@ pub(super) fn decode(bytes: &[u8], src: Source) -> Result<ShapePredictor, Unusab
                     thresh,
                 });
             }
-            let leaves = r.f32s((n_splits + 1) * n_coords)?;
-            trees.push(Tree { splits, leaves });
+            trees.push(Tree { splits, leaves: at });
+            at = (n_splits + 1)
+                .checked_mul(n_coords)
+                .and_then(|l| at.checked_add(l))
+                .ok_or(Unusable::Malformed("size"))?;
         }
         cascades.push(Cascade {
             anchors,
@@ -262,16 +318,35 @@ pub(super) fn decode(bytes: &[u8], src: Source) -> Result<ShapePredictor, Unusab
             trees,
         });
     }
+    let n_leaves = u64::from_le_bytes(r.take(8)?.try_into().expect("8 bytes"));
+    if n_leaves != at as u64 {
+        return Err(Unusable::Malformed("the number of leaf values"));
+    }
+    let pad = r.pos.next_multiple_of(LEAF_ALIGN) - r.pos;
+    if r.take(pad)?.iter().any(|&b| b != 0) {
+        return Err(Unusable::Malformed("padding"));
+    }
+    let start = r.pos;
+    r.take(at.checked_mul(4).ok_or(Unusable::Malformed("size"))?)?;
     if r.pos != body.len() {
         return Err(Unusable::Malformed("bytes after the end"));
     }
-    Ok(ShapePredictor { mean, cascades })
+    let leaves = leaves(start, at).ok_or(Unusable::Malformed("leaf values"))?;
+    Ok(ShapePredictor {
+        mean,
+        cascades,
+        leaves,
+    })
 }
 
-/// Reads the copy at `copy` if it is an intact copy of the file `src`.
+/// Reads the copy at `copy` if it is an intact copy of the file `src`: maps it into
+/// memory and reads its leaf values in place ([`super::leaves`]), checksum included.
 pub(super) fn read(copy: &Path, src: Source) -> Result<ShapePredictor, Unusable> {
-    let bytes = std::fs::read(copy).map_err(|_| Unusable::Damaged)?;
-    decode(&bytes, src)
+    let map = Arc::new(Mapping::open(copy).map_err(|_| Unusable::Damaged)?);
+    let held = map.clone();
+    decode_with(map.bytes(), src, move |start, len| {
+        LeafStore::in_map(held, start, len)
+    })
 }
 
 /// Writes the copy of `sp` (parsed from the file `src`) to `copy`, through a temporary
@@ -340,6 +415,44 @@ mod tests {
         for len in [0, 5, bytes.len() / 2, bytes.len() - 1] {
             assert!(decode(&bytes[..len], SRC).is_err(), "cut at {len}");
         }
+    }
+
+    #[test]
+    fn a_copy_on_disk_is_read_in_place_with_the_same_numbers() {
+        let sp = tiny();
+        let dir = std::env::temp_dir().join(format!("ft-cache-map-{}", std::process::id()));
+        let copy = dir.join("copy.bin");
+        write(&copy, &sp, SRC).unwrap();
+        let back = read(&copy, SRC).unwrap();
+        assert!(matches!(back.leaves, LeafStore::Mapped { .. }));
+        assert_eq!(format!("{back:?}"), format!("{sp:?}"));
+        // The leaves start on a LEAF_ALIGN boundary of the file.
+        let LeafStore::Mapped { start, .. } = back.leaves else {
+            unreachable!()
+        };
+        assert_eq!(start % LEAF_ALIGN, 0);
+        // The copy renamed over (the writers' way) leaves the mapped predictor intact.
+        write(&copy, &sp, Source { inode: 7, ..SRC }).unwrap();
+        assert_eq!(format!("{back:?}"), format!("{sp:?}"));
+        assert_eq!(read(&copy, SRC).unwrap_err(), Unusable::Stale);
+        drop(back);
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert_eq!(read(&copy, SRC).unwrap_err(), Unusable::Damaged);
+    }
+
+    #[test]
+    fn the_checksum_sees_every_byte_and_the_length() {
+        let bytes: Vec<u8> = (0..1000u32).map(|i| (i * 7 % 251) as u8).collect();
+        let h = checksum(&bytes);
+        for at in [0, 1, 31, 32, 500, 991, 999] {
+            let mut b = bytes.clone();
+            b[at] ^= 0x80;
+            assert_ne!(checksum(&b), h, "byte {at}");
+        }
+        let mut longer = bytes.clone();
+        longer.push(0);
+        assert_ne!(checksum(&longer), h);
+        assert_ne!(checksum(&bytes[..999]), h);
     }
 
     #[test]

@@ -23,6 +23,7 @@
 
 use std::path::Path;
 
+use super::leaves::LeafStore;
 use super::{Cascade, LandmarkError, ShapePredictor, Split, Tree};
 
 /// 2^e, exactly: built from its bits where 2^e is a normal f64 (the same value as
@@ -263,6 +264,8 @@ pub(super) fn parse(bytes: &[u8], path: &Path) -> Result<ShapePredictor, Landmar
 
     let n_levels = r.len(1, "the number of cascade levels")?;
     let mut levels = Vec::with_capacity(n_levels);
+    // Every tree's leaf vectors, back to back (16.3 million values for dlib's model).
+    let mut leaves: Vec<f32> = Vec::new();
     // (offset, index) of the largest feature index of each level, checked against its
     // pixel count once the pixels are read.
     let mut max_feature = Vec::with_capacity(n_levels);
@@ -299,11 +302,14 @@ pub(super) fn parse(bytes: &[u8], path: &Path) -> Result<ShapePredictor, Landmar
                     ),
                 ));
             }
-            let mut leaves = Vec::with_capacity(n_leaves * n_coords);
+            let at_store = leaves.len();
             for _ in 0..n_leaves {
                 leaves.extend(r.column(Some(n_coords), "a leaf vector")?);
             }
-            trees.push(Tree { splits, leaves });
+            trees.push(Tree {
+                splits,
+                leaves: at_store,
+            });
         }
         levels.push(trees);
         max_feature.push(level_max);
@@ -380,7 +386,11 @@ pub(super) fn parse(bytes: &[u8], path: &Path) -> Result<ShapePredictor, Landmar
             ),
         ));
     }
-    Ok(ShapePredictor { mean, cascades })
+    Ok(ShapePredictor {
+        mean,
+        cascades,
+        leaves: LeafStore::Owned(leaves),
+    })
 }
 
 /// A writer of the same format, for tests: tiny models with known answers.

@@ -19,6 +19,7 @@
 
 pub mod cache;
 pub mod dat;
+mod leaves;
 
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
@@ -61,7 +62,7 @@ pub fn shared() -> Result<Arc<ShapePredictor>, LandmarkError> {
 }
 
 /// Starts loading [`shared`]'s predictor on a background thread, so that reading the
-/// 99.7 MB model (~0.15 s here) overlaps with what the caller does meanwhile (opening
+/// model (0.3 s to parse the 99.7 MB `.dat`, 11 ms to map its cached copy here) overlaps with what the caller does meanwhile (opening
 /// the video, decoding frame 0, its face search); the next [`shared`] call waits for it
 /// and then returns the same predictor. A failed load is not kept: that call loads again
 /// and reports the error.
@@ -171,12 +172,13 @@ struct Split {
     thresh: f32,
 }
 
-/// A full binary tree: splits in breadth-first order, then `splits + 1` leaf vectors of
-/// the shape's length, stored back to back.
+/// A full binary tree: splits in breadth-first order; its `splits + 1` leaf vectors of
+/// the shape's length lie back to back in the predictor's [`leaves::LeafStore`], from
+/// value `leaves` on.
 #[derive(Debug, Clone)]
 struct Tree {
     splits: Vec<Split>,
-    leaves: Vec<f32>,
+    leaves: usize,
 }
 
 /// One cascade level: its feature pixels and its trees.
@@ -193,12 +195,15 @@ pub struct ShapePredictor {
     /// Mean shape in the unit box, x0 y0 x1 y1 ….
     mean: Vec<f32>,
     cascades: Vec<Cascade>,
+    /// Every tree's leaf vectors (the loaders checked that each tree's lie inside).
+    leaves: leaves::LeafStore,
 }
 
 impl ShapePredictor {
     /// Reads a dlib shape predictor file, or the binary copy an earlier load of the same
-    /// unchanged file left in the cache directory ([`cache`]; the same numbers, read in
-    /// a quarter of the time), writing that copy when there is none.
+    /// unchanged file left in the cache directory ([`cache`]; the same numbers, mapped
+    /// into memory and read in place: 11 ms against 0.3 s of parsing here), writing that copy
+    /// when there is none.
     pub fn load(path: impl AsRef<Path>) -> Result<Self, LandmarkError> {
         Self::load_cached(path.as_ref(), cache::cache_dir().as_deref()).map(|(sp, _)| sp)
     }
@@ -321,6 +326,7 @@ impl ShapePredictor {
         let mut shape = self.mean.clone();
         let mut pixels: Vec<f32> = Vec::new();
         let mut leaves: Vec<&[f32]> = Vec::new();
+        let store = self.leaves.as_slice();
         for level in &self.cascades {
             let m = similarity(&self.mean, &shape);
             pixels.clear();
@@ -337,8 +343,8 @@ impl ShapePredictor {
             // memory, and one at a time the wait for each dominates (docs/landmarks.md).
             leaves.clear();
             leaves.extend(level.trees.iter().map(|t| {
-                let leaf = t.leaf(&pixels);
-                &t.leaves[leaf * n..(leaf + 1) * n]
+                let at = t.leaves + t.leaf(&pixels) * n;
+                &store[at..at + n]
             }));
             for (j, leaf) in leaves.iter().enumerate() {
                 if let Some(ahead) = leaves.get(j + PREFETCH_AHEAD) {
