@@ -11,7 +11,7 @@
 
 pub mod auto;
 
-use nalgebra::{DMatrix, DVector, Vector2};
+use nalgebra::{DMatrix, DVector, Vector2, Vector3};
 use thiserror::Error;
 
 use crate::io::pts::N_PTS;
@@ -157,9 +157,11 @@ struct Problem<'a> {
     px_per_pct: f64,
     /// The state the parameters that are not fitted keep (zero for [`fit_landmarks`]).
     base: State,
-    /// The shape, when it is held fixed ([`fit_to_state`]); `None`: shape units from the
+    /// Whether the shape is held fixed ([`fit_to_state`]); else shape units from the
     /// parameters (or 0 when not fitted).
-    fixed_shape: Option<Vec<nalgebra::Vector3<f64>>>,
+    fixed_shape: bool,
+    /// The model on the pairs' vertices (the held shape's, when it is held).
+    pairs: PairVertices,
     /// The animation parameters fitted (indices into the 9), in parameter order.
     anim: Vec<usize>,
 }
@@ -182,9 +184,102 @@ impl<'a> Problem<'a> {
             opts,
             px_per_pct: camera.focal / start[5] * model.face_width() / 100.0,
             base,
-            fixed_shape,
+            fixed_shape: fixed_shape.is_some(),
+            pairs: PairVertices::new(model, fixed_shape.as_deref()),
             anim,
         }
+    }
+}
+
+/// The model restricted to the vertices of [`CORRESPONDENCES`]: what a fit projects at
+/// each of its many evaluations (the finite-difference Jacobian evaluates the residuals
+/// twice per parameter). Each vertex goes through the same operations, in the same order,
+/// as in [`FaceModel::shape`], [`FaceModel::animate`] and [`FaceModel::project`], so the
+/// errors are bit for bit those of projecting all the model's vertices.
+struct PairVertices {
+    /// The slot of each pair's vertex.
+    slot: [usize; CORRESPONDENCES.len()],
+    /// Each slot's vertex before the shape units (the held shape's vertex when it is
+    /// held).
+    base: Vec<Vector3<f64>>,
+    /// Per shape unit, each slot's basis vector (none when the shape is held).
+    shape: Vec<Vec<Vector3<f64>>>,
+    /// Per animation parameter, its entries on the slots, in the model's order.
+    anim: Vec<Vec<(usize, Vector3<f64>)>>,
+}
+
+impl PairVertices {
+    /// The pairs' vertices of `model`, of the shape `held` (all the model's vertices) if
+    /// it is given, else of the neutral shape plus the shape units.
+    fn new(model: &FaceModel, held: Option<&[Vector3<f64>]>) -> Self {
+        let mut vertices: Vec<usize> = Vec::new();
+        let mut slot = [0; CORRESPONDENCES.len()];
+        for (s, &(_, v)) in slot.iter_mut().zip(&CORRESPONDENCES) {
+            *s = vertices.iter().position(|&u| u == v).unwrap_or_else(|| {
+                vertices.push(v);
+                vertices.len() - 1
+            });
+        }
+        let base = match held {
+            Some(gs) => vertices.iter().map(|&v| gs[v]).collect(),
+            None => vertices
+                .iter()
+                .map(|&v| {
+                    let g = model.wfm.vertices[v];
+                    Vector3::new(g[0], g[1], g[2])
+                })
+                .collect(),
+        };
+        let shape = if held.is_some() {
+            Vec::new()
+        } else {
+            let on_slots = |basis: &Vec<Vector3<f64>>| vertices.iter().map(|&v| basis[v]).collect();
+            model.shape_basis.iter().map(on_slots).collect()
+        };
+        let anim = model
+            .anim_sparse
+            .iter()
+            .map(|entries| {
+                entries
+                    .iter()
+                    .filter_map(|(i, d)| vertices.iter().position(|v| v == i).map(|k| (k, *d)))
+                    .collect()
+            })
+            .collect();
+        Self {
+            slot,
+            base,
+            shape,
+            anim,
+        }
+    }
+
+    /// The slots' projections for the shape units `sigma` (ignored when the shape is
+    /// held) and the state `b`; NaN behind the camera.
+    fn project(&self, sigma: &[f64], b: &State, camera: &Camera) -> Vec<[f64; 2]> {
+        let mut g = self.base.clone();
+        for (s, basis) in sigma.iter().zip(&self.shape) {
+            if *s != 0.0 {
+                for (gv, d) in g.iter_mut().zip(basis) {
+                    *gv += d * *s;
+                }
+            }
+        }
+        for (t, entries) in b[N_POSE..].iter().zip(&self.anim) {
+            if *t != 0.0 {
+                for (k, d) in entries {
+                    g[*k] += d * *t;
+                }
+            }
+        }
+        let r = rotation(b[0], b[1], b[2]);
+        let t = Vector3::new(b[3], b[4], 0.0);
+        g.iter()
+            .map(|p| {
+                let q = r * *p + t;
+                camera.project(&q, b[5]).unwrap_or([f64::NAN, f64::NAN])
+            })
+            .collect()
     }
 }
 
@@ -192,7 +287,7 @@ impl Problem<'_> {
     /// Parameter layout: pose (6), then shape (14) if fitted, then the animation
     /// parameters of `anim`.
     fn n_shape(&self) -> usize {
-        if self.opts.fit_shape && self.fixed_shape.is_none() {
+        if self.opts.fit_shape && !self.fixed_shape {
             self.model.n_shape()
         } else {
             0
@@ -214,15 +309,11 @@ impl Problem<'_> {
     /// Unweighted pixel errors (dx, dy) of every pair.
     fn errors(&self, p: &[f64]) -> Vec<[f64; 2]> {
         let (b, sigma) = self.unpack(p);
-        let gs = match &self.fixed_shape {
-            Some(gs) => std::borrow::Cow::Borrowed(gs),
-            None => std::borrow::Cow::Owned(self.model.shape(&sigma)),
-        };
-        let mut proj = vec![[0.0; 2]; gs.len()];
-        self.model.project(&gs, &b, self.camera, &mut proj);
+        let proj = self.pairs.project(&sigma, &b, self.camera);
         CORRESPONDENCES
             .iter()
-            .map(|&(i, v)| [proj[v][0] - self.pts[i][0], proj[v][1] - self.pts[i][1]])
+            .zip(&self.pairs.slot)
+            .map(|(&(i, _), &k)| [proj[k][0] - self.pts[i][0], proj[k][1] - self.pts[i][1]])
             .collect()
     }
 
@@ -545,6 +636,40 @@ mod tests {
             pts[i] = proj[v];
         }
         pts
+    }
+
+    #[test]
+    fn the_pairs_vertices_project_bit_for_bit_as_the_whole_model() {
+        let m = model();
+        let cam = Camera::for_image(640, 480);
+        let sigma: Vec<f64> = (0..m.n_shape())
+            .map(|k| 0.37 * (k as f64 * 1.3).sin())
+            .collect();
+        let mut b = [0.0; N_STATE];
+        b[..N_POSE].copy_from_slice(&[0.12, -0.31, 0.07, 0.05, -0.08, 4.6]);
+        for (k, a) in b[N_POSE..].iter_mut().enumerate() {
+            *a = 0.4 * (k as f64 * 0.9 + 0.2).cos();
+        }
+        b[N_POSE + 2] = 0.0; // a parameter at 0 is skipped, as the model skips it
+        let whole = |gs: &[Vector3<f64>]| {
+            let mut proj = vec![[0.0; 2]; gs.len()];
+            m.project(gs, &b, &cam, &mut proj);
+            proj
+        };
+        let free = PairVertices::new(&m, None);
+        let held_shape = m.shape(&sigma);
+        let held = PairVertices::new(&m, Some(&held_shape));
+        let (want_free, want_held) = (whole(&m.shape(&sigma)), whole(&held_shape));
+        let (got_free, got_held) = (
+            free.project(&sigma, &b, &cam),
+            held.project(&[9.0; 14], &b, &cam),
+        );
+        assert!(free.base.len() < m.wfm.vertices.len() / 2);
+        for (k, &(_, v)) in CORRESPONDENCES.iter().enumerate() {
+            assert_eq!(got_free[free.slot[k]], want_free[v], "pair {k}");
+            // A held shape ignores the shape units given.
+            assert_eq!(got_held[held.slot[k]], want_held[v], "pair {k}, held");
+        }
     }
 
     #[test]
