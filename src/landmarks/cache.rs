@@ -28,7 +28,6 @@
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
-
 use std::sync::Arc;
 
 use super::leaves::{decode_f32s, LeafStore, Mapping};
@@ -97,8 +96,9 @@ fn fnv1a(bytes: &[u8]) -> u64 {
 }
 
 /// The checksum of a copy: over 32-byte blocks (the tail zero-padded), four 8-byte lanes
-/// each mixed in with a multiply and a rotation and then folded together; four
-/// independent chains, so ~4 ms for 66 MB here instead of the ~20 ms of one chain.
+/// each mixed in with a multiply and a rotation and then folded together: four
+/// independent chains, where one chain over 8-byte words took ~20 ms for 66 MB here (the
+/// whole cached load, this checksum included, now takes ~11 ms).
 fn checksum(bytes: &[u8]) -> u64 {
     const K: u64 = 0xff51_afd7_ed55_8ccd;
     let seed = 0x9e37_79b9_7f4a_7c15u64 ^ bytes.len() as u64;
