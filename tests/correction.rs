@@ -294,7 +294,7 @@ fn run_with(
     (landmarker, external): (Option<Arc<dyn Landmarker>>, Option<&dyn Landmarker>),
     opts: SessionOptions,
 ) -> Run {
-    let config = opts.correction.clone().expect("a correction");
+    assert!(opts.correction.is_some(), "a correction");
     let mut s = Session::new(model, seq.camera, TrackerConfig::default(), opts);
     if let Some(l) = landmarker {
         s = s.with_landmarker(l);
@@ -325,7 +325,7 @@ fn run_with(
             for frame in asked {
                 assert_eq!(frame, n as u64, "a check is asked for on its own frame");
                 let subject = s.check_subject(frame).expect("the person checked").clone();
-                let learn = config.learn_shape;
+                let learn = s.learns_shape();
                 let obs =
                     correct::observe(l, &subject, &v, frame, &out.tracker_state, learn).unwrap();
                 r.observations.push(obs.clone());
@@ -502,6 +502,17 @@ fn the_checks_learn_the_person_s_shape_and_the_vertices_use_it() {
         }
     }
     assert_eq!(given.states, held.states);
+    // A check made outside fits the shape units only for a track that learns them.
+    assert!(learned.session.learns_shape());
+    for (r, units) in [(&learned, person.len()), (&held, 0), (&given, 0)] {
+        assert!(!r.observations.is_empty());
+        for obs in &r.observations {
+            let Outcome::Fitted { shape_units, .. } = &obs.outcome else {
+                panic!("the oracle always finds the face");
+            };
+            assert_eq!(shape_units.len(), units, "frame {}", obs.frame);
+        }
+    }
     // And the learned shape is the person's: its vertices, at the true states, are much
     // nearer the person's than the neutral shape's are.
     let mean_error = |units: &[f64]| {

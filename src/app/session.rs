@@ -596,6 +596,13 @@ impl Session {
         }
     }
 
+    /// Whether the current track learns the person's shape (`learn_shape`, and a start
+    /// shape fitted, not given: [`SessionOptions::given_start_shape`]); a check made
+    /// outside the session fits the shape units only then.
+    pub fn learns_shape(&self) -> bool {
+        self.correction.as_ref().is_some_and(|c| c.learning)
+    }
+
     /// The person the check of frame `seq` is of, when the last frame closed asked for
     /// that check ([`Session::requested_checks`]): the tracker's model and camera, and the
     /// shape the checks learned until then (else the tracker's).

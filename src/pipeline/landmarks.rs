@@ -175,7 +175,10 @@ impl Landmarks {
             .view()
             .map_err(|e| StageError::Protocol(format!("frame {}: {e}", c.seq)))?;
         let lm = self.landmarker.as_ref();
-        let obs = observe(lm, &subject, &view, c.seq, &c.b, self.learn_shape)?;
+        // The shape is fitted only when this stage's `learn_shape` allows it and the
+        // check's track learns it (not a shape given by an init file).
+        let learn = self.learn_shape && c.learn_shape == 1;
+        let obs = observe(lm, &subject, &view, c.seq, &c.b, learn)?;
         out.send(
             "observations",
             super::stage::Outbound::Observation(ObservationMsg::of(&obs, c)),

@@ -17,7 +17,7 @@
 //! | [`PatchHeader`] | `Patch` | run, seq, SFI, iteration, length, outside samples | patch (`f32`) | patch-warp → the requesting CCA stage |
 //! | [`RefUpdateHeader`] | `RefUpdate` | run, seq, SFI, length, α | new `x_ref` (`f32`) | reference-update → the CCA stage of that SFI |
 //! | [`FinalStateMsg`] | `FinalState` | a [`StateMsg`] + the 113 projected vertices + the 14 shape units they were projected with | – | reference-update → sink → custom subscribers |
-//! | [`CheckMsg`] | `Check` | run, frame, track, `b[15]`, the person's 14 shape units and camera | – | reference-update → landmarks (a frame the drift correction checks) |
+//! | [`CheckMsg`] | `Check` | run, frame, track, whether the track learns its shape, `b[15]`, the person's 14 shape units and camera | – | reference-update → landmarks (a frame the drift correction checks) |
 //! | [`ObservationMsg`] | `Observation` | run, frame, track, outcome, tracked and fitted `b[15]`, disagreement, fit error, the shape units fitted too | – | landmarks → reference-update (the check's answer) |
 //!
 //! # Sequence numbers and frame 0
@@ -493,6 +493,11 @@ pub struct CheckMsg {
     pub seq: u64,
     /// The session's track the check belongs to (answers of an ended track are void).
     pub track: u64,
+    /// 1 when the track learns the person's shape (the check fits the shape units too,
+    /// [`crate::app::session::Session::learns_shape`]), 0 when it holds a given one.
+    pub learn_shape: u32,
+    /// Explicit padding, zero.
+    pub _pad: u32,
     /// The tracked state of frame `seq`.
     pub b: [f64; N_STATE],
     /// The person's shape units.
@@ -504,7 +509,8 @@ pub struct CheckMsg {
 }
 
 impl CheckMsg {
-    /// Checks the message of run `run_id`: same run, finite state, shape and camera.
+    /// Checks the message of run `run_id`: same run, finite state, shape and camera, a
+    /// `learn_shape` of 0 or 1.
     pub fn validate(&self, run_id: u64) -> Result<(), MessageError> {
         let bad = |reason: String| {
             Err(MessageError::Check {
@@ -523,6 +529,9 @@ impl CheckMsg {
             .all(|v| v.is_finite());
         if !finite || self.camera[0] <= 0.0 {
             return bad("a non-finite state, shape or camera, or a focal length ≤ 0".into());
+        }
+        if self.learn_shape > 1 {
+            return bad(format!("learn_shape {}, expected 0 or 1", self.learn_shape));
         }
         Ok(())
     }
@@ -763,6 +772,8 @@ mod tests {
             run_id: 3,
             seq: 12,
             track: 1,
+            learn_shape: 1,
+            _pad: 0,
             b: [0.1; N_STATE],
             shape_units: [0.0; N_SHAPE_UNITS],
             camera: [500.0, 320.0, 240.0],
@@ -783,6 +794,14 @@ mod tests {
         for obs in [fitted(su), fitted(Vec::new())] {
             assert_eq!(ObservationMsg::of(&obs, &check).observation(3), Ok(obs));
         }
+        // A check's learn_shape is 0 or 1.
+        assert!(check.validate(3).is_ok());
+        let odd = CheckMsg {
+            learn_shape: 2,
+            ..check
+        };
+        let e = odd.validate(3).unwrap_err().to_string();
+        assert!(e.contains("learn_shape 2, expected 0 or 1"), "{e}");
         // A shape neither all finite nor all NaN is refused, naming the frame.
         let mut m = ObservationMsg::of(&fitted(vec![0.5; N_SHAPE_UNITS]), &check);
         m.shape_units[4] = f64::NAN;
@@ -805,6 +824,7 @@ mod tests {
         assert!(r.values().is_err());
         assert_eq!(std::mem::size_of::<FinalStateMsg>(), 1256);
         assert_eq!(std::mem::size_of::<StateMsg>(), 240);
+        assert_eq!(std::mem::size_of::<CheckMsg>(), 296);
     }
 
     fn gray(seq: u64, w: u32, h: u32, stride: u32, len: u64) -> FrameHeader {

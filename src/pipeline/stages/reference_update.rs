@@ -292,6 +292,8 @@ impl ReferenceUpdate {
                     run_id: self.run_id,
                     seq,
                     track: u64::from(epoch),
+                    learn_shape: u32::from(self.session.learns_shape()),
+                    _pad: 0,
                     b: outcome.tracker_state,
                     shape_units,
                     camera: [c.focal, c.cx, c.cy],
