@@ -167,20 +167,21 @@ pub(super) fn encode(sp: &ShapePredictor, src: Source) -> Vec<u8> {
             }
         }
     }
-    // The trees' leaves in tree order: a predictor from the `.dat` or a copy holds them so.
-    let n = sp.mean.len();
-    let mut at = 0;
-    let mut in_order = Vec::new();
-    for t in sp.cascades.iter().flat_map(|c| &c.trees) {
-        let len = (t.splits.len() + 1) * n;
-        in_order.push((t.leaves, len));
-        at += len;
-    }
-    out.extend_from_slice(&(at as u64).to_le_bytes());
+    // The store holds every tree's leaves back to back in tree order (the `.dat` parser
+    // and `decode_with` both lay them out so, and `decode_with` finds each tree's again
+    // by counting): written as they are.
+    debug_assert!({
+        let n = sp.mean.len();
+        let mut at = 0;
+        sp.cascades.iter().flat_map(|c| &c.trees).all(|t| {
+            let ok = t.leaves == at;
+            at += (t.splits.len() + 1) * n;
+            ok
+        }) && at == leaves.len()
+    });
+    out.extend_from_slice(&(leaves.len() as u64).to_le_bytes());
     out.resize(out.len().next_multiple_of(LEAF_ALIGN), 0);
-    for (start, len) in in_order {
-        f32s(&mut out, &leaves[start..start + len]);
-    }
+    f32s(&mut out, leaves);
     let sum = checksum(&out);
     out.extend_from_slice(&sum.to_le_bytes());
     out
