@@ -7,7 +7,7 @@
 //! | publishers | 1, or 2 when the stage restarts on failure (the restarted process can open the service before the dead one is cleaned up) |
 //! | loans | 2 for `Frame` (decode the next frame while the last is sent), else 1 |
 //! | buffer | `Frame`: the stages downstream of the publisher (frames in flight), at least 2; `Patch`: one per subscriber (each sees every requester's patch), at least 2; `State`: 2; `RefUpdate`: 3 (each subscriber sees one update per SFI per frame); `FinalState`: 8 (sinks writing to disk lag) |
-//! | history | 1 for `State`, `RefUpdate` and `FinalState` (a restarted subscriber gets the latest), else 0 |
+//! | history | 1 for `State`, `RefUpdate` and `FinalState` (a subscriber that connects late gets the latest), else 0; but 0 for `FinalState` in a graph where a stage restarts: there its publishers keep the last `max_in_flight` + 1 and send them again, oldest first, when a restarted stage rejoins, and the history sample, delivered before them, would reach the new process out of order (with `max_in_flight` 2, a restarted stage between the sink and `capture.done` saw frame 51's final state before frame 50's and passed it on) |
 //! | max slice length | `Frame` from `capture`: width·height·3 bytes when both params are given; else unknown (size from the opened video) |
 //!
 //! `InProcess` uses `buffer` as the channel capacity.
@@ -89,6 +89,9 @@ pub(crate) fn derive(
 ) -> Result<Limits, (String, usize, usize)> {
     let ov = graph.limits.clone().unwrap_or_default();
     let external = ov.external_subscribers.unwrap_or(2);
+    // Where a stage restarts, the final states' publishers send their last ones again
+    // in order (module documentation): no history.
+    let recovering = stages.iter().any(|s| s.restart.restarts());
     let mut services = Vec::new();
     for stage in stages {
         for port in stage.ports.iter().filter(|p| p.direction == Direction::Out) {
@@ -109,7 +112,7 @@ pub(crate) fn derive(
                 MessageType::State => (1, 2, 1),
                 // Every CCA stage sees the updates of all three SFIs of a frame.
                 MessageType::RefUpdate => (1, 3, 1),
-                MessageType::FinalState => (1, 8, 1),
+                MessageType::FinalState => (1, 8, usize::from(!recovering)),
                 // At most delay / every + 1 checks are outstanding; 16 is room for delays
                 // of a few frames at every frame.
                 MessageType::Check | MessageType::Observation => (1, 16, 0),

@@ -882,6 +882,9 @@ fn limits_of_the_default_graph() {
     assert_eq!(svc("sink", "final").subscribers, 3);
     assert_eq!(svc("reference-update", "reference").buffer, 3);
     assert_eq!(svc("sink", "final").buffer, 8);
+    // Its stages restart: the final states are sent again in order, without a history.
+    assert_eq!(svc("sink", "final").history, 0);
+    assert_eq!(svc("reference-update", "final").history, 0);
     // Unconnected outputs still get a service.
     assert_eq!(svc("mouth-cca", "requests").subscribers, 1);
     // reference-update's `checks` (for a landmarks stage) is unlinked here.
