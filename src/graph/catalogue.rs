@@ -7,7 +7,7 @@
 use serde::{Deserialize, Serialize};
 
 mod builtin;
-pub use builtin::KINDS;
+pub use builtin::{KINDS, MAX_IN_FLIGHT};
 
 /// The message types that travel on links.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]

@@ -243,6 +243,17 @@ pub fn camera_size(
     })
 }
 
+/// The capture's `max_in_flight` (frames published but not yet back on `done`) from its
+/// validated parameters: the catalogue's default
+/// ([`crate::graph::catalogue::MAX_IN_FLIGHT`]) when the graph leaves it out.
+pub fn max_in_flight(params: &std::collections::BTreeMap<String, crate::graph::Value>) -> u64 {
+    params
+        .get("max_in_flight")
+        .and_then(|v| v.as_int())
+        .unwrap_or(crate::graph::catalogue::MAX_IN_FLIGHT)
+        .max(1) as u64
+}
+
 /// The SFI index of a CCA kind (`pose-cca` 0, `upper-face-cca` 1, `mouth-cca` 2, with or
 /// without `-fused`).
 pub fn sfi_of_kind(kind: &str) -> Option<usize> {

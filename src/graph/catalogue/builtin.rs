@@ -3,7 +3,7 @@
 //!
 //! | kind | inputs | outputs | params |
 //! | --- | --- | --- | --- |
-//! | `capture` | `done: FinalState` (optional feedback) | `frames: Frame` | `input` Path (required), `pacing` Enum (`as-fast-as-possible`), `width`/`height` Int, `fps` Float, `max_frames` Int, `preload` Bool (false), `max_in_flight` Int (1) |
+//! | `capture` | `done: FinalState` (optional feedback) | `frames: Frame` | `input` Path (required), `pacing` Enum (`as-fast-as-possible`), `width`/`height` Int, `fps` Float, `max_frames` Int, `preload` Bool (false), `max_in_flight` Int (2) |
 //! | `patch-warp` | `frames: Frame`, `requests: State` (many) | `patches: Patch` | `model` Path |
 //! | `pose-cca`, `upper-face-cca`, `mouth-cca` | `state: State`, `patches: Patch`, `reference: RefUpdate` (optional) | `state: State`, `requests: State` | `model` Path, `init` Path (`auto`), `trained` Path, `iterations` Int (5) |
 //! | `pose-cca-fused`, `upper-face-cca-fused`, `mouth-cca-fused` | `state: State`, `frames: Frame`, `reference: RefUpdate` (optional) | `state: State` | as the unfused kinds |
@@ -107,6 +107,14 @@ const fn cca(name: &'static str, doc: &'static str, ports: &'static [PortSpec]) 
     }
 }
 
+/// The capture's default `max_in_flight`: frames published but not yet back on `done`.
+/// With 2 the next frame is decoded and delivered while the sink writes the last, so the
+/// sink's work is off the chain's critical path (throughput ~1.2x that of 1, measured in
+/// docs/speed.md, "Frames in flight"); each frame then waits about one frame period longer
+/// before the chain takes it (capture-to-final latency up). The tracked states are the same
+/// whatever the value: the chain takes one frame at a time.
+pub const MAX_IN_FLIGHT: i64 = 2;
+
 /// Every built-in kind. The one place ports and parameters are declared.
 pub static KINDS: &[KindSpec] = &[
     KindSpec {
@@ -118,8 +126,8 @@ pub static KINDS: &[KindSpec] = &[
                 ..input(
                     "done",
                     MessageType::FinalState,
-                    "final states coming back (link sink.final here): between processes \
-                     the capture keeps at most `max_in_flight` frames ahead of them",
+                    "final states coming back (link sink.final here): the capture keeps \
+                     at most `max_in_flight` frames ahead of them",
                 )
             },
             output(
@@ -181,10 +189,11 @@ pub static KINDS: &[KindSpec] = &[
                     min: Some(1),
                     max: Some(64),
                 },
-                ParamDefault::Int(1),
-                "frames published but not yet back on `done` (between processes; the next \
-                 frame is decoded meanwhile); realtime pacing drops a frame rather than \
-                 exceed it",
+                ParamDefault::Int(MAX_IN_FLIGHT),
+                "frames published but not yet back on `done` (the next frame is decoded \
+                 meanwhile); 2: the sink writes one frame while the chain tracks the next \
+                 (more throughput, more latency), 1: lowest latency; realtime pacing drops a \
+                 frame rather than exceed it",
             ),
         ],
     },

@@ -468,12 +468,7 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
     .with_acquisitions(acquisitions.clone());
 
     let mut bodies: Vec<Option<Body>> = (0..graph.stages.len()).map(|_| None).collect();
-    let window = cap_stage
-        .params
-        .get("max_in_flight")
-        .and_then(Value::as_int)
-        .unwrap_or(1)
-        .max(1) as u64;
+    let window = crate::pipeline::stages::max_in_flight(&cap_stage.params);
     bodies[capture_i] = Some(capture_body(capture, window));
     // Spin-then-park for the waits answered within microseconds, as between processes.
     let spin = graph.graph.waiting.spin();

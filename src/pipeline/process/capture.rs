@@ -83,11 +83,7 @@ pub(super) fn capture(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, Proc
         .get("max_frames")
         .and_then(Value::as_int)
         .map(|m| m.max(1) as u64);
-    let window = p
-        .get("max_in_flight")
-        .and_then(Value::as_int)
-        .unwrap_or(2)
-        .max(1) as u64;
+    let window = crate::pipeline::stages::max_in_flight(p);
     let size = crate::pipeline::stages::camera_size(p);
     let mut cap = Capture::open_sized(&input, ctx.run.0, max_frames, pacing, size)?;
     // A restarted capture resumes at the first frame the sink has not written.

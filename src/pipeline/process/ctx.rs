@@ -79,10 +79,8 @@ impl Ctx<'_> {
             .stages
             .iter()
             .find(|s| s.kind_name() == "capture")
-            .and_then(|s| s.params.get("max_in_flight"))
-            .and_then(Value::as_int)
-            .unwrap_or(2)
-            .max(1) as usize;
+            .map_or(1, |s| crate::pipeline::stages::max_in_flight(&s.params))
+            as usize;
         window + 1
     }
 
