@@ -109,8 +109,8 @@ const fn cca(name: &'static str, doc: &'static str, ports: &'static [PortSpec]) 
 
 /// The capture's default `max_in_flight`: frames published but not yet back on `done`.
 /// With 2 the next frame is decoded and delivered while the sink writes the last, so the
-/// sink's work is off the chain's critical path (throughput ~1.2x that of 1, measured in
-/// docs/speed.md, "Frames in flight"); each frame then waits about one frame period longer
+/// sink's work is off the chain's critical path (throughput 1.1–1.35x that of 1, measured
+/// in docs/speed.md, "Frames in flight"); each frame then waits about one frame period longer
 /// before the chain takes it (capture-to-final latency up). The tracked states are the same
 /// whatever the value: the chain takes one frame at a time.
 pub const MAX_IN_FLIGHT: i64 = 2;

@@ -79,8 +79,9 @@ impl Ctx<'_> {
             .stages
             .iter()
             .find(|s| s.kind_name() == "capture")
-            .map_or(1, |s| crate::pipeline::stages::max_in_flight(&s.params))
-            as usize;
+            .map_or(crate::graph::catalogue::MAX_IN_FLIGHT as u64, |s| {
+                crate::pipeline::stages::max_in_flight(&s.params)
+            }) as usize;
         window + 1
     }
 
