@@ -29,7 +29,7 @@ use std::fmt;
 use serde::{Deserialize, Serialize};
 
 use super::TrackResult;
-use crate::frame::FrameView;
+use crate::frame::{FrameView, PixelFormat};
 use crate::model::State;
 
 /// Thresholds of [`judge`] and the [`CutDetector`].
@@ -279,12 +279,13 @@ impl CutDetector {
         let score = self.prev.as_ref().and_then(|p| {
             (p.size == sig.size).then(|| {
                 let n = sig.thumb.len().max(1) as f64;
+                // An integer sum (below 2^53: the f64 sum of the same terms, exactly).
                 let mad = sig
                     .thumb
                     .iter()
                     .zip(&p.thumb)
-                    .map(|(a, b)| a.abs_diff(*b) as f64)
-                    .sum::<f64>()
+                    .map(|(a, b)| u64::from(a.abs_diff(*b)))
+                    .sum::<u64>() as f64
                     / n;
                 let bc: f64 = sig
                     .hist
@@ -341,18 +342,33 @@ impl CutDetector {
         let step = self.cfg.step.max(1);
         let (w, h) = (frame.width(), frame.height());
         let mut thumb = Vec::with_capacity(w.div_ceil(step) * h.div_ceil(step));
-        let mut hist = [0.0; 32];
-        for y in (0..h).step_by(step) {
-            for x in (0..w).step_by(step) {
-                let v = frame.luma(x, y).clamp(0.0, 255.0) as u8;
-                thumb.push(v);
-                hist[(v / 8) as usize] += 1.0;
+        match frame.format() {
+            // The bytes themselves, what `luma` gives for gray pixels, read row by row
+            // (the per-pixel accessor took ~30 % of a 720x576 frame's tracking).
+            PixelFormat::Gray8 => {
+                let (data, stride) = (frame.data(), frame.stride());
+                for y in (0..h).step_by(step) {
+                    thumb.extend(data[y * stride..y * stride + w].iter().step_by(step));
+                }
+            }
+            PixelFormat::Bgr8 => {
+                for y in (0..h).step_by(step) {
+                    for x in (0..w).step_by(step) {
+                        thumb.push(frame.luma(x, y).clamp(0.0, 255.0) as u8);
+                    }
+                }
             }
         }
-        let n = thumb.len().max(1) as f64;
-        for v in &mut hist {
-            *v /= n;
+        // Counted in integers, four interleaved tallies (neighbouring samples often
+        // share a bin): the same fractions as adding 1.0 per sample, exactly.
+        let mut tally = [[0u32; 32]; 4];
+        for (i, &v) in thumb.iter().enumerate() {
+            tally[i % 4][(v / 8) as usize] += 1;
         }
+        let n = thumb.len().max(1) as f64;
+        let hist = std::array::from_fn(|b| {
+            f64::from(tally[0][b] + tally[1][b] + tally[2][b] + tally[3][b]) / n
+        });
         Signature {
             size: (w, h),
             thumb,
@@ -364,7 +380,7 @@ impl CutDetector {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::frame::{Frame, PixelFormat};
+    use crate::frame::Frame;
     use crate::track::Status;
 
     fn result(state: State, residuals: Vec<f64>, outside: usize) -> TrackResult {
@@ -514,6 +530,72 @@ mod tests {
         assert_eq!(d.observe(&b.view().unwrap()), None);
         let s = d.last_score().unwrap();
         assert!(s.mean_abs_diff <= 4.0 && s.hist_distance < 0.12, "{s:?}");
+    }
+
+    /// The signature by its definition: every `step`-th pixel's luma, and the fraction
+    /// of those in each 8-level bin, summed as 1.0 per sample.
+    fn signature_by_definition(f: &FrameView<'_>, step: usize) -> (Vec<u8>, [f64; 32]) {
+        let mut thumb = Vec::new();
+        let mut hist = [0.0; 32];
+        for y in (0..f.height()).step_by(step) {
+            for x in (0..f.width()).step_by(step) {
+                let v = f.luma(x, y).clamp(0.0, 255.0) as u8;
+                thumb.push(v);
+                hist[(v / 8) as usize] += 1.0;
+            }
+        }
+        let n = thumb.len() as f64;
+        for v in &mut hist {
+            *v /= n;
+        }
+        (thumb, hist)
+    }
+
+    #[test]
+    fn signatures_and_scores_are_those_of_the_definition_bit_for_bit() {
+        // Gray with a row stride wider than the image (as a decoder's), sizes that the
+        // step does not divide, and BGR; pseudo-random pixels.
+        let mut rng = crate::rng::SplitMix64::new(7);
+        let mut frames = Vec::new();
+        for (w, h, stride, format) in [
+            (37, 23, 48, PixelFormat::Gray8),
+            (64, 48, 64, PixelFormat::Gray8),
+            (33, 17, 3 * 33, PixelFormat::Bgr8),
+        ] {
+            let pair: Vec<Frame> = (0..2)
+                .map(|_| Frame {
+                    width: w,
+                    height: h,
+                    stride,
+                    format,
+                    data: (0..stride * h)
+                        .map(|_| (rng.next_u64() >> 56) as u8)
+                        .collect(),
+                })
+                .collect();
+            frames.push(pair);
+        }
+        for pair in &frames {
+            let mut d = CutDetector::new(CutConfig::default());
+            let (a, b) = (pair[0].view().unwrap(), pair[1].view().unwrap());
+            d.observe(&a);
+            let (ta, ha) = signature_by_definition(&a, 4);
+            let snap = d.snapshot().unwrap();
+            assert_eq!(snap.thumb, ta);
+            assert_eq!(snap.hist, ha, "bit for bit");
+            d.observe(&b);
+            let (tb, hb) = signature_by_definition(&b, 4);
+            let mad = ta
+                .iter()
+                .zip(&tb)
+                .map(|(x, y)| x.abs_diff(*y) as f64)
+                .sum::<f64>()
+                / ta.len() as f64;
+            let bc: f64 = ha.iter().zip(&hb).map(|(x, y)| (x * y).sqrt()).sum();
+            let s = d.last_score().unwrap();
+            assert_eq!(s.mean_abs_diff, mad);
+            assert_eq!(s.hist_distance, (1.0 - bc).max(0.0).sqrt());
+        }
     }
 
     #[test]
