@@ -344,7 +344,7 @@ impl CutDetector {
         let mut thumb = Vec::with_capacity(w.div_ceil(step) * h.div_ceil(step));
         match frame.format() {
             // The bytes themselves, what `luma` gives for gray pixels, read row by row
-            // (the per-pixel accessor took ~30 % of a 720x576 frame's tracking).
+            // rather than through the per-pixel accessor (docs/speed.md).
             PixelFormat::Gray8 => {
                 let (data, stride) = (frame.data(), frame.stride());
                 for y in (0..h).step_by(step) {
