@@ -37,19 +37,23 @@ fn is_stopped(pid: u32) -> bool {
 
 /// Why stage `r` has stalled, if it has: busy on one message (its heartbeat in
 /// `run_dir`) or stopped for longer than `limit`.
+///
+/// A stopped process is judged by how long it has been seen stopped only. Stopped in
+/// the middle of a message, its heartbeat says "busy" from the message's start, which
+/// is before the first look at /proc saw it stopped (by up to a poll interval, more on
+/// a loaded machine): judged by the heartbeat too, it would be reported as busy.
 fn stalled(r: &mut Running, run_dir: Option<&Path>, limit: Duration) -> Option<String> {
     if is_stopped(r.child.id()) {
         let since = *r.stopped_since.get_or_insert_with(Instant::now);
-        if since.elapsed() > limit {
-            return Some(format!(
+        return (since.elapsed() > limit).then(|| {
+            format!(
                 "stalled: stopped for {:.1} s (stall_ms {})",
                 since.elapsed().as_secs_f64(),
                 limit.as_millis()
-            ));
-        }
-    } else {
-        r.stopped_since = None;
+            )
+        });
     }
+    r.stopped_since = None;
     let busy = run_dir.and_then(|d| recovery::Beat::busy_for(&recovery::beat_path(d, &r.name)))?;
     (busy > limit).then(|| {
         format!(
@@ -892,5 +896,58 @@ mod tests {
         let r = running[0].as_mut().unwrap();
         let _ = r.child.kill();
         let _ = r.child.wait();
+    }
+    #[test]
+    fn a_process_stopped_mid_message_is_reported_stopped_not_busy() {
+        let dir = std::env::temp_dir().join(format!("ft-stall-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        // No inherited pipes: a stopped child holding the test's stdout would hang
+        // whoever reads it, and the guard kills it even if an assertion fails.
+        let child = Command::new("sleep")
+            .arg("5")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        struct Kill(i32);
+        impl Drop for Kill {
+            fn drop(&mut self) {
+                // SAFETY: kill(2) on our own child's pid; no memory is involved.
+                unsafe { libc::kill(self.0, libc::SIGKILL) };
+            }
+        }
+        let _kill = Kill(child.id() as i32);
+        let (mut running, _) = one_stage("mouth-cca", child);
+        let r = running[0].as_mut().unwrap();
+        // Its heartbeat says busy since 2 s ago: it was stopped in the middle of a
+        // message, well before the launcher's first look.
+        let since = crate::pipeline::messages::monotonic_ns() - 2_000_000_000;
+        std::fs::write(recovery::beat_path(&dir, "mouth-cca"), since.to_le_bytes()).unwrap();
+        let limit = Duration::from_millis(300);
+        // Running: the heartbeat judges it.
+        let why = stalled(r, Some(&dir), limit).unwrap();
+        assert!(
+            why.starts_with("stalled: busy on one message for 2."),
+            "{why}"
+        );
+        // SAFETY: kill(2) on our own child's pid; no memory is involved.
+        assert_eq!(unsafe { libc::kill(r.child.id() as i32, libc::SIGSTOP) }, 0);
+        let t = Instant::now();
+        while !is_stopped(r.child.id()) {
+            assert!(t.elapsed() < Duration::from_secs(5), "never seen stopped");
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        // Stopped: timed from the first look, whatever the heartbeat says.
+        assert_eq!(stalled(r, Some(&dir), limit), None);
+        std::thread::sleep(limit + Duration::from_millis(50));
+        let why = stalled(r, Some(&dir), limit).unwrap();
+        assert!(
+            why.starts_with("stalled: stopped for 0.") && why.ends_with("s (stall_ms 300)"),
+            "{why}"
+        );
+        let _ = r.child.kill();
+        let _ = r.child.wait();
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }
