@@ -162,6 +162,9 @@ pub fn row(
     }
 }
 
+/// A frame [`decode_ahead`] decoded, and its shot-cut signature.
+type Decoded = (Frame, Option<crate::track::health::CutSignature>);
+
 /// How many decoded frames of a file [`decode_ahead`] keeps ready.
 const DECODE_AHEAD: usize = 4;
 
@@ -169,14 +172,26 @@ const DECODE_AHEAD: usize = 4;
 /// of the receiver (a camera: only the frame in hand, so that no frame waits in a queue
 /// and grows old): frames in order, then `Ok(None)` at the end or the error that ended
 /// the decoding. Dropping the receiver stops the thread after the frame it is decoding.
+/// Each frame comes with its shot-cut signature for a session of `cut`
+/// ([`session::Session::step_prepared`]), computed on that thread too.
 fn decode_ahead<'s, 'r: 's>(
     scope: &'s std::thread::Scope<'s, '_>,
     reader: &'r mut VideoReader,
-) -> std::sync::mpsc::Receiver<Result<Option<Frame>, VideoError>> {
+    cut: crate::track::health::CutConfig,
+) -> std::sync::mpsc::Receiver<Result<Option<Decoded>, VideoError>> {
     let depth = if reader.is_camera() { 0 } else { DECODE_AHEAD };
     let (tx, rx) = std::sync::mpsc::sync_channel(depth);
     scope.spawn(move || loop {
-        let next = reader.read_gray();
+        let next = reader.read_gray().map(|f| {
+            f.map(|f| {
+                // A frame without a view has no signature: the session says what is wrong.
+                let sig = f
+                    .view()
+                    .ok()
+                    .map(|v| crate::track::health::CutSignature::of(&v, &cut));
+                (f, sig)
+            })
+        });
         let last = !matches!(next, Ok(Some(_)));
         if tx.send(next).is_err() || last {
             break;
@@ -294,11 +309,11 @@ pub fn track_video_with(
         .is_none()
         .then(|| progress_bar(reader.info().frame_count, opts.max_frames));
     let progress = progress.or(own_bar.as_ref());
-    let mut next: Option<Frame> = Some(first.clone());
+    let mut next: Option<Decoded> = Some((first.clone(), None));
     // The next frames are decoded on a thread of their own while this one tracks.
     std::thread::scope(|scope| -> Result<(), AppError> {
-        let ahead = decode_ahead(scope, &mut reader);
-        while let Some(f) = next.take() {
+        let ahead = decode_ahead(scope, &mut reader, opts.session.health.cut.clone());
+        while let Some((f, cut)) = next.take() {
             if let Some(p) = progress {
                 p.inc(1);
             }
@@ -307,7 +322,7 @@ pub fn track_video_with(
             let out = if frames == 0 {
                 session.start(&view, tracker.clone())?
             } else {
-                session.step(&view, opts.pose_noise.map(|n| (&mut rng, n)))?
+                session.step_prepared(&view, cut, opts.pose_noise.map(|n| (&mut rng, n)))?
             };
             if out.status == Status::Tracked {
                 track_time += t.elapsed().as_secs_f64();

@@ -43,7 +43,7 @@ use crate::track::correct::{
     self, Action, CheckWorker, CorrectionConfig, Landmarker, LearnedShape, Observation, Offset,
     Outcome, Subject,
 };
-use crate::track::health::{judge, CutDetector, HealthConfig, LossReason};
+use crate::track::health::{judge, CutDetector, CutSignature, HealthConfig, LossReason};
 use crate::track::{PoseNoise, SplitMix64, Tracker, TrackerConfig};
 use crate::video::detect::{DetectOptions, FaceDetector};
 use crate::warp::Normalisation;
@@ -407,7 +407,18 @@ impl Session {
         frame: &FrameView<'_>,
         pose_noise: Option<(&mut SplitMix64, PoseNoise)>,
     ) -> Result<FrameOutcome, AppError> {
-        match self.begin(frame) {
+        self.step_prepared(frame, None, pose_noise)
+    }
+
+    /// [`Session::step`] with the frame's shot-cut signature computed beforehand
+    /// ([`Session::cut_signature`]); the same outcome.
+    pub fn step_prepared(
+        &mut self,
+        frame: &FrameView<'_>,
+        cut: Option<CutSignature>,
+        pose_noise: Option<(&mut SplitMix64, PoseNoise)>,
+    ) -> Result<FrameOutcome, AppError> {
+        match self.begin_prepared(frame, cut) {
             Some(t) => {
                 let res = t.track_with(frame, pose_noise)?;
                 self.tracked(frame, res)
@@ -422,9 +433,27 @@ impl Session {
     /// answer then goes to [`Session::tracked`]; `None`: no face is followed, the frame
     /// goes to [`Session::untracked`].
     pub fn begin(&mut self, frame: &FrameView<'_>) -> Option<&mut Tracker> {
+        self.begin_prepared(frame, None)
+    }
+
+    /// The shot-cut signature of `frame` for this session's test: computed ahead (while
+    /// waiting for something else, or on another thread) and given to
+    /// [`Session::begin_prepared`] or [`Session::step_prepared`] with the same frame, it
+    /// takes the test's main cost off the frame's own time.
+    pub fn cut_signature(&self, frame: &FrameView<'_>) -> CutSignature {
+        CutSignature::of(frame, &self.opts.health.cut)
+    }
+
+    /// [`Session::begin`] with the frame's shot-cut signature computed beforehand
+    /// ([`Session::cut_signature`] of the same frame); the same answer, bit for bit.
+    pub fn begin_prepared(
+        &mut self,
+        frame: &FrameView<'_>,
+        cut: Option<CutSignature>,
+    ) -> Option<&mut Tracker> {
         let seq = self.frames;
         self.frames += 1;
-        if let Some(cut) = self.cuts.observe(frame) {
+        if let Some(cut) = self.cuts.observe_prepared(frame, cut) {
             tracing::info!(
                 frame = seq,
                 mean_abs_diff = cut.mean_abs_diff,

@@ -435,6 +435,50 @@ impl Inbox {
     }
 }
 
+/// What [`recv_or_frame`] got.
+enum Came {
+    /// The next message of the primary input (`None`: it is closed).
+    Primary(Option<Msg>),
+    /// The next frame, which came first (held by the frames input).
+    Frame(FrameRef),
+}
+
+/// The next message of `primary`, or the next frame of `frames` if it comes first (the
+/// primary's is taken first when both are there): reference-update waiting for a state
+/// summarises the next frame meanwhile.
+fn recv_or_frame(primary: &Inbox, frames: &mut Inbox) -> Result<Came, PipelineError> {
+    loop {
+        if frames.ended {
+            return Ok(Came::Primary(primary.recv()));
+        }
+        match primary.rx.try_recv() {
+            Ok(m) => {
+                meter_message(Some(&m), &primary.link);
+                return Ok(Came::Primary(Some(m)));
+            }
+            Err(crossbeam_channel::TryRecvError::Disconnected) => return Ok(Came::Primary(None)),
+            Err(crossbeam_channel::TryRecvError::Empty) => {}
+        }
+        let mut sel = crossbeam_channel::Select::new();
+        let on_primary = sel.recv(&primary.rx);
+        sel.recv(&frames.rx);
+        let op = metered_wait(|| sel.select());
+        if op.index() == on_primary {
+            let m = op.recv(&primary.rx).ok();
+            meter_message(m.as_ref(), &primary.link);
+            return Ok(Came::Primary(m));
+        }
+        match op.recv(&frames.rx).ok() {
+            Some(Msg::Frame(f)) => {
+                frames.take_frame(Some(Msg::Frame(f.clone())))?;
+                return Ok(Came::Frame(f));
+            }
+            // The end of the frames (then only the primary is waited for), or an error.
+            other => frames.take_frame(other)?,
+        }
+    }
+}
+
 /// The next message of `primary` (`None` once it is closed). Meanwhile the frames that
 /// arrive on `frames` are taken and held (the newest `keep`): a stage that needs only
 /// some frames (patch-warp and the fused CCA stages skip those reference-update

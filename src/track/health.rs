@@ -275,7 +275,27 @@ impl CutDetector {
     /// Takes the next frame; returns its score when it is a cut. The first frame, and a
     /// frame whose size differs from the previous one's, are never cuts.
     pub fn observe(&mut self, frame: &FrameView<'_>) -> Option<CutScore> {
-        let sig = self.signature(frame);
+        self.observe_prepared(frame, None)
+    }
+
+    /// [`CutDetector::observe`] with the frame's signature computed beforehand
+    /// ([`CutSignature::of`], on another thread or while waiting for something else):
+    /// the same answer, bit for bit. A signature of another grid step or frame size than
+    /// this detector's for `frame` is not used (the frame's is computed).
+    pub fn observe_prepared(
+        &mut self,
+        frame: &FrameView<'_>,
+        prepared: Option<CutSignature>,
+    ) -> Option<CutScore> {
+        let sig = match prepared {
+            Some(p)
+                if p.step == self.cfg.step.max(1)
+                    && p.sig.size == (frame.width(), frame.height()) =>
+            {
+                p.sig
+            }
+            _ => Signature::of(frame, self.cfg.step),
+        };
         let score = self.prev.as_ref().and_then(|p| {
             (p.size == sig.size).then(|| {
                 let n = sig.thumb.len().max(1) as f64;
@@ -337,9 +357,31 @@ impl CutDetector {
     pub fn last_score(&self) -> Option<CutScore> {
         self.last
     }
+}
 
-    fn signature(&self, frame: &FrameView<'_>) -> Signature {
-        let step = self.cfg.step.max(1);
+/// A frame's summary for the shot-cut test, computed apart from the test itself
+/// ([`CutDetector::observe_prepared`]): its luminance on the grid of `cfg.step` and their
+/// histogram. The pipeline's reference-update computes the next frame's while it waits
+/// for a state, `facetrack track` on its decoding thread.
+#[derive(Debug, Clone)]
+pub struct CutSignature {
+    step: usize,
+    sig: Signature,
+}
+
+impl CutSignature {
+    /// The signature of `frame` for a detector of `cfg`.
+    pub fn of(frame: &FrameView<'_>, cfg: &CutConfig) -> Self {
+        Self {
+            step: cfg.step.max(1),
+            sig: Signature::of(frame, cfg.step),
+        }
+    }
+}
+
+impl Signature {
+    fn of(frame: &FrameView<'_>, step: usize) -> Self {
+        let step = step.max(1);
         let (w, h) = (frame.width(), frame.height());
         let mut thumb = Vec::with_capacity(w.div_ceil(step) * h.div_ceil(step));
         match frame.format() {
@@ -596,6 +638,50 @@ mod tests {
             assert_eq!(s.mean_abs_diff, mad);
             assert_eq!(s.hist_distance, (1.0 - bc).max(0.0).sqrt());
         }
+    }
+
+    #[test]
+    fn a_prepared_signature_gives_the_same_answers_and_a_mismatched_one_is_not_used() {
+        let frames: Vec<Frame> = [10u8, 12, 200, 201, 30]
+            .iter()
+            .map(|&v| filled(v))
+            .collect();
+        let cfg = CutConfig::default();
+        let (mut plain, mut prepared, mut wrong) = (
+            CutDetector::new(cfg.clone()),
+            CutDetector::new(cfg.clone()),
+            CutDetector::new(cfg.clone()),
+        );
+        let coarse = CutConfig {
+            step: 7,
+            ..cfg.clone()
+        };
+        let mut cuts = 0;
+        for f in &frames {
+            let v = f.view().unwrap();
+            let a = plain.observe(&v);
+            let b = prepared.observe_prepared(&v, Some(CutSignature::of(&v, &cfg)));
+            // Of another grid step: the frame's own signature is used instead.
+            let c = wrong.observe_prepared(&v, Some(CutSignature::of(&v, &coarse)));
+            assert_eq!(a, b);
+            assert_eq!(a, c);
+            assert_eq!(plain.last_score(), prepared.last_score());
+            assert_eq!(plain.snapshot(), wrong.snapshot());
+            cuts += usize::from(a.is_some());
+        }
+        assert_eq!(cuts, 2, "12 → 200 and 201 → 30");
+        // Of another frame size: not used either.
+        let small = Frame {
+            width: 8,
+            height: 8,
+            stride: 8,
+            format: PixelFormat::Gray8,
+            data: vec![200; 64],
+        };
+        let v = frames[0].view().unwrap();
+        let mut d = CutDetector::new(cfg.clone());
+        d.observe_prepared(&v, Some(CutSignature::of(&small.view().unwrap(), &cfg)));
+        assert_eq!(d.snapshot().unwrap().size, (64, 48));
     }
 
     #[test]

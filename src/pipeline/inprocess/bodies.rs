@@ -245,13 +245,33 @@ pub(super) fn reference_update_body(
             .start(&frame0, tracker0)
             .map_err(stage_err(&ports.stage))?;
         close(out, &mut st, &ports)?;
-        let mut current = frames.next_frame()?;
-        while let Some(frame) = current {
+        // The frame to close next, and its shot-cut signature when it was computed ahead.
+        let mut current = frames.next_frame()?.map(|f| (f, None));
+        while let Some((frame, cut)) = current.take() {
             let t0 = monotonic_ns();
-            let (out, t) = match ru.on_frame(&frame).map_err(stage_err(&ports.stage))? {
+            let step = ru
+                .on_frame_prepared(&frame, cut)
+                .map_err(stage_err(&ports.stage))?;
+            let (out, t) = match step {
                 FrameStep::Seed(seed) => {
                     ports.send("state", Msg::State(seed))?;
-                    let state = match states.recv() {
+                    // While the chain tracks this frame, the next one (with two frames in
+                    // flight it comes meanwhile) is summarised for the shot-cut test, off
+                    // the critical path; then only the state is waited for.
+                    let got = loop {
+                        if current.is_some() {
+                            break states.recv();
+                        }
+                        match recv_or_frame(&states, &mut frames)? {
+                            Came::Primary(m) => break m,
+                            Came::Frame(next) => {
+                                let sig =
+                                    ru.cut_signature(&next).map_err(stage_err(&ports.stage))?;
+                                current = Some((next, Some(sig)));
+                            }
+                        }
+                    };
+                    let state = match got {
                         Some(Msg::State(s)) => s,
                         Some(other) => return Err(states.protocol(format!("unexpected {other:?}"))),
                         None => return Err(states.closed()),
@@ -289,7 +309,9 @@ pub(super) fn reference_update_body(
             };
             close(out, &mut st, &ports)?;
             st.record("frame", frame.header.seq, t);
-            current = frames.next_frame()?;
+            if current.is_none() {
+                current = frames.next_frame()?.map(|f| (f, None));
+            }
         }
         Ok(st)
     })

@@ -37,6 +37,12 @@ pub(super) fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recor
     let _s1 = w_state.watch(&states)?;
     let _s2 = w_state.watch_shutdown(ctx.node)?;
     let _s3 = w_state.watch_recovery(ctx.node)?;
+    // The state, or the next frame if it comes first ([`StateOrFrame`]).
+    let w_either = Waiter::new()?;
+    let _e1 = w_either.watch(&states)?;
+    let _e2 = w_either.watch(&frames)?;
+    let _e3 = w_either.watch_shutdown(ctx.node)?;
+    let _e4 = w_either.watch_recovery(ctx.node)?;
     ctx.ready()?;
 
     let config = ctx.config();
@@ -234,32 +240,56 @@ pub(super) fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recor
             ru
         }
     };
+    // The next frame, taken while the chain tracked the one before, with its shot-cut
+    // signature.
+    let mut ahead: Option<(super::super::ipc::Frame, crate::track::health::CutSignature)> = None;
     loop {
-        let Some((frame, wait_ns)) = ctx.next(&frames, &w_frames, "the next frame")? else {
-            break;
+        let (frame, wait_ns, cut) = match ahead.take() {
+            Some((f, sig)) => (f, 0, Some(sig)),
+            None => {
+                let Some((frame, wait_ns)) = ctx.next(&frames, &w_frames, "the next frame")? else {
+                    break;
+                };
+                rec.count_received(1);
+                (frame, wait_ns, None)
+            }
         };
-        rec.count_received(1);
         if frame.seq() <= ru.last_seq() {
             // Sent again after a restart: closed already.
             continue;
         }
         let step_start = monotonic_ns();
-        let (out, start, wait_ns) = match ru.on_frame(&frame)? {
+        let (out, start, wait_ns) = match ru.on_frame_prepared(&frame, cut)? {
             FrameStep::Seed(seed) => {
                 seeds.send(seed)?;
-                let (state, state_wait_ns) = loop {
-                    let (s, w) = must(
-                        ctx.next(
-                            &states,
-                            &w_state,
-                            &format!("the state of frame {}", frame.seq()),
-                        )?,
-                        "a state",
-                    )?;
+                let what = format!("the state of frame {}", frame.seq());
+                let mut state_wait_ns = 0;
+                let state = loop {
+                    // While the chain tracks this frame, the next one (with two frames in
+                    // flight it comes meanwhile) is taken and summarised for the shot-cut
+                    // test, off the critical path; then only the state is waited for.
+                    let (got, w) = if ahead.is_none() {
+                        let either = StateOrFrame {
+                            states: &states,
+                            frames: &frames,
+                        };
+                        must(ctx.next(&either, &w_either, &what)?, "a state")?
+                    } else {
+                        let (s, w) = must(ctx.next(&states, &w_state, &what)?, "a state")?;
+                        (Arrival::State(s), w)
+                    };
                     rec.count_received(1);
-                    // A state of an earlier frame, sent again after a restart.
-                    if s.seq >= frame.seq() {
-                        break (s, w);
+                    state_wait_ns += w;
+                    match got {
+                        // A state of an earlier frame, sent again after a restart.
+                        Arrival::State(s) if s.seq >= frame.seq() => break s,
+                        Arrival::State(_) => {}
+                        // One sent again after a restart is dropped, as above.
+                        Arrival::Frame(next) if next.seq() > frame.seq() => {
+                            let sig = ru.cut_signature(&next)?;
+                            ahead = Some((next, sig));
+                        }
+                        Arrival::Frame(_) => {}
                     }
                 };
                 // The landmark checks' answers that came (taken at once: the queue stays
@@ -320,6 +350,33 @@ pub(super) fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recor
         rec.record("frame", frame.seq(), wait_ns, start, monotonic_ns());
     }
     Ok(rec)
+}
+
+/// What came while reference-update waited for a frame's state.
+enum Arrival {
+    State(StateMsg),
+    Frame(crate::pipeline::ipc::Frame),
+}
+
+/// The state reference-update waits for, or the next frame if that comes first (the
+/// state taken first when both are there). Waited on only while no frame is taken
+/// ahead: a frame left queued would wake that wait again and again.
+struct StateOrFrame<'a> {
+    states: &'a Subscriber<StateMsg>,
+    frames: &'a FrameSubscriber,
+}
+
+impl Inbound for StateOrFrame<'_> {
+    type Item = Arrival;
+    fn take(&self) -> Result<Option<Arrival>, IpcError> {
+        if let Some(s) = self.states.receive()? {
+            return Ok(Some(Arrival::State(s)));
+        }
+        Ok(self.frames.receive()?.map(Arrival::Frame))
+    }
+    fn pending(&self) -> Result<bool, IpcError> {
+        Ok(self.states.has_samples()? || self.frames.has_samples()?)
+    }
 }
 
 /// Prints the session's events after the first `seen` (shot cuts, losses,

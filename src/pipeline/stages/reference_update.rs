@@ -161,6 +161,27 @@ impl ReferenceUpdate {
     /// A new frame (the one after the last closed): its seed, or, with no face followed,
     /// the frame searched and closed.
     pub fn on_frame(&mut self, frame: &impl FrameInput) -> Result<FrameStep, StageError> {
+        self.on_frame_prepared(frame, None)
+    }
+
+    /// The shot-cut signature of `frame` ([`Session::cut_signature`]), computed ahead:
+    /// while the state of the frame before is awaited, `frame` (already here with two
+    /// frames in flight) can be summarised, and [`ReferenceUpdate::on_frame_prepared`]
+    /// then takes it, with the same answer, off the critical path.
+    pub fn cut_signature(
+        &self,
+        frame: &impl FrameInput,
+    ) -> Result<crate::track::health::CutSignature, StageError> {
+        Ok(self.session.cut_signature(&frame.checked_view()?))
+    }
+
+    /// [`ReferenceUpdate::on_frame`] with `frame`'s signature from
+    /// [`ReferenceUpdate::cut_signature`].
+    pub fn on_frame_prepared(
+        &mut self,
+        frame: &impl FrameInput,
+        cut: Option<crate::track::health::CutSignature>,
+    ) -> Result<FrameStep, StageError> {
         let h = *frame.frame_header();
         if h.seq != self.last_seq + 1 {
             return Err(StageError::Protocol(format!(
@@ -172,7 +193,7 @@ impl ReferenceUpdate {
         let epoch = self.session.epoch();
         let mut lineage = [0; N_LINEAGE];
         lineage[LINEAGE_CAPTURE] = h.t_capture_ns;
-        match self.session.begin(&view) {
+        match self.session.begin_prepared(&view, cut) {
             Some(t) => {
                 let mut s = StateMsg::new(self.run_id, h.seq, *t.state());
                 s.epoch = epoch;
