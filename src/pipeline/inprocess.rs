@@ -436,6 +436,7 @@ impl Inbox {
 }
 
 /// What [`recv_or_frame`] got.
+#[allow(clippy::large_enum_variant)] // a message goes by value, as on the channels
 enum Came {
     /// The next message of the primary input (`None`: it is closed).
     Primary(Option<Msg>),
