@@ -63,7 +63,7 @@ fn kill_mid_run(
     out: &Path,
     stage: &str,
 ) -> (std::process::ExitStatus, String, usize) {
-    let mut live = start_run(cmd);
+    let live = start_run(cmd);
     let states = out.join("states.csv");
     let t = Instant::now();
     while rows_written(&states) < KILL_AFTER {
@@ -77,8 +77,7 @@ fn kill_mid_run(
     let at = rows_written(&states);
     // SAFETY: kill(2) on a pid we just found; no memory is involved.
     assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0, "kill {pid}");
-    let status = live.child.wait().unwrap();
-    let stderr = live.stderr.join().unwrap();
+    let (status, stderr) = live.finish();
     (status, stderr, at)
 }
 
@@ -213,7 +212,7 @@ fn a_stopped_stage_is_found_stalled_and_restarted() {
         "window_s: 60, stall_ms: 1000)",
     );
     let mut cmd = run(&graph, &out, None);
-    let mut live = start_run(&mut cmd);
+    let live = start_run(&mut cmd);
     let states = out.join("states.csv");
     let t = Instant::now();
     while rows_written(&states) < KILL_AFTER {
@@ -224,8 +223,7 @@ fn a_stopped_stage_is_found_stalled_and_restarted() {
     let stopped = Instant::now();
     // SAFETY: kill(2) on a pid we just found; no memory is involved.
     assert_eq!(unsafe { libc::kill(pid, libc::SIGSTOP) }, 0);
-    let status = live.child.wait().unwrap();
-    let stderr = live.stderr.join().unwrap();
+    let (status, stderr) = live.finish();
     assert!(status.success(), "{stderr}");
     assert!(
         stderr.contains("stage `mouth-cca` failed (stalled: stopped for 1.")
@@ -267,7 +265,7 @@ fn a_stage_that_always_crashes_spends_its_budget() {
     let out = d.join("out");
     clip(); // made (synthesised, tracked) before the clock starts
     let t = Instant::now();
-    let o = run(&graph, &out, None).output().unwrap();
+    let o = common::output_of(&mut run(&graph, &out, None));
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success(), "{stderr}");
     assert!(
@@ -287,4 +285,59 @@ fn a_stage_that_always_crashes_spends_its_budget() {
     );
     assert!(!stderr.contains("panicked"), "{stderr}");
     eprintln!("budget spent after {:.1} s", t.elapsed().as_secs_f64());
+}
+
+#[test]
+fn a_run_that_hangs_is_killed_with_its_processes_and_fails_the_test() {
+    // The deadline every run of the suite is waited for with (`common::DEADLINE`), here
+    // 1 s: a process that never ends, with a child of its own (as the launcher has its
+    // stages), is killed with the child, and the test fails naming both and their output.
+    let mut sh = std::process::Command::new("sh");
+    sh.args(["-c", "echo started >&2; sleep 600 & sleep 600"])
+        .stderr(std::process::Stdio::piped());
+    let mut child = sh.spawn().unwrap();
+    let mut err = child.stderr.take().unwrap();
+    let output = std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = std::io::Read::read_to_string(&mut err, &mut s);
+        s
+    });
+    let pid = child.id() as i32;
+    let waited = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        common::wait_for(
+            &mut child,
+            "the hanging run",
+            output,
+            Duration::from_secs(1),
+        )
+    }));
+    let message = waited.expect_err("the wait gives up");
+    let message = message
+        .downcast_ref::<String>()
+        .cloned()
+        .unwrap_or_default();
+    assert!(
+        message.starts_with("the hanging run did not end within 1 s; killed:"),
+        "{message}"
+    );
+    // The shell and the two sleeps it started are named.
+    assert!(message.contains(&format!("\n{pid} sh -c ")), "{message}");
+    let sleeps = message
+        .lines()
+        .filter(|l| l.ends_with(" sleep 600") && !l.contains("sh -c"))
+        .count();
+    assert_eq!(sleeps, 2, "{message}");
+    assert!(message.contains("its output:\nstarted\n"), "{message}");
+    // Nothing is left: no process has the shell as its parent any more.
+    let orphans = std::fs::read_dir("/proc")
+        .unwrap()
+        .flatten()
+        .filter_map(|e| std::fs::read_to_string(e.path().join("stat")).ok())
+        .filter(|stat| {
+            stat.rfind(')')
+                .and_then(|i| stat[i + 1..].split_whitespace().nth(1))
+                .is_some_and(|ppid| ppid == pid.to_string())
+        })
+        .count();
+    assert_eq!(orphans, 0);
 }

@@ -174,8 +174,8 @@ fn missing_init_file_is_one_clear_error_naming_stage_and_file() {
     assert!(msg.contains("upper-face-cca"), "{msg}");
     assert!(msg.contains("/nonexistent/person.init.ron"), "{msg}");
     // Through the CLI: non-zero exit, one line on stderr, no panic.
-    let o = bin()
-        .arg("run")
+    let mut o = bin();
+    o.arg("run")
         .arg(&g)
         .arg("--in-process")
         .arg("--input")
@@ -184,9 +184,8 @@ fn missing_init_file_is_one_clear_error_naming_stage_and_file() {
         .arg(&r.init)
         .arg("--out")
         .arg(&out)
-        .args(["--set", "mouth-cca.init=missing.init.ron"])
-        .output()
-        .unwrap();
+        .args(["--set", "mouth-cca.init=missing.init.ron"]);
+    let o = common::output_of(&mut o);
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success());
     assert!(!stderr.contains("panicked"), "{stderr}");
@@ -372,8 +371,7 @@ fn ctrl_c_stops_every_stage_and_leaves_no_shared_memory() {
     std::thread::sleep(std::time::Duration::from_millis(500));
     // SAFETY: kill(2) with a valid pid and signal has no memory effects.
     assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGINT) }, 0);
-    let status = child.wait().unwrap();
-    let text = reader.join().unwrap();
+    let (status, text) = common::wait_within(&mut child, "the interrupted run", reader);
     assert_eq!(status.code(), Some(130), "{text}");
     assert!(text.contains("interrupted"), "{text}");
     assert!(!text.contains("panicked"), "{text}");
@@ -389,10 +387,10 @@ fn ctrl_c_stops_every_stage_and_leaves_no_shared_memory() {
 fn a_failing_stage_fails_the_run_naming_it_and_stops_the_others() {
     let r = reference();
     let out = tmp("fail");
-    let output = run_cmd("pipelines/paper.ron", r, &out)
-        .args(["--set", "reference-update.model=/nonexistent/candide3.wfm"])
-        .output()
-        .unwrap();
+    let output = common::output_of(
+        run_cmd("pipelines/paper.ron", r, &out)
+            .args(["--set", "reference-update.model=/nonexistent/candide3.wfm"]),
+    );
     let text = String::from_utf8_lossy(&output.stderr).to_string();
     assert!(!output.status.success(), "{text}");
     assert!(

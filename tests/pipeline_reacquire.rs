@@ -191,7 +191,7 @@ fn a_stage_killed_after_a_reacquisition_takes_over_exactly() {
             .arg(&out)
             .args(["--set", "sink.overlay=false"])
             .current_dir(root());
-        let mut live = start_run(&mut cmd);
+        let live = start_run(&mut cmd);
         let states = out.join("states.csv");
         let t = Instant::now();
         while rows_written(&states) < KILL_AT {
@@ -202,8 +202,7 @@ fn a_stage_killed_after_a_reacquisition_takes_over_exactly() {
         let at = rows_written(&states);
         // SAFETY: kill(2) on a pid we just found; no memory is involved.
         assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
-        let status = live.child.wait().unwrap();
-        let stderr = live.stderr.join().unwrap();
+        let (status, stderr) = live.finish();
         assert!(status.success(), "{stage}: the run failed:\n{stderr}");
         assert!(
             stderr.contains(&format!("stage `{stage}` failed (signal: 9 (SIGKILL))")),

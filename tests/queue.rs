@@ -134,7 +134,7 @@ fn a_killed_worker_loses_nothing_and_poison_does_not_loop() {
     assert!(!out.join("long").exists(), "killed before it finished");
 
     // Worker B does the rest, the redelivered video too, and exits when idle.
-    let b = worker(&nats.url, &out, "4").output().unwrap();
+    let b = common::output_of(&mut worker(&nats.url, &out, "4"));
     let stdout = String::from_utf8_lossy(&b.stdout);
     let stderr = String::from_utf8_lossy(&b.stderr);
     assert!(b.status.success(), "{stdout}\n{stderr}");

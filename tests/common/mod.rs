@@ -4,6 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
+use std::time::{Duration, Instant};
 
 use facetrack::io::states_csv::{read_states, StateRow};
 
@@ -36,22 +37,161 @@ pub fn track_cmd(video: &Path, init: &Path, out: &Path) -> Command {
     c
 }
 
+/// How long a test waits for a command (a `facetrack run` with its stage processes
+/// included) to end before it kills it and fails: a run that hangs fails its test in
+/// minutes with what it printed, instead of holding CI until its time limit. The
+/// longest command of the suite takes about 60 s on a loaded 2-core CI machine.
+pub const DEADLINE: Duration = Duration::from_secs(300);
+
+/// The pids of the processes descended from `pid` (from /proc: their parent pids).
+fn descendants(pid: i32) -> Vec<i32> {
+    let mut parents: Vec<(i32, i32)> = Vec::new();
+    for e in std::fs::read_dir("/proc").into_iter().flatten().flatten() {
+        let Ok(p) = e.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(stat) = std::fs::read_to_string(e.path().join("stat")) else {
+            continue;
+        };
+        // `pid (comm) state ppid ...`: the command may hold spaces and parentheses.
+        let Some(after) = stat.rfind(')').map(|i| &stat[i + 1..]) else {
+            continue;
+        };
+        if let Some(ppid) = after.split_whitespace().nth(1).and_then(|v| v.parse().ok()) {
+            parents.push((p, ppid));
+        }
+    }
+    let mut found = vec![pid];
+    let mut i = 0;
+    while i < found.len() {
+        let parent = found[i];
+        found.extend(
+            parents
+                .iter()
+                .filter(|(_, pp)| *pp == parent)
+                .map(|(p, _)| *p),
+        );
+        i += 1;
+    }
+    found.remove(0);
+    found
+}
+
+/// The command line of process `pid`, its arguments joined by spaces.
+fn cmdline(pid: i32) -> String {
+    std::fs::read(format!("/proc/{pid}/cmdline"))
+        .map(|b| {
+            b.split(|&c| c == 0)
+                .filter(|a| !a.is_empty())
+                .map(|a| String::from_utf8_lossy(a).into_owned())
+                .collect::<Vec<_>>()
+                .join(" ")
+        })
+        .unwrap_or_default()
+}
+
+/// Waits until `child` exits, at most [`DEADLINE`]. Past it, SIGKILLs `child` and every
+/// process under it (a launcher's stages), then panics naming `what`, the processes
+/// that were still there and `output` (joined once they are gone: the text they wrote).
+pub fn wait_within(
+    child: &mut std::process::Child,
+    what: &str,
+    output: std::thread::JoinHandle<String>,
+) -> (std::process::ExitStatus, String) {
+    wait_for(child, what, output, DEADLINE)
+}
+
+/// [`wait_within`] with the deadline `limit`.
+pub fn wait_for(
+    child: &mut std::process::Child,
+    what: &str,
+    output: std::thread::JoinHandle<String>,
+    limit: Duration,
+) -> (std::process::ExitStatus, String) {
+    let t = Instant::now();
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return (status, output.join().unwrap());
+        }
+        if t.elapsed() > limit {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let pid = child.id() as i32;
+    let mut alive = vec![format!("{pid} {}", cmdline(pid))];
+    for p in descendants(pid) {
+        alive.push(format!("{p} {}", cmdline(p)));
+        // SAFETY: kill(2) on a pid just read; no memory is involved.
+        unsafe { libc::kill(p, libc::SIGKILL) };
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    let text = output.join().unwrap_or_default();
+    panic!(
+        "{what} did not end within {} s; killed:\n{}\nits output:\n{text}",
+        limit.as_secs_f64(),
+        alive.join("\n")
+    );
+}
+
+/// Runs `cmd` with stdout and stderr collected, within [`wait_within`]'s deadline;
+/// returns its status and stdout followed by stderr.
+fn output_within(cmd: &mut Command) -> (std::process::ExitStatus, String, String) {
+    use std::io::Read;
+    use std::process::Stdio;
+    let mut child = cmd
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut out = child.stdout.take().unwrap();
+    let mut err = child.stderr.take().unwrap();
+    let out = std::thread::spawn(move || {
+        let mut s = Vec::new();
+        let _ = out.read_to_end(&mut s);
+        String::from_utf8_lossy(&s).into_owned()
+    });
+    let err = std::thread::spawn(move || {
+        let mut s = Vec::new();
+        let _ = err.read_to_end(&mut s);
+        String::from_utf8_lossy(&s).into_owned()
+    });
+    let both = std::thread::spawn(move || {
+        let o = out.join().unwrap_or_default();
+        let e = err.join().unwrap_or_default();
+        format!("{o}\u{0}{e}")
+    });
+    let (status, text) = wait_within(&mut child, &format!("{cmd:?}"), both);
+    let (o, e) = text.split_once('\u{0}').unwrap_or((&text, ""));
+    (status, o.to_string(), e.to_string())
+}
+
 /// Runs `cmd`, asserts success, returns stdout followed by stderr.
 pub fn run_ok(cmd: &mut Command) -> String {
-    let out = cmd.output().unwrap();
-    let text =
-        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "{cmd:?} failed:\n{text}");
+    let (status, stdout, stderr) = output_within(cmd);
+    let text = stdout + &stderr;
+    assert!(status.success(), "{cmd:?} failed:\n{text}");
     text
 }
 
 /// Runs `cmd`, asserts failure without a panic, returns stderr.
 pub fn run_err(cmd: &mut Command) -> String {
-    let out = cmd.output().unwrap();
-    let text = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(!out.status.success(), "{cmd:?} should fail");
+    let (status, _, text) = output_within(cmd);
+    assert!(!status.success(), "{cmd:?} should fail");
     assert!(!text.contains("panicked"), "{cmd:?} panicked:\n{text}");
     text
+}
+
+/// Runs `cmd` with stdout and stderr collected, within the deadline: `cmd.output()`
+/// for commands that start a run.
+pub fn output_of(cmd: &mut Command) -> std::process::Output {
+    let (status, stdout, stderr) = output_within(cmd);
+    std::process::Output {
+        status,
+        stdout: stdout.into_bytes(),
+        stderr: stderr.into_bytes(),
+    }
 }
 
 /// Frames of the reference sequence.
@@ -159,6 +299,19 @@ pub struct LiveRun {
 pub fn run_id_of(stderr_line: &str) -> Option<facetrack::pipeline::ipc::RunId> {
     let rest = stderr_line.strip_prefix("facetrack run: run ")?;
     rest.split(',').next()?.parse().ok()
+}
+
+impl LiveRun {
+    /// Waits for the launcher to exit (within [`DEADLINE`], else the run is killed and
+    /// the test fails with its stderr); its status and whole stderr.
+    pub fn finish(self) -> (std::process::ExitStatus, String) {
+        let LiveRun {
+            mut child,
+            run,
+            stderr,
+        } = self;
+        wait_within(&mut child, &format!("run {run}"), stderr)
+    }
 }
 
 /// Spawns `cmd` (a `facetrack run` of the seven-stage `pipelines/paper.ron`) with stderr piped and waits
@@ -286,6 +439,5 @@ pub fn run_killing(
     let pid = stage_pid_in(stage, dir).unwrap_or_else(|| panic!("no process for {stage}"));
     // SAFETY: kill(2) on a pid just read; no memory is involved.
     assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0, "kill {pid}");
-    let status = child.wait().unwrap();
-    (status, collect.join().unwrap())
+    wait_within(&mut child, &format!("{cmd:?}"), collect)
 }
