@@ -117,6 +117,21 @@ pub enum LaunchError {
         /// Its last error line.
         message: String,
     },
+    /// Every stage waited with no frame written, even after each was asked to send its
+    /// last messages again: a message the run needs was lost (a bug).
+    #[error(
+        "the run stopped: no frame written after frame {frames} for {seconds:.1} s while \
+         every stage waited, and again after each was asked to send its last messages \
+         again; waiting: {waiting}. This is a bug: report it with the output above"
+    )]
+    NoProgress {
+        /// Frames written when it stopped.
+        frames: u64,
+        /// How long nothing moved, seconds.
+        seconds: f64,
+        /// What each stage waited for (`stage: what; ...`).
+        waiting: String,
+    },
     /// A stage did not become ready in time.
     #[error(
         "stage `{stage}` did not write `ready` on its control channel (fd 3, \

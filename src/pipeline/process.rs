@@ -506,7 +506,7 @@ fn next_with<I: Inbound>(
             }
         }
         if let Some(b) = beat {
-            b.idle()?;
+            b.waiting(what)?;
         }
         let wake = waiter.wait_until(None);
         if let Some(b) = beat {

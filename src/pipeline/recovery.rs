@@ -182,9 +182,12 @@ pub fn beat_path(dir: &Path, stage: &str) -> PathBuf {
     dir.join(format!("{stage}.beat"))
 }
 
-/// A stage's heartbeat: 8 bytes, the `CLOCK_MONOTONIC` ns since which it has been busy
-/// (working on a message), 0 while it waits. The launcher reads it to find a stage
-/// stalled on one message ([`crate::graph::Restart::stall_ms`]).
+/// A stage's heartbeat: the `CLOCK_MONOTONIC` ns since which it has been busy (working
+/// on a message), 0 while it is not; then what it is doing when not busy (`[kind: u8,
+/// len: u16 LE, text]`): waiting (for what), or working on something the stall check does
+/// not time (starting up, the initialisation). The launcher reads it to find a stage
+/// stalled on one message ([`crate::graph::Restart::stall_ms`]) and a run whose stages
+/// all wait with nothing moving ([`BeatView`]).
 #[derive(Debug)]
 pub struct Beat {
     path: PathBuf,
@@ -192,8 +195,24 @@ pub struct Beat {
     busy: std::cell::Cell<bool>,
 }
 
+/// What a stage's heartbeat says ([`Beat::read`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum BeatView {
+    /// Working on one message for this long.
+    Busy(std::time::Duration),
+    /// Waiting for what is said (e.g. "the state of frame 52").
+    Waiting(String),
+    /// Working on something not timed (starting, the initialisation).
+    Untimed(String),
+}
+
+/// The longest description a heartbeat keeps (bytes; a longer one is cut at a char).
+const BEAT_TEXT: usize = 200;
+const BEAT_WAITING: u8 = 0;
+const BEAT_UNTIMED: u8 = 1;
+
 impl Beat {
-    /// Creates the heartbeat at `path`, idle.
+    /// Creates the heartbeat at `path`: starting up (untimed).
     pub fn create(path: &Path) -> Result<Self, RecoveryError> {
         let file = OpenOptions::new()
             .write(true)
@@ -206,7 +225,7 @@ impl Beat {
             file,
             busy: std::cell::Cell::new(true),
         };
-        b.idle()?;
+        b.untimed("starting")?;
         Ok(b)
     }
 
@@ -217,10 +236,33 @@ impl Beat {
             .map_err(io(&self.path))
     }
 
-    /// The stage starts waiting.
-    pub fn idle(&self) -> Result<(), RecoveryError> {
+    /// Not busy, doing `what` (of `kind`): the 0 and the description in one write.
+    fn put_idle(&self, kind: u8, what: &str) -> Result<(), RecoveryError> {
+        use std::os::unix::fs::FileExt;
+        let mut end = what.len().min(BEAT_TEXT);
+        while !what.is_char_boundary(end) {
+            end -= 1;
+        }
+        let mut b = Vec::with_capacity(11 + end);
+        b.extend_from_slice(&0u64.to_le_bytes());
+        b.push(kind);
+        b.extend_from_slice(&(end as u16).to_le_bytes());
+        b.extend_from_slice(&what.as_bytes()[..end]);
+        self.file.write_all_at(&b, 0).map_err(io(&self.path))
+    }
+
+    /// The stage starts waiting for `what`.
+    pub fn waiting(&self, what: &str) -> Result<(), RecoveryError> {
         if self.busy.replace(false) {
-            self.put(0)?;
+            self.put_idle(BEAT_WAITING, what)?;
+        }
+        Ok(())
+    }
+
+    /// The stage starts work the stall check does not time (`what`: the initialisation).
+    pub fn untimed(&self, what: &str) -> Result<(), RecoveryError> {
+        if self.busy.replace(false) {
+            self.put_idle(BEAT_UNTIMED, what)?;
         }
         Ok(())
     }
@@ -240,13 +282,31 @@ impl Beat {
         self.put(super::messages::monotonic_ns().max(1))
     }
 
-    /// How long the stage of the heartbeat at `path` has been busy, if it is.
-    pub fn busy_for(path: &Path) -> Option<std::time::Duration> {
+    /// What the heartbeat at `path` says; `None` when there is none (or it cannot be
+    /// read).
+    pub fn read(path: &Path) -> Option<BeatView> {
         let b = std::fs::read(path).ok()?;
         let since = u64::from_le_bytes(b.get(..8)?.try_into().ok()?);
-        (since > 0).then(|| {
-            std::time::Duration::from_nanos(super::messages::monotonic_ns().saturating_sub(since))
+        if since > 0 {
+            return Some(BeatView::Busy(std::time::Duration::from_nanos(
+                super::messages::monotonic_ns().saturating_sub(since),
+            )));
+        }
+        let kind = *b.get(8)?;
+        let len = u16::from_le_bytes(b.get(9..11)?.try_into().ok()?) as usize;
+        let text = String::from_utf8_lossy(b.get(11..11 + len)?).into_owned();
+        Some(match kind {
+            BEAT_UNTIMED => BeatView::Untimed(text),
+            _ => BeatView::Waiting(text),
         })
+    }
+
+    /// How long the stage of the heartbeat at `path` has been busy, if it is.
+    pub fn busy_for(path: &Path) -> Option<std::time::Duration> {
+        match Self::read(path)? {
+            BeatView::Busy(d) => Some(d),
+            _ => None,
+        }
     }
 }
 
@@ -1069,6 +1129,10 @@ mod tests {
         let path = beat_path(&dir, "sink");
         let b = Beat::create(&path).unwrap();
         assert_eq!(Beat::busy_for(&path), None);
+        assert_eq!(
+            Beat::read(&path),
+            Some(BeatView::Untimed("starting".into()))
+        );
         b.busy().unwrap();
         std::thread::sleep(std::time::Duration::from_millis(20));
         let d = Beat::busy_for(&path).unwrap();
@@ -1076,9 +1140,24 @@ mod tests {
         // Busy again while busy keeps the start.
         b.busy().unwrap();
         assert!(Beat::busy_for(&path).unwrap() >= d);
-        b.idle().unwrap();
+        b.waiting("the state of frame 52").unwrap();
         assert_eq!(Beat::busy_for(&path), None);
+        assert_eq!(
+            Beat::read(&path),
+            Some(BeatView::Waiting("the state of frame 52".into()))
+        );
+        b.busy().unwrap();
+        b.untimed("the initialisation").unwrap();
+        assert_eq!(
+            Beat::read(&path),
+            Some(BeatView::Untimed("the initialisation".into()))
+        );
+        // A long description is cut at a character boundary.
+        b.busy().unwrap();
+        b.waiting(&"é".repeat(150)).unwrap();
+        assert_eq!(Beat::read(&path), Some(BeatView::Waiting("é".repeat(100))));
         assert_eq!(Beat::busy_for(&dir.join("missing.beat")), None);
+        assert_eq!(Beat::read(&dir.join("missing.beat")), None);
         std::fs::remove_dir_all(dir).unwrap();
     }
 

@@ -166,6 +166,74 @@ struct Supervisor<'a> {
     live: Progress,
     t_start: Instant,
     ready_timeout: Duration,
+    /// Since when every stage has waited with no frame written ([`Supervisor::quiet`]).
+    quiet: Quiet,
+}
+
+/// The run-wide watch for a run whose stages all wait with nothing moving (a message
+/// lost): since when, at which frame, and whether the stages were asked to send their
+/// last messages again meanwhile.
+#[derive(Debug)]
+struct Quiet {
+    /// When the quiet began (the last frame written, or the last work before a nudge).
+    began: Instant,
+    /// When a stage was last at work, or the stages were last asked to send again.
+    since: Instant,
+    frames: u64,
+    nudged: bool,
+}
+
+/// What [`Quiet::judge`] found.
+#[derive(Debug, PartialEq)]
+enum Verdict {
+    /// Something moves, or not for long enough yet.
+    Fine,
+    /// Quiet past the limit: ask every stage to send its last messages again.
+    Nudge { seconds: f64 },
+    /// Quiet past the limit again after the stages were asked: the run cannot go on.
+    Stop { seconds: f64 },
+}
+
+impl Quiet {
+    fn new(now: Instant) -> Self {
+        Self {
+            began: now,
+            since: now,
+            frames: 0,
+            nudged: false,
+        }
+    }
+
+    /// One look at the run at `now`: `all_waiting` when every stage waits (else
+    /// something is at work), `frames` written so far, `limit` the quiet allowed.
+    fn judge(&mut self, all_waiting: bool, frames: u64, limit: Duration, now: Instant) -> Verdict {
+        if frames != self.frames {
+            *self = Self {
+                frames,
+                ..Self::new(now)
+            };
+            return Verdict::Fine;
+        }
+        // A stage at work (those asked to send again are, for a moment) restarts the
+        // clock; a nudge stays counted, and the quiet is timed from before it.
+        if !all_waiting {
+            self.since = now;
+            if !self.nudged {
+                self.began = now;
+            }
+            return Verdict::Fine;
+        }
+        if now.duration_since(self.since) <= limit {
+            return Verdict::Fine;
+        }
+        let seconds = now.duration_since(self.began).as_secs_f64();
+        if self.nudged {
+            return Verdict::Stop { seconds };
+        }
+        self.nudged = true;
+        self.since = now;
+        Verdict::Nudge { seconds }
+    }
 }
 
 impl<'a> Supervisor<'a> {
@@ -191,7 +259,52 @@ impl<'a> Supervisor<'a> {
             live: Progress::default(),
             t_start: Instant::now(),
             ready_timeout: set.opts.ready_timeout.unwrap_or(DEFAULT_READY_TIMEOUT),
+            quiet: Quiet::new(Instant::now()),
             set,
+        }
+    }
+
+    /// The run-wide stall check: when every stage has waited (none busy, none starting,
+    /// none stopped; each with a heartbeat) for the longest `stall_ms` of the graph with
+    /// no frame written, a message the run needs is gone. The first time the run's
+    /// recovery event is raised, so that every stage sends its last messages again (as
+    /// after a restart: receivers drop what they had); the second time, with still no
+    /// frame written, the run fails with what each stage waits for. Any frame written,
+    /// or any stage at work, starts the watch again.
+    fn quiet(&mut self) -> Result<(), LaunchError> {
+        let limit = self
+            .set
+            .graph
+            .stages
+            .iter()
+            .map(|s| s.restart.stall_ms)
+            .max()
+            .unwrap_or(0);
+        let waiting = match (self.progress, self.set.run_dir.as_deref()) {
+            (Some(_), Some(dir)) if limit > 0 => all_waiting(&self.running, dir),
+            _ => None,
+        };
+        let frames = self.live.frames;
+        let limit = Duration::from_millis(limit);
+        match self
+            .quiet
+            .judge(waiting.is_some(), frames, limit, Instant::now())
+        {
+            Verdict::Fine => Ok(()),
+            Verdict::Nudge { seconds } => {
+                eprintln!(
+                    "facetrack run: warning: no frame written after frame {frames} for \
+                     {seconds:.1} s while every stage waits ({}); asking every stage to send \
+                     its last messages again",
+                    waiting.unwrap_or_default()
+                );
+                Ok(self.set.node.request_recovery()?)
+            }
+            Verdict::Stop { seconds } => Err(LaunchError::NoProgress {
+                frames,
+                seconds,
+                waiting: waiting.unwrap_or_default(),
+            }),
         }
     }
 
@@ -438,6 +551,11 @@ impl<'a> Supervisor<'a> {
             if failed.is_empty() && quiet && !ending {
                 let run_dir = self.set.run_dir.as_deref();
                 failed.extend(kill_stalled(&mut self.running, self.set.graph, run_dir));
+                if failed.is_empty() {
+                    if let Err(e) = self.quiet() {
+                        self.state.failure = Some(e);
+                    }
+                }
             }
             for (i, st) in failed {
                 if !(self.state.failure.is_none() && interrupted.is_none()) {
@@ -609,6 +727,24 @@ fn reap(running: &mut [Option<Running>]) -> (Vec<(usize, String)>, bool) {
         }
     }
     (failed, all_done)
+}
+
+/// When every stage runs and waits (its heartbeat in `run_dir` says so; none busy,
+/// starting or stopped, none without a heartbeat): what each waits for, as `stage:
+/// what; ...`.
+fn all_waiting(running: &[Option<Running>], run_dir: &Path) -> Option<String> {
+    let mut waits = Vec::new();
+    for r in running {
+        let r = r.as_ref().filter(|r| r.status.is_none())?;
+        if is_stopped(r.child.id()) {
+            return None;
+        }
+        match recovery::Beat::read(&recovery::beat_path(run_dir, &r.name))? {
+            recovery::BeatView::Waiting(what) => waits.push(format!("{}: {what}", r.name)),
+            recovery::BeatView::Busy(_) | recovery::BeatView::Untimed(_) => return None,
+        }
+    }
+    (!waits.is_empty()).then(|| waits.join("; "))
 }
 
 /// Kills the first running stage found stalled past its `stall_ms` ([`stalled`]) and
@@ -948,6 +1084,106 @@ mod tests {
         );
         let _ = r.child.kill();
         let _ = r.child.wait();
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_run_quiet_past_the_limit_is_nudged_once_then_stopped() {
+        let t0 = Instant::now();
+        let at = |ms: u64| t0 + Duration::from_millis(ms);
+        let limit = Duration::from_millis(1000);
+        let mut q = Quiet::new(t0);
+        // Frames written, or a stage at work: fine, and the quiet starts again.
+        assert_eq!(q.judge(true, 5, limit, at(0)), Verdict::Fine);
+        assert_eq!(q.judge(false, 5, limit, at(900)), Verdict::Fine);
+        assert_eq!(q.judge(true, 5, limit, at(1000)), Verdict::Fine);
+        assert_eq!(q.judge(true, 5, limit, at(1900)), Verdict::Fine);
+        // Past the limit from the last sign of work (900 ms): the stages are asked to
+        // send again.
+        assert_eq!(
+            q.judge(true, 5, limit, at(2100)),
+            Verdict::Nudge { seconds: 1.2 }
+        );
+        // Quiet again for the limit after that: the run stops, timed from the start.
+        assert_eq!(q.judge(true, 5, limit, at(2900)), Verdict::Fine);
+        assert_eq!(
+            q.judge(true, 5, limit, at(3200)),
+            Verdict::Stop { seconds: 2.3 }
+        );
+        // A nudge that helped (a frame written) is forgotten: the next quiet is nudged.
+        let mut q = Quiet::new(t0);
+        assert_eq!(q.judge(true, 5, limit, at(0)), Verdict::Fine);
+        assert!(matches!(
+            q.judge(true, 5, limit, at(1100)),
+            Verdict::Nudge { .. }
+        ));
+        // Work alone after the nudge does not forget it: no frame came.
+        assert_eq!(q.judge(false, 5, limit, at(1500)), Verdict::Fine);
+        assert_eq!(q.judge(true, 5, limit, at(1600)), Verdict::Fine);
+        // Timed from the start of the quiet, before the nudge.
+        assert_eq!(
+            q.judge(true, 5, limit, at(2700)),
+            Verdict::Stop { seconds: 2.7 }
+        );
+        let mut q = Quiet::new(t0);
+        assert_eq!(q.judge(true, 5, limit, at(0)), Verdict::Fine);
+        assert!(matches!(
+            q.judge(true, 5, limit, at(1100)),
+            Verdict::Nudge { .. }
+        ));
+        assert_eq!(q.judge(true, 6, limit, at(1200)), Verdict::Fine);
+        assert!(matches!(
+            q.judge(true, 6, limit, at(2300)),
+            Verdict::Nudge { .. }
+        ));
+    }
+
+    #[test]
+    fn a_run_is_all_waiting_only_when_every_heartbeat_says_so() {
+        let dir = std::env::temp_dir().join(format!("ft-quiet-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let spawn = || {
+            Command::new("sleep")
+                .arg("5")
+                .stdin(Stdio::null())
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .unwrap()
+        };
+        let (mut running, _) = one_stage("capture", spawn());
+        running.extend(one_stage("sink", spawn()).0);
+        let capture = recovery::Beat::create(&recovery::beat_path(&dir, "capture")).unwrap();
+        // The sink has no heartbeat yet: not judged.
+        assert_eq!(all_waiting(&running, &dir), None);
+        let sink = recovery::Beat::create(&recovery::beat_path(&dir, "sink")).unwrap();
+        // Both starting (untimed work): not waiting.
+        assert_eq!(all_waiting(&running, &dir), None);
+        capture.busy().unwrap();
+        capture.waiting("a final state on `done`").unwrap();
+        sink.busy().unwrap();
+        assert_eq!(all_waiting(&running, &dir), None);
+        sink.waiting("its next message").unwrap();
+        assert_eq!(
+            all_waiting(&running, &dir).as_deref(),
+            Some("capture: a final state on `done`; sink: its next message")
+        );
+        // A stopped stage is the stall check's, not this one's.
+        let pid = running[1].as_ref().unwrap().child.id();
+        // SAFETY: kill(2) on our own child's pid; no memory is involved.
+        assert_eq!(unsafe { libc::kill(pid as i32, libc::SIGSTOP) }, 0);
+        let t = Instant::now();
+        while !is_stopped(pid) {
+            assert!(t.elapsed() < Duration::from_secs(5), "never seen stopped");
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        assert_eq!(all_waiting(&running, &dir), None);
+        for r in running.iter_mut().flatten() {
+            let _ = r.child.kill();
+            r.status = r.child.wait().ok();
+        }
+        // Ended processes: not a run that waits.
+        assert_eq!(all_waiting(&running, &dir), None);
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -119,7 +119,7 @@ impl Ctx<'_> {
     /// meanwhile.
     pub(in crate::pipeline) fn park(&self, waiter: &Waiter) -> Result<Wake, ProcessError> {
         if let Some(b) = &self.beat {
-            b.idle()?;
+            b.waiting("its next message")?;
         }
         let wake = waiter.wait_until(None);
         if let Some(b) = &self.beat {
@@ -329,7 +329,7 @@ impl Ctx<'_> {
         frame0: &crate::pipeline::ipc::Frame,
     ) -> Result<Frame0Person, ProcessError> {
         if let Some(b) = &self.beat {
-            b.idle()?;
+            b.untimed("the initialisation on frame 0")?;
         }
         let person = self.initialise(frame0);
         if let Some(b) = &self.beat {
