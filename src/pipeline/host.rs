@@ -58,8 +58,80 @@ enum Sub {
 struct Link {
     port: &'static str,
     name: String,
-    /// The last frame handled from this link (what peers send again is dropped).
-    last: Option<u64>,
+    /// The frames handled from this link (what peers send again is dropped).
+    seen: Seen,
+}
+
+/// The frame numbers handled from one link, so that a message a peer sends again after a
+/// restart is dropped, and only such a one. Every frame up to `floor` was handled (or
+/// came before this process's first, in a process that started with the run); those
+/// above it that were handled out of order are in `above`.
+///
+/// Messages of a link come in frame order, except after a restart: a process started
+/// again without a checkpoint (the sink) can get frame 51 as it is sent, then the
+/// rejoining peers' copies of 45..51, among them 50, which went to the process it
+/// replaces and was never handled. Taken as "older than the newest, so seen", frame 50
+/// was dropped and the run waited for it for ever.
+#[derive(Debug, Clone, Default, PartialEq)]
+struct Seen {
+    floor: Option<u64>,
+    above: std::collections::BTreeSet<u64>,
+    /// The process started with the run: its messages come in order from its first.
+    fresh: bool,
+}
+
+impl Seen {
+    /// Frames handled out of order kept at most: older ones count as handled (a frame
+    /// that far behind is one sent again; the run holds a few frames in flight).
+    const KEPT: usize = 256;
+
+    /// From the checkpoint of the process before (`floor`, `None` without one); `fresh`:
+    /// this process started with the run.
+    fn new(floor: Option<u64>, fresh: bool) -> Self {
+        Self {
+            floor,
+            above: Default::default(),
+            fresh,
+        }
+    }
+
+    /// Whether frame `seq` was handled.
+    fn has(&self, seq: u64) -> bool {
+        self.floor.is_some_and(|f| seq <= f) || self.above.contains(&seq)
+    }
+
+    /// Frame `seq` is handled.
+    fn add(&mut self, seq: u64) {
+        // A process that started with the run: its first message sets the floor.
+        if self.floor.is_none() && self.fresh {
+            self.floor = Some(seq);
+            return;
+        }
+        if self.has(seq) {
+            return;
+        }
+        self.above.insert(seq);
+        while let Some(next) = self.floor.map(|f| f + 1) {
+            if !self.above.remove(&next) {
+                break;
+            }
+            self.floor = Some(next);
+        }
+        while self.above.len() > Self::KEPT {
+            let oldest = self.above.pop_first().expect("not empty");
+            self.floor = Some(self.floor.map_or(oldest, |f| f.max(oldest)));
+        }
+    }
+
+    /// What the checkpoint keeps: every frame up to it was handled.
+    fn floor(&self) -> Option<u64> {
+        self.floor
+    }
+
+    /// The newest frame handled.
+    fn newest(&self) -> Option<u64> {
+        self.floor.max(self.above.last().copied())
+    }
 }
 
 /// One output of a hosted process.
@@ -154,7 +226,7 @@ pub(super) fn serve_ipc(
             links.push(Link {
                 port: p.name,
                 name,
-                last: None,
+                seen: Seen::new(None, ctx.restart == 0),
             });
         }
     }
@@ -203,7 +275,7 @@ pub(super) fn serve_ipc(
                 })?;
                 stage.restore(own)?;
                 for (l, v) in links.iter_mut().zip(last) {
-                    l.last = v;
+                    l.seen = Seen::new(v, false);
                 }
                 println!("restored the checkpoint of the process before");
             }
@@ -255,7 +327,7 @@ pub(super) fn serve_ipc(
             // The state after this message, for a process that takes over; then what it
             // made the stage send.
             if let Some(c) = ckpt.as_mut() {
-                let last: Vec<Option<u64>> = links.iter().map(|l| l.last).collect();
+                let last: Vec<Option<u64>> = links.iter().map(|l| l.seen.floor()).collect();
                 c.write(written, &encode_checkpoint(&last, &stage.snapshot()))?;
             }
             outs.flush()?;
@@ -283,7 +355,7 @@ pub(super) fn serve_ipc(
     stage.finish()?;
     let frames = links
         .iter()
-        .filter_map(|l| l.last)
+        .filter_map(|l| l.seen.newest())
         .max()
         .map_or(0, |s| s + 1);
     rec.set_frames(stage.frames_done().unwrap_or(frames));
@@ -347,7 +419,7 @@ fn take_one(
     }
     let seq = msg.seq();
     // Sent again by a peer that rejoined, and handled already: dropped.
-    if !(dedupe && l.last.is_some_and(|s| seq <= s)) {
+    if !(dedupe && l.seen.has(seq)) {
         let start = monotonic_ns();
         stage.on_message(
             Inbound {
@@ -367,7 +439,7 @@ fn take_one(
             monotonic_ns(),
         );
     }
-    l.last = Some(l.last.map_or(seq, |s| s.max(seq)));
+    l.seen.add(seq);
     Ok(Some(seq))
 }
 
@@ -501,4 +573,77 @@ pub(super) fn thread_body(
         }
         Ok(st)
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Seen;
+
+    #[test]
+    fn a_restarted_sink_handles_the_older_frame_that_comes_after_a_newer_one() {
+        // Started again without a checkpoint: frame 51 comes as it is sent, then the
+        // rejoining reference-update's copies of 45..51. Only 51 was handled; 50 went to
+        // the dead process and must be handled now.
+        let mut s = Seen::new(None, false);
+        assert!(!s.has(51));
+        s.add(51);
+        let handled: Vec<u64> = (45..=51)
+            .filter(|&seq| {
+                let new = !s.has(seq);
+                s.add(seq);
+                new
+            })
+            .collect();
+        assert_eq!(handled, vec![45, 46, 47, 48, 49, 50]);
+        assert_eq!(s.newest(), Some(51));
+        // The copies again (a second recovery): all handled already.
+        assert!((45..=51).all(|seq| s.has(seq)));
+    }
+
+    #[test]
+    fn frames_up_to_the_checkpoint_are_handled_and_the_floor_follows_the_gaps_filled() {
+        let mut s = Seen::new(Some(49), false);
+        assert!(s.has(0) && s.has(49) && !s.has(50));
+        s.add(51);
+        assert_eq!(s.floor(), Some(49), "50 is still missing");
+        assert!(!s.has(50) && s.has(51));
+        s.add(50);
+        assert_eq!(s.floor(), Some(51));
+        assert!(s.above.is_empty());
+        assert_eq!(s.newest(), Some(51));
+    }
+
+    #[test]
+    fn a_process_started_with_the_run_takes_its_first_frame_as_the_floor() {
+        let mut s = Seen::new(None, true);
+        assert_eq!(s.newest(), None);
+        s.add(0);
+        s.add(1);
+        assert!(s.has(0) && s.has(1) && !s.has(2));
+        assert_eq!(s.floor(), Some(1));
+        // A peer restarted and sends 0 and 1 again: dropped.
+        assert!(s.has(0));
+    }
+
+    #[test]
+    fn frames_handled_out_of_order_are_kept_up_to_a_bound() {
+        // Every other frame, so that no gap is ever filled.
+        let mut s = Seen::new(None, false);
+        let n = Seen::KEPT as u64 + 10;
+        for k in 1..=n {
+            s.add(2 * k);
+        }
+        assert_eq!(s.above.len(), Seen::KEPT);
+        assert_eq!(s.floor(), Some(20));
+        // Frame 19 never came; that far behind it counts as handled. 21 does not.
+        assert!(s.has(19) && !s.has(21) && s.has(22));
+        assert_eq!(s.newest(), Some(2 * n));
+        // Gaps filled in order catch the floor up.
+        let mut s = Seen::new(None, false);
+        for seq in 1..=n {
+            s.add(seq);
+        }
+        assert!(s.above.is_empty());
+        assert_eq!(s.floor(), Some(n));
+    }
 }
