@@ -123,7 +123,10 @@ impl Seen {
         }
     }
 
-    /// What the checkpoint keeps: every frame up to it was handled.
+    /// What the checkpoint keeps: every frame up to it was handled. Frames handled out
+    /// of order above it are not kept, so a process taking over inside such a gap (a
+    /// restart during a restart's catch-up) may be handed one of them again: a repeat
+    /// rather than a loss.
     fn floor(&self) -> Option<u64> {
         self.floor
     }
