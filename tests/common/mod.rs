@@ -118,15 +118,18 @@ pub fn wait_for(
         }
         std::thread::sleep(Duration::from_millis(20));
     }
+    // The processes under it are found first (once it is gone they have another parent),
+    // and it is killed first (a launcher would start a killed stage again).
     let pid = child.id() as i32;
+    let under = descendants(pid);
     let mut alive = vec![format!("{pid} {}", cmdline(pid))];
-    for p in descendants(pid) {
-        alive.push(format!("{p} {}", cmdline(p)));
+    alive.extend(under.iter().map(|p| format!("{p} {}", cmdline(*p))));
+    let _ = child.kill();
+    let _ = child.wait();
+    for p in under {
         // SAFETY: kill(2) on a pid just read; no memory is involved.
         unsafe { libc::kill(p, libc::SIGKILL) };
     }
-    let _ = child.kill();
-    let _ = child.wait();
     let text = output.join().unwrap_or_default();
     panic!(
         "{what} did not end within {} s; killed:\n{}\nits output:\n{text}",
