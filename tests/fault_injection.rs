@@ -329,15 +329,5 @@ fn a_run_that_hangs_is_killed_with_its_processes_and_fails_the_test() {
     assert_eq!(sleeps, 2, "{message}");
     assert!(message.contains("its output:\nstarted\n"), "{message}");
     // Nothing is left: no process has the shell as its parent any more.
-    let orphans = std::fs::read_dir("/proc")
-        .unwrap()
-        .flatten()
-        .filter_map(|e| std::fs::read_to_string(e.path().join("stat")).ok())
-        .filter(|stat| {
-            stat.rfind(')')
-                .and_then(|i| stat[i + 1..].split_whitespace().nth(1))
-                .is_some_and(|ppid| ppid == pid.to_string())
-        })
-        .count();
-    assert_eq!(orphans, 0);
+    assert_eq!(common::descendants(pid), Vec::<i32>::new());
 }

@@ -72,7 +72,7 @@ struct Link {
 /// rejoining peers' copies of 45..51, among them 50, which went to the process it
 /// replaces and was never handled. Taken as "older than the newest, so seen", frame 50
 /// was dropped and the run waited for it for ever.
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug)]
 struct Seen {
     floor: Option<u64>,
     above: std::collections::BTreeSet<u64>,

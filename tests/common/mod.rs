@@ -44,7 +44,7 @@ pub fn track_cmd(video: &Path, init: &Path, out: &Path) -> Command {
 pub const DEADLINE: Duration = Duration::from_secs(300);
 
 /// The pids of the processes descended from `pid` (from /proc: their parent pids).
-fn descendants(pid: i32) -> Vec<i32> {
+pub fn descendants(pid: i32) -> Vec<i32> {
     let mut parents: Vec<(i32, i32)> = Vec::new();
     for e in std::fs::read_dir("/proc").into_iter().flatten().flatten() {
         let Ok(p) = e.file_name().to_string_lossy().parse::<i32>() else {
@@ -93,21 +93,21 @@ fn cmdline(pid: i32) -> String {
 /// Waits until `child` exits, at most [`DEADLINE`]. Past it, SIGKILLs `child` and every
 /// process under it (a launcher's stages), then panics naming `what`, the processes
 /// that were still there and `output` (joined once they are gone: the text they wrote).
-pub fn wait_within(
+pub fn wait_within<T: std::fmt::Display + Default>(
     child: &mut std::process::Child,
     what: &str,
-    output: std::thread::JoinHandle<String>,
-) -> (std::process::ExitStatus, String) {
+    output: std::thread::JoinHandle<T>,
+) -> (std::process::ExitStatus, T) {
     wait_for(child, what, output, DEADLINE)
 }
 
 /// [`wait_within`] with the deadline `limit`.
-pub fn wait_for(
+pub fn wait_for<T: std::fmt::Display + Default>(
     child: &mut std::process::Child,
     what: &str,
-    output: std::thread::JoinHandle<String>,
+    output: std::thread::JoinHandle<T>,
     limit: Duration,
-) -> (std::process::ExitStatus, String) {
+) -> (std::process::ExitStatus, T) {
     let t = Instant::now();
     loop {
         if let Some(status) = child.try_wait().unwrap() {
@@ -138,9 +138,22 @@ pub fn wait_for(
     );
 }
 
+/// A command's two output streams, shown one after the other.
+#[derive(Default)]
+struct Streams {
+    stdout: String,
+    stderr: String,
+}
+
+impl std::fmt::Display for Streams {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}{}", self.stdout, self.stderr)
+    }
+}
+
 /// Runs `cmd` with stdout and stderr collected, within [`wait_within`]'s deadline;
-/// returns its status and stdout followed by stderr.
-fn output_within(cmd: &mut Command) -> (std::process::ExitStatus, String, String) {
+/// returns its status and its two streams.
+fn output_within(cmd: &mut Command) -> (std::process::ExitStatus, Streams) {
     use std::io::Read;
     use std::process::Stdio;
     let mut child = cmd
@@ -148,39 +161,34 @@ fn output_within(cmd: &mut Command) -> (std::process::ExitStatus, String, String
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let mut out = child.stdout.take().unwrap();
-    let mut err = child.stderr.take().unwrap();
-    let out = std::thread::spawn(move || {
-        let mut s = Vec::new();
-        let _ = out.read_to_end(&mut s);
-        String::from_utf8_lossy(&s).into_owned()
+    let read_all = |mut r: Box<dyn Read + Send>| {
+        std::thread::spawn(move || {
+            let mut s = Vec::new();
+            let _ = r.read_to_end(&mut s);
+            String::from_utf8_lossy(&s).into_owned()
+        })
+    };
+    let out = read_all(Box::new(child.stdout.take().unwrap()));
+    let err = read_all(Box::new(child.stderr.take().unwrap()));
+    let both = std::thread::spawn(move || Streams {
+        stdout: out.join().unwrap_or_default(),
+        stderr: err.join().unwrap_or_default(),
     });
-    let err = std::thread::spawn(move || {
-        let mut s = Vec::new();
-        let _ = err.read_to_end(&mut s);
-        String::from_utf8_lossy(&s).into_owned()
-    });
-    let both = std::thread::spawn(move || {
-        let o = out.join().unwrap_or_default();
-        let e = err.join().unwrap_or_default();
-        format!("{o}\u{0}{e}")
-    });
-    let (status, text) = wait_within(&mut child, &format!("{cmd:?}"), both);
-    let (o, e) = text.split_once('\u{0}').unwrap_or((&text, ""));
-    (status, o.to_string(), e.to_string())
+    wait_within(&mut child, &format!("{cmd:?}"), both)
 }
 
 /// Runs `cmd`, asserts success, returns stdout followed by stderr.
 pub fn run_ok(cmd: &mut Command) -> String {
-    let (status, stdout, stderr) = output_within(cmd);
-    let text = stdout + &stderr;
+    let (status, out) = output_within(cmd);
+    let text = out.to_string();
     assert!(status.success(), "{cmd:?} failed:\n{text}");
     text
 }
 
 /// Runs `cmd`, asserts failure without a panic, returns stderr.
 pub fn run_err(cmd: &mut Command) -> String {
-    let (status, _, text) = output_within(cmd);
+    let (status, out) = output_within(cmd);
+    let text = out.stderr;
     assert!(!status.success(), "{cmd:?} should fail");
     assert!(!text.contains("panicked"), "{cmd:?} panicked:\n{text}");
     text
@@ -189,11 +197,11 @@ pub fn run_err(cmd: &mut Command) -> String {
 /// Runs `cmd` with stdout and stderr collected, within the deadline: `cmd.output()`
 /// for commands that start a run.
 pub fn output_of(cmd: &mut Command) -> std::process::Output {
-    let (status, stdout, stderr) = output_within(cmd);
+    let (status, out) = output_within(cmd);
     std::process::Output {
         status,
-        stdout: stdout.into_bytes(),
-        stderr: stderr.into_bytes(),
+        stdout: out.stdout.into_bytes(),
+        stderr: out.stderr.into_bytes(),
     }
 }
 
