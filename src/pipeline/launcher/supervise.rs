@@ -1186,4 +1186,21 @@ mod tests {
         assert_eq!(all_waiting(&running, &dir), None);
         let _ = std::fs::remove_dir_all(&dir);
     }
+
+    #[test]
+    fn a_run_stopped_for_no_progress_says_where_it_stood_and_what_each_stage_waited_for() {
+        let e = LaunchError::NoProgress {
+            frames: 50,
+            seconds: 20.4,
+            waiting: "capture: a final state on `done`; sink: its next message".into(),
+        }
+        .to_string();
+        assert_eq!(
+            e,
+            "the run stopped: no frame written after frame 50 for 20.4 s while every stage \
+             waited, and again after each was asked to send its last messages again; \
+             waiting: capture: a final state on `done`; sink: its next message. This is a \
+             bug: report it with the output above"
+        );
+    }
 }
