@@ -10,10 +10,11 @@ use facetrack::io::samples_dir;
 
 /// NME against MediaPipe that `track` with its defaults gave on single_face.mp4, percent:
 /// the landmark-fitted initialisation and the drift correction (checks every 5 frames,
-/// delay 3, output offset, learned shape; docs/correction.md). Without the correction
+/// delay 3, output offset, learned shape; docs/correction.md; 4.56–4.64 over seven
+/// training seeds). Without the correction
 /// ([`MEASURED_UNCORRECTED_NME_PCT`]) 5.93; with the shape held
 /// ([`MEASURED_HELD_SHAPE_NME_PCT`]) 4.73; with the eye-based b0 of the paper 8.76.
-pub const MEASURED_NME_PCT: f64 = 4.57;
+pub const MEASURED_NME_PCT: f64 = 4.60;
 /// The bound asserted: today's number with a margin for decoder and libm differences
 /// (the target is 4.5 %).
 pub const NME_BOUND_PCT: f64 = 4.9;

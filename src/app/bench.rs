@@ -240,6 +240,30 @@ pub fn run(model_path: Option<&std::path::Path>, runs: usize) -> Result<BenchRep
         us,
         None,
     ));
+    // A drift-correction check (`correct::observe`): the prediction above and the fits
+    // to its points, from a tracked state a little off the face's (1° pitch, 1 % depth),
+    // with the person's shape held and with its shape units fitted too (a track that
+    // learns its shape).
+    let subject = crate::track::correct::Subject::of(&tracker);
+    let mut start = states[0];
+    start[0] += 1f64.to_radians();
+    start[5] *= 1.01;
+    for (learn, what) in [(false, "the shape held"), (true, "the shape learned")] {
+        let mut failed = None;
+        let us = time(runs * 10, || {
+            if let Err(e) = crate::track::correct::observe(&sp, &subject, &f0, 0, &start, learn) {
+                failed = Some(e);
+            }
+        });
+        if let Some(e) = failed {
+            return Err(AppError::Other(e.to_string()));
+        }
+        lines.push(line(
+            &format!("a drift-correction check: the 68 landmarks and the fits, {what}"),
+            us,
+            None,
+        ));
+    }
     Ok(BenchReport {
         lines,
         frame_size: [f0.width(), f0.height()],

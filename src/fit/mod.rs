@@ -1,8 +1,8 @@
 //! Fitting Candide-3 to 68 iBUG landmarks: pose, shape units and (optionally) animation.
 //!
 //! [`fit_landmarks`] minimises the 2D reprojection error of the Candide vertices listed in
-//! [`CORRESPONDENCES`] against their iBUG points with Levenberg–Marquardt (central
-//! difference Jacobian), over the pose (6), the 14 shape units and, if asked, the 9
+//! [`CORRESPONDENCES`] against their iBUG points with Levenberg–Marquardt (the Jacobian
+//! in closed form), over the pose (6), the 14 shape units and, if asked, the 9
 //! animation parameters. Shape and animation carry a ridge prior (extra residuals
 //! `prior · value`, in pixels), so that parameters the landmarks do not pin down stay near 0
 //! and the others stay plausible (|σ| ≲ 1). The start is a similarity estimate: roll from
@@ -11,7 +11,7 @@
 
 pub mod auto;
 
-use nalgebra::{DMatrix, DVector, Vector2, Vector3};
+use nalgebra::{DMatrix, DVector, Matrix3, Vector2, Vector3};
 use thiserror::Error;
 
 use crate::io::pts::N_PTS;
@@ -192,8 +192,7 @@ impl<'a> Problem<'a> {
 }
 
 /// The model restricted to the vertices of [`CORRESPONDENCES`]: what a fit projects at
-/// each of its many evaluations (the finite-difference Jacobian evaluates the residuals
-/// twice per parameter). Each vertex goes through the same operations, in the same order,
+/// each of its evaluations. Each vertex goes through the same operations, in the same order,
 /// as in [`FaceModel::shape`], [`FaceModel::animate`] and [`FaceModel::project`], so the
 /// errors are bit for bit those of projecting all the model's vertices.
 struct PairVertices {
@@ -257,6 +256,20 @@ impl PairVertices {
     /// The slots' projections for the shape units `sigma` (ignored when the shape is
     /// held) and the state `b`; NaN behind the camera.
     fn project(&self, sigma: &[f64], b: &State, camera: &Camera) -> Vec<[f64; 2]> {
+        let g = self.shaped(sigma, b);
+        let r = rotation(b[0], b[1], b[2]);
+        let t = Vector3::new(b[3], b[4], 0.0);
+        g.iter()
+            .map(|p| {
+                let q = r * *p + t;
+                camera.project(&q, b[5]).unwrap_or([f64::NAN, f64::NAN])
+            })
+            .collect()
+    }
+
+    /// The slots' vertices in the model's frame (before the pose) for the shape units
+    /// `sigma` (ignored when the shape is held) and the animation of `b`.
+    fn shaped(&self, sigma: &[f64], b: &State) -> Vec<Vector3<f64>> {
         let mut g = self.base.clone();
         for (s, basis) in sigma.iter().zip(&self.shape) {
             if *s != 0.0 {
@@ -272,14 +285,7 @@ impl PairVertices {
                 }
             }
         }
-        let r = rotation(b[0], b[1], b[2]);
-        let t = Vector3::new(b[3], b[4], 0.0);
-        g.iter()
-            .map(|p| {
-                let q = r * *p + t;
-                camera.project(&q, b[5]).unwrap_or([f64::NAN, f64::NAN])
-            })
-            .collect()
+        g
     }
 }
 
@@ -337,6 +343,95 @@ impl Problem<'_> {
         DVector::from_vec(r)
     }
 
+    /// The derivatives of [`Problem::residuals`] by the first `n_free` parameters of
+    /// `p`, in closed form: each pair's projection `u = cx + f·q.x / d`,
+    /// `v = cy − f·q.y / d` (`d = tz − q.z`) of `q = R(rx, ry, rz)·g + (tx, ty, 0)`,
+    /// where `g` is linear in the shape units and the animation parameters. A vertex
+    /// behind the camera gives NaN, as its residual does.
+    fn jacobian(&self, p: &[f64], n_free: usize, pose_only: bool) -> DMatrix<f64> {
+        let (b, sigma) = self.unpack(p);
+        let g = self.pairs.shaped(&sigma, &b);
+        let (sx, cx) = b[0].sin_cos();
+        let (sy, cy) = b[1].sin_cos();
+        let (sz, cz) = b[2].sin_cos();
+        let rxm = Matrix3::new(1.0, 0.0, 0.0, 0.0, cx, -sx, 0.0, sx, cx);
+        let rym = Matrix3::new(cy, 0.0, sy, 0.0, 1.0, 0.0, -sy, 0.0, cy);
+        let rzm = Matrix3::new(cz, -sz, 0.0, sz, cz, 0.0, 0.0, 0.0, 1.0);
+        let drx = Matrix3::new(0.0, 0.0, 0.0, 0.0, -sx, -cx, 0.0, cx, -sx);
+        let dry = Matrix3::new(-sy, 0.0, cy, 0.0, 0.0, 0.0, -cy, 0.0, -sy);
+        let drz = Matrix3::new(-sz, -cz, 0.0, cz, -sz, 0.0, 0.0, 0.0, 0.0);
+        let r = rzm * rym * rxm;
+        let dr = [rzm * rym * drx, rzm * dry * rxm, drz * rym * rxm];
+        let f = self.camera.focal;
+        let ns = self.n_shape();
+        // Per slot, the derivatives of (u, v) by the camera-frame point q.
+        let mut duv = Vec::with_capacity(g.len());
+        let mut slot_jac = DMatrix::zeros(2 * g.len(), n_free);
+        for (k, gk) in g.iter().enumerate() {
+            let q = r * gk + Vector3::new(b[3], b[4], 0.0);
+            let d = b[5] - q.z;
+            if d <= 1e-9 {
+                duv.push(None);
+                slot_jac.row_mut(2 * k).fill(f64::NAN);
+                slot_jac.row_mut(2 * k + 1).fill(f64::NAN);
+                continue;
+            }
+            let du = Vector3::new(f / d, 0.0, f * q.x / (d * d));
+            let dv = Vector3::new(0.0, -f / d, -f * q.y / (d * d));
+            let mut put = |j: usize, dq: Vector3<f64>| {
+                slot_jac[(2 * k, j)] = du.dot(&dq);
+                slot_jac[(2 * k + 1, j)] = dv.dot(&dq);
+            };
+            for (j, m) in dr.iter().enumerate() {
+                put(j, m * gk);
+            }
+            put(3, Vector3::x());
+            put(4, Vector3::y());
+            // tz moves the point away from the camera: as q.z moving toward it.
+            put(5, -Vector3::z());
+            for (i, basis) in self.pairs.shape.iter().take(ns).enumerate() {
+                if N_POSE + i < n_free {
+                    put(N_POSE + i, r * basis[k]);
+                }
+            }
+            duv.push(Some((du, dv)));
+        }
+        for (c, &a) in self.anim.iter().enumerate() {
+            let j = N_POSE + ns + c;
+            if j >= n_free {
+                break;
+            }
+            for (k, d) in &self.pairs.anim[a] {
+                if let Some((du, dv)) = duv[*k] {
+                    let dq = r * d;
+                    slot_jac[(2 * k, j)] += du.dot(&dq);
+                    slot_jac[(2 * k + 1, j)] += dv.dot(&dq);
+                }
+            }
+        }
+        let n_pairs = CORRESPONDENCES.len();
+        let n_prior = if pose_only { 0 } else { p.len() - N_POSE };
+        let mut jac = DMatrix::zeros(2 * n_pairs + n_prior, n_free);
+        for (k, (&(i, _), &s)) in CORRESPONDENCES.iter().zip(&self.pairs.slot).enumerate() {
+            let w = if i <= 16 { self.opts.jaw_weight } else { 1.0 } / self.px_per_pct;
+            for j in 0..n_free {
+                jac[(2 * k, j)] = w * slot_jac[(2 * s, j)];
+                jac[(2 * k + 1, j)] = w * slot_jac[(2 * s + 1, j)];
+            }
+        }
+        for i in 0..n_prior {
+            if N_POSE + i < n_free {
+                let prior = if i < ns {
+                    self.opts.shape_prior
+                } else {
+                    self.opts.anim_prior
+                };
+                jac[(2 * n_pairs + i, N_POSE + i)] = prior;
+            }
+        }
+        jac
+    }
+
     /// Levenberg–Marquardt over the first `n_free` parameters of `p`.
     fn solve(&self, p: &mut [f64], n_free: usize) {
         let pose_only = n_free == N_POSE;
@@ -352,18 +447,9 @@ impl Problem<'_> {
         let mut c = cost(p);
         for _ in 0..self.opts.max_iter {
             let r0 = self.residuals(p, pose_only);
-            let mut jac = DMatrix::zeros(r0.len(), n_free);
-            for j in 0..n_free {
-                let h = 1e-6 * p[j].abs().max(1.0);
-                let mut q = p.to_vec();
-                q[j] = p[j] + h;
-                let rp = self.residuals(&q, pose_only);
-                q[j] = p[j] - h;
-                let rm = self.residuals(&q, pose_only);
-                jac.set_column(j, &((rp - rm) / (2.0 * h)));
-            }
-            let a = jac.transpose() * &jac;
-            let g = jac.transpose() * &r0;
+            let jac = self.jacobian(p, n_free, pose_only);
+            let a = jac.tr_mul(&jac);
+            let g = jac.tr_mul(&r0);
             let mut improved = false;
             while mu < 1e12 {
                 let mut m = a.clone();
@@ -669,6 +755,68 @@ mod tests {
             assert_eq!(got_free[free.slot[k]], want_free[v], "pair {k}");
             // A held shape ignores the shape units given.
             assert_eq!(got_held[held.slot[k]], want_held[v], "pair {k}, held");
+        }
+    }
+
+    #[test]
+    fn the_jacobian_in_closed_form_is_the_residuals_derivative() {
+        let m = model();
+        let cam = Camera::for_image(640, 480);
+        let mut b = [0.0; N_STATE];
+        b[..N_POSE].copy_from_slice(&[0.21, -0.34, 0.11, 0.06, -0.04, 4.3]);
+        for (k, a) in b[N_POSE..].iter_mut().enumerate() {
+            *a = 0.3 * (k as f64 * 0.7 + 0.4).sin();
+        }
+        let sigma: Vec<f64> = (0..m.n_shape())
+            .map(|k| 0.25 * (k as f64 * 1.1).cos())
+            .collect();
+        // Landmarks off the model's projection, so that every residual is non-zero.
+        let mut pts = synthetic_points(&m, &b, &sigma, &cam);
+        for (i, p) in pts.iter_mut().enumerate() {
+            p[0] += 3.0 * (i as f64).sin();
+            p[1] -= 2.0 * (i as f64 * 0.5).cos();
+        }
+        let opts = FitOptions {
+            fit_animation: true,
+            ..FitOptions::default()
+        };
+        let anim: Vec<usize> = LANDMARK_ANIMATION.to_vec();
+        for held in [false, true] {
+            let prob = Problem::new(
+                (&m, &pts, &cam, &opts),
+                &b,
+                b,
+                held.then(|| m.shape(&sigma)),
+                anim.clone(),
+            );
+            let mut p: Vec<f64> = b[..N_POSE].to_vec();
+            if !held {
+                p.extend_from_slice(&sigma);
+            }
+            p.extend(anim.iter().map(|&a| b[N_POSE + a]));
+            for n_free in [N_POSE, p.len()] {
+                let pose_only = n_free == N_POSE;
+                let jac = prob.jacobian(&p, n_free, pose_only);
+                assert_eq!(jac.nrows(), prob.residuals(&p, pose_only).len());
+                assert_eq!(jac.ncols(), n_free);
+                for j in 0..n_free {
+                    let h = 1e-6 * p[j].abs().max(1.0);
+                    let (mut up, mut down) = (p.clone(), p.clone());
+                    up[j] += h;
+                    down[j] -= h;
+                    let numeric = (prob.residuals(&up, pose_only)
+                        - prob.residuals(&down, pose_only))
+                        / (2.0 * h);
+                    let scale = numeric.amax().max(1.0);
+                    for (row, want) in numeric.iter().enumerate() {
+                        let got = jac[(row, j)];
+                        assert!(
+                            (got - want).abs() <= 1e-6 * scale,
+                            "held {held}, {n_free} free: d r{row} / d p{j} = {got}, numerically {want}"
+                        );
+                    }
+                }
+            }
         }
     }
 

@@ -337,9 +337,9 @@ fn fit_options() -> FitOptions {
 }
 
 /// Levenberg–Marquardt iterations of a check's shape fit, from where its pose fit ended.
-/// Measured on the four public clips (docs/correction.md): 2, 3, 5 and 30 give the same
-/// NME within 0.04 points (single_face.mp4: 4.57, 4.57, 4.57 and 4.56 %); 30 cost about
-/// 0.5 ms per tracked frame more than holding the shape.
+/// Measured on the four public clips (docs/correction.md): 2, 5 and 30 give the same
+/// NME within 0.04 points (single_face.mp4: 4.60 % each, with the fits' Jacobian in
+/// closed form); more only costs time.
 const SHAPE_FIT_ITERATIONS: usize = 2;
 
 /// What a check needs of the person tracked: the model, the person's shape units and
