@@ -305,6 +305,12 @@ pub(crate) struct CorrectArgs {
     /// mean of those fits, unless the init file gave the shape).
     #[arg(long)]
     pub(crate) correct_hold_shape: bool,
+    /// Drift correction: write each frame N frames late, with the checks applied by then
+    /// (its tracked state plus their offset, its vertices with the shape learned by
+    /// then); N = the delay − 1 gives every frame the checks of the frames up to its
+    /// own. 0 (the default, and the pipeline's): each frame as it is tracked.
+    #[arg(long, default_value_t = 0)]
+    pub(crate) report_lag: usize,
 }
 
 impl CorrectArgs {
@@ -324,6 +330,18 @@ impl CorrectArgs {
             c.validate()?;
         }
         Ok(correction)
+    }
+
+    /// The report lag asked for, checked: it needs the drift correction.
+    pub(crate) fn report_lag(&self) -> anyhow::Result<usize> {
+        if self.report_lag > 0 && self.correct_every == 0 {
+            anyhow::bail!(
+                "--report-lag {} writes frames late to give them the drift correction's later \
+                 checks, but --correct-every 0 turns the correction off: drop one of the two",
+                self.report_lag
+            );
+        }
+        Ok(self.report_lag)
     }
 }
 
@@ -358,6 +376,13 @@ pub(crate) struct BatchTrackArgs {
 
 impl BatchTrackArgs {
     pub(crate) fn settings(self) -> anyhow::Result<app::batch::VideoSettings> {
+        let report_lag = self.correct.report_lag()?;
+        if report_lag > 0 && self.graph.is_some() {
+            anyhow::bail!(
+                "--report-lag {report_lag} is the library tracker's: a pipeline graph (--graph) \
+                 writes each frame as it is tracked; drop one of the two"
+            );
+        }
         let mut config = TrackerConfig::default();
         if self.raw {
             config.normalisation = Normalisation::Raw;
@@ -374,6 +399,7 @@ impl BatchTrackArgs {
             jsonl: self.jsonl,
             max_frames: self.max_frames,
             graph: self.graph,
+            report_lag,
         })
     }
 }

@@ -413,6 +413,72 @@ fn a_session_applies_each_check_delay_frames_later_and_outside_checks_agree() {
     assert_ne!(external.states[8], external.tracker_states[8]);
 }
 
+/// `Session::report_again` (what `track --report-lag N` writes): an earlier frame's
+/// answer reported again after frame `m + 2` is tracked carries exactly the offset and the
+/// shape that frame `m + 3` is reported with (the checks applied when it starts), on its
+/// own tracker state; the tracking is not changed, and an answer of another track is
+/// returned as it was.
+#[test]
+fn a_frame_reported_again_later_takes_the_checks_applied_by_then() {
+    let (model, seq, mut t) = setup(40);
+    let oracle = Arc::new(Oracle::new(&seq, &mut t));
+    let config = CorrectionConfig {
+        every: 5,
+        delay: 3,
+        dead_band: 0.0,
+        ..CorrectionConfig::default()
+    };
+    let opts = SessionOptions {
+        correction: Some(config.clone()),
+        ..SessionOptions::default()
+    };
+    let mut s = Session::new(&model, seq.camera, TrackerConfig::default(), opts);
+    s = s.with_landmarker(oracle);
+    let mut outcomes = vec![s
+        .start(&seq.frames[0].view().unwrap(), Some(t.clone()))
+        .unwrap()];
+    let mut again = Vec::new();
+    for f in &seq.frames[1..] {
+        outcomes.push(s.step(&f.view().unwrap(), None).unwrap());
+        if outcomes.len() >= 3 {
+            let m = outcomes.len() - 3;
+            again.push(s.report_again(&outcomes[m], s.epoch()));
+        }
+    }
+    // The tracking is that of a run without anyone asking again.
+    let second = Arc::new(Oracle::new(&seq, &mut t));
+    let plain = run(&seq, &model, &t, Some(second), None, &config);
+    let tracked: Vec<State> = outcomes.iter().map(|o| o.tracker_state).collect();
+    assert_eq!(tracked, plain.tracker_states);
+    for (m, a) in again.iter().enumerate().take(outcomes.len() - 3) {
+        let (o, later) = (&outcomes[m], &outcomes[m + 3]);
+        assert_eq!(a.status, o.status);
+        assert_eq!(a.tracker_state, o.tracker_state);
+        assert_eq!(a.residuals, o.residuals);
+        assert_eq!(a.shape_units, later.shape_units, "frame {m}");
+        for i in 0..N_STATE {
+            let (got, want) = (
+                a.state[i] - a.tracker_state[i],
+                later.state[i] - later.tracker_state[i],
+            );
+            assert!(
+                (got - want).abs() < 1e-12,
+                "frame {m}, entry {i}: offset {got}, frame {} reported with {want}",
+                m + 3
+            );
+        }
+    }
+    // Frames 0–4 precede the first check (frame 5, applied at 8): as reported; frames
+    // 5–7 get its offset three frames earlier than they did.
+    assert_eq!(again[..5], outcomes[..5]);
+    for m in 5..8 {
+        assert_ne!(again[m].state, outcomes[m].state, "frame {m}");
+        assert_ne!(again[m].pts, outcomes[m].pts, "frame {m}");
+    }
+    // An answer of another track (epoch) is returned as it was.
+    assert_eq!(s.report_again(&outcomes[20], s.epoch() + 1), outcomes[20]);
+}
+
 #[test]
 fn the_checks_learn_the_person_s_shape_and_the_vertices_use_it() {
     let (model, seq, mut t) = setup(40);

@@ -39,8 +39,8 @@ fn number(report: &serde_json::Value, key: &str) -> f64 {
 }
 
 /// `facetrack track` on single_face.mp4 with `args` into a fresh `name` folder, scored
-/// against MediaPipe: the printed table and the JSON report.
-fn track_and_score(name: &str, args: &[&str]) -> (String, serde_json::Value) {
+/// against MediaPipe: the printed table, the JSON report and the folder.
+fn track_and_score(name: &str, args: &[&str]) -> (String, serde_json::Value, std::path::PathBuf) {
     let out = tmp(name);
     run_ok(
         bin()
@@ -64,12 +64,12 @@ fn track_and_score(name: &str, args: &[&str]) -> (String, serde_json::Value) {
     println!("{text}");
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
-    (text, v["report"].clone())
+    (text, v["report"].clone(), out)
 }
 
 #[test]
 fn single_face_against_mediapipe() {
-    let (text, r) = track_and_score("evlm-track", &[]);
+    let (text, r, _) = track_and_score("evlm-track", &[]);
     let r = &r;
     let nme = number(r, "nme_mean_pct");
     println!("NME {nme:.2} % (measured {MEASURED_NME_PCT} %, bound {NME_BOUND_PCT} %)");
@@ -91,9 +91,9 @@ fn single_face_against_mediapipe() {
 /// default) takes at least 0.1 of it (against `--correct-hold-shape`, measured 4.73 %).
 #[test]
 fn the_drift_correction_lowers_the_nme_on_single_face() {
-    let (_, plain) = track_and_score("evlm-plain", &["--correct-every", "0"]);
-    let (_, corrected) = track_and_score("evlm-corrected", &[]);
-    let (_, held) = track_and_score("evlm-held", &["--correct-hold-shape"]);
+    let (_, plain, _) = track_and_score("evlm-plain", &["--correct-every", "0"]);
+    let (_, corrected, _) = track_and_score("evlm-corrected", &[]);
+    let (_, held, _) = track_and_score("evlm-held", &["--correct-hold-shape"]);
     let (p, c, h) = (
         number(&plain, "nme_mean_pct"),
         number(&corrected, "nme_mean_pct"),
@@ -111,6 +111,63 @@ fn the_drift_correction_lowers_the_nme_on_single_face() {
     );
     assert_eq!(held["lost_with_face"], 0, "{held}");
     assert_eq!(plain["lost_with_face"], 0, "{plain}");
+}
+
+/// `--report-lag 2` writes each frame two frames late, with the checks applied by then:
+/// with the default delay 3, every frame gets the checks of the frames up to its own.
+/// The frames before the first check (frame 5) are written as without the lag, the
+/// rows, statuses and JSON lines are the same in number and order, later rows change,
+/// and the NME falls by at least 0.05 points in the same run (measured 4.60 → 4.46 %).
+#[test]
+fn reporting_each_frame_two_frames_late_gives_it_the_checks_up_to_its_own() {
+    let (_, now, now_dir) = track_and_score("evlm-lag0", &[]);
+    let (_, late, late_dir) = track_and_score("evlm-lag2", &["--report-lag", "2", "--jsonl"]);
+    let (n, l) = (number(&now, "nme_mean_pct"), number(&late, "nme_mean_pct"));
+    println!("NME {n:.2} % as tracked, {l:.2} % two frames late");
+    assert!(
+        l <= n - 0.05,
+        "two frames late {l:.2} %, as tracked {n:.2} %"
+    );
+    assert_eq!(late["lost_with_face"], 0, "{late}");
+    let rows = |dir: &std::path::Path| -> Vec<String> {
+        std::fs::read_to_string(dir.join("states.csv"))
+            .unwrap()
+            .lines()
+            .map(str::to_string)
+            .collect()
+    };
+    let (a, b) = (rows(&now_dir), rows(&late_dir));
+    assert_eq!(a.len(), b.len());
+    // The header and frames 0..=4.
+    assert_eq!(a[..6], b[..6], "the rows before the first check");
+    let status = |r: &str| r.split(',').take(2).collect::<Vec<_>>().join(",");
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(status(x), status(y));
+    }
+    assert!(a[6..] != b[6..], "no row changed");
+    let jsonl = std::fs::read_to_string(late_dir.join("states.jsonl")).unwrap();
+    let frames: Vec<u64> = jsonl
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["frame"]
+                .as_u64()
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(frames, (0..72).collect::<Vec<u64>>());
+    // A lag without the correction is refused.
+    let err = run_err(
+        bin()
+            .args(["track", "--input"])
+            .arg(samples_dir().join("single_face.mp4"))
+            .arg("--out")
+            .arg(tmp("evlm-lag-off"))
+            .args(["--report-lag", "2", "--correct-every", "0"]),
+    );
+    assert!(
+        err.contains("--report-lag 2") && err.contains("--correct-every 0"),
+        "{err}"
+    );
 }
 
 #[test]

@@ -292,6 +292,7 @@ fn track(
         overlay: None,
         session: super::session::SessionOptions::default(),
         jsonl: false,
+        report_lag: 0,
     })?;
     Ok(states_csv::read_states(&s.states)?)
 }

@@ -113,6 +113,11 @@ pub struct TrackOptions {
     /// the rotations in radians, `residuals`; `null` for a lost frame's values), the
     /// sink's format without the lineage.
     pub jsonl: bool,
+    /// Write each frame this many frames late, reported again with the drift
+    /// correction known by then ([`session::Session::report_again`]); 0: as it is
+    /// tracked. `delay − 1` gives every frame the checks of the frames up to its own
+    /// (docs/correction.md, "Reporting a frame later").
+    pub report_lag: usize,
 }
 
 /// What a tracking run produced.
@@ -164,6 +169,11 @@ pub fn row(
 
 /// A frame [`decode_ahead`] decoded, and its shot-cut signature.
 type Decoded = (Frame, Option<crate::track::health::CutSignature>);
+
+/// A frame's answer waiting to be written (`TrackOptions::report_lag`): the frame's
+/// number, the track it belongs to ([`session::Session::epoch`]), the answer, and the
+/// frame itself when an overlay is drawn.
+type Held = (u64, u32, session::FrameOutcome, Option<Frame>);
 
 /// How many decoded frames of a file [`decode_ahead`] keeps ready.
 const DECODE_AHEAD: usize = 4;
@@ -300,6 +310,7 @@ pub fn track_video_with(
         }
         None => None,
     };
+    let overlay_on = overlay.is_some();
     let mut frames = 0usize;
     let (mut lost, mut reacquired, mut corrected) = (0usize, 0usize, 0usize);
     let mut rng = SplitMix64::new(0xa11ce);
@@ -310,6 +321,43 @@ pub fn track_video_with(
         .then(|| progress_bar(reader.info().frame_count, opts.max_frames));
     let progress = progress.or(own_bar.as_ref());
     let mut next: Option<Decoded> = Some((first.clone(), None));
+    // The answers not yet written: `report_lag` of them, each written when it leaves
+    // the queue, reported again with the drift correction known by then (with its frame,
+    // for the overlay).
+    let lag = opts.report_lag;
+    let mut held: std::collections::VecDeque<Held> =
+        std::collections::VecDeque::with_capacity(lag + 1);
+    let mut write = |session: &mut session::Session,
+                     (frame, epoch, out, image): Held|
+     -> Result<(), AppError> {
+        let out = if lag > 0 {
+            session.report_again(&out, epoch)
+        } else {
+            out
+        };
+        writer.write(&row(
+            frame,
+            out.status,
+            &out.state,
+            &out.residuals,
+            &out.pts,
+        ))?;
+        if let Some(w) = jsonl.as_mut() {
+            use std::io::Write as _;
+            let line = serde_json::json!({
+                "frame": frame,
+                "status": out.status.as_str(),
+                "b": out.state.to_vec(),
+                "residuals": out.residuals,
+            });
+            writeln!(w, "{line}").map_err(io_err(&jsonl_path))?;
+        }
+        if let (Some(o), Some(image)) = (overlay.as_mut(), image) {
+            let view = image.view().map_err(|e| AppError::Other(e.to_string()))?;
+            o.write(&view, &out.pts, out.status, frame)?;
+        }
+        Ok(())
+    };
     // The next frames are decoded on a thread of their own while this one tracks.
     std::thread::scope(|scope| -> Result<(), AppError> {
         let ahead = decode_ahead(scope, &mut reader, opts.session.health.cut.clone());
@@ -334,25 +382,11 @@ pub fn track_video_with(
                 Status::Corrected => corrected += 1,
                 _ => {}
             }
-            writer.write(&row(
-                frames as u64,
-                out.status,
-                &out.state,
-                &out.residuals,
-                &out.pts,
-            ))?;
-            if let Some(w) = jsonl.as_mut() {
-                use std::io::Write as _;
-                let line = serde_json::json!({
-                    "frame": frames,
-                    "status": out.status.as_str(),
-                    "b": out.state.to_vec(),
-                    "residuals": out.residuals,
-                });
-                writeln!(w, "{line}").map_err(io_err(&jsonl_path))?;
-            }
-            if let Some(o) = overlay.as_mut() {
-                o.write(&view, &out.pts, out.status, frames as u64)?;
+            let image = overlay_on.then_some(f);
+            held.push_back((frames as u64, session.epoch(), out, image));
+            while held.len() > lag {
+                let h = held.pop_front().expect("a frame is held");
+                write(&mut session, h)?;
             }
             frames += 1;
             if opts.max_frames.is_some_and(|m| frames >= m) {
@@ -363,6 +397,9 @@ pub fn track_video_with(
         }
         Ok(())
     })?;
+    while let Some(h) = held.pop_front() {
+        write(&mut session, h)?;
+    }
     if let Some(b) = &own_bar {
         b.finish_and_clear();
     }
@@ -765,6 +802,7 @@ pub fn sensitivity(
             overlay: None,
             session: session::SessionOptions::default(),
             jsonl: false,
+            report_lag: 0,
         };
         let s = track_video(&opts)?;
         reports.push(eval_files(
