@@ -336,17 +336,22 @@ fn run_with(
     r
 }
 
-#[test]
-fn a_session_applies_each_check_delay_frames_later_and_outside_checks_agree() {
-    let (model, seq, mut t) = setup(40);
-    let oracle = Arc::new(Oracle::new(&seq, &mut t));
-    // No dead band: every check of this close track blends.
-    let config = CorrectionConfig {
+/// Checks every 5 frames, applied 3 frames later, without a dead band: every check of a
+/// close track blends (the other settings the defaults).
+fn blending() -> CorrectionConfig {
+    CorrectionConfig {
         every: 5,
         delay: 3,
         dead_band: 0.0,
         ..CorrectionConfig::default()
-    };
+    }
+}
+
+#[test]
+fn a_session_applies_each_check_delay_frames_later_and_outside_checks_agree() {
+    let (model, seq, mut t) = setup(40);
+    let oracle = Arc::new(Oracle::new(&seq, &mut t));
+    let config = blending();
     let Run {
         states: local,
         session: s,
@@ -422,12 +427,7 @@ fn a_session_applies_each_check_delay_frames_later_and_outside_checks_agree() {
 fn a_frame_reported_again_later_takes_the_checks_applied_by_then() {
     let (model, seq, mut t) = setup(40);
     let oracle = Arc::new(Oracle::new(&seq, &mut t));
-    let config = CorrectionConfig {
-        every: 5,
-        delay: 3,
-        dead_band: 0.0,
-        ..CorrectionConfig::default()
-    };
+    let config = blending();
     let opts = SessionOptions {
         correction: Some(config.clone()),
         ..SessionOptions::default()
@@ -501,11 +501,8 @@ fn the_checks_learn_the_person_s_shape_and_the_vertices_use_it() {
     )
     .unwrap();
     let config = CorrectionConfig {
-        every: 5,
-        delay: 3,
-        dead_band: 0.0,
         learn_shape: true,
-        ..CorrectionConfig::default()
+        ..blending()
     };
     let learned = run(&seq, &model, &neutral, None, Some(&outside), &config);
     let held_config = CorrectionConfig {

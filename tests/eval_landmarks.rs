@@ -145,16 +145,13 @@ fn reporting_each_frame_two_frames_late_gives_it_the_checks_up_to_its_own() {
         assert_eq!(status(x), status(y));
     }
     assert!(a[6..] != b[6..], "no row changed");
+    // states.jsonl: one line per frame, in order.
     let jsonl = std::fs::read_to_string(late_dir.join("states.jsonl")).unwrap();
-    let frames: Vec<u64> = jsonl
-        .lines()
-        .map(|l| {
-            serde_json::from_str::<serde_json::Value>(l).unwrap()["frame"]
-                .as_u64()
-                .unwrap()
-        })
-        .collect();
-    assert_eq!(frames, (0..72).collect::<Vec<u64>>());
+    for (k, line) in jsonl.lines().enumerate() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        assert_eq!(v["frame"], k as u64, "line {k}");
+    }
+    assert_eq!(jsonl.lines().count(), 72);
     // A lag without the correction is refused.
     let err = run_err(
         bin()
