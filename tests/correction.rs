@@ -442,7 +442,7 @@ fn a_frame_reported_again_later_takes_the_checks_applied_by_then() {
         outcomes.push(s.step(&f.view().unwrap(), None).unwrap());
         if outcomes.len() >= 3 {
             let m = outcomes.len() - 3;
-            again.push(s.report_again(&outcomes[m], s.epoch()));
+            again.push(s.report_again(outcomes[m].clone(), s.epoch()));
         }
     }
     // The tracking is that of a run without anyone asking again.
@@ -476,7 +476,10 @@ fn a_frame_reported_again_later_takes_the_checks_applied_by_then() {
         assert_ne!(again[m].pts, outcomes[m].pts, "frame {m}");
     }
     // An answer of another track (epoch) is returned as it was.
-    assert_eq!(s.report_again(&outcomes[20], s.epoch() + 1), outcomes[20]);
+    assert_eq!(
+        s.report_again(outcomes[20].clone(), s.epoch() + 1),
+        outcomes[20]
+    );
 }
 
 #[test]

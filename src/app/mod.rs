@@ -331,7 +331,7 @@ pub fn track_video_with(
                      (frame, epoch, out, image): Held|
      -> Result<(), AppError> {
         let out = if lag > 0 {
-            session.report_again(&out, epoch)
+            session.report_again(out, epoch)
         } else {
             out
         };

@@ -702,7 +702,7 @@ impl Session {
             None => {
                 let pose_residual = res.residuals.first().copied().unwrap_or(f64::NAN);
                 // The check of this frame is of the tracker's own state.
-                let (state, pts, shape_units) = self.reported(&res.state, pts);
+                let (state, pts, shape_units) = self.reported(&res.state, Some(pts));
                 let status = if self.corrected(seq) {
                     Status::Corrected
                 } else {
@@ -727,40 +727,46 @@ impl Session {
         }
     }
 
-    /// What is reported of the tracker state `tracker_state` (whose vertices, projected
-    /// by the tracker, are `own_pts`): the state with the output offset of the checks
-    /// applied so far (the one applied at the current frame's start included), its
-    /// vertices with the shape learned so far, and that shape's units. Needs a tracker.
+    /// What is reported of the tracker state `tracker_state` (`own_pts`: its vertices
+    /// as the tracker projects them, when the caller has them): the state with the output
+    /// offset of the checks applied so far (the one applied at the current frame's start
+    /// included), its vertices with the shape learned so far, and that shape's units.
+    /// Needs a tracker.
     fn reported(
         &mut self,
         tracker_state: &State,
-        own_pts: Vec<[f64; 2]>,
+        own_pts: Option<Vec<[f64; 2]>>,
     ) -> (State, Vec<[f64; 2]>, Vec<f64>) {
         let Some(t) = self.tracker.as_mut() else {
-            return (*tracker_state, own_pts, Vec::new());
+            return (*tracker_state, own_pts.unwrap_or_default(), Vec::new());
         };
         let offset = self
             .correction
             .as_ref()
             .map(|c| c.offset)
             .unwrap_or_default();
-        let (state, mut pts) = if offset.is_zero() {
-            (*tracker_state, own_pts)
+        let state = if offset.is_zero() {
+            *tracker_state
         } else {
-            let state = offset.applied_to(tracker_state);
-            (state, t.project_vertices(&state))
+            offset.applied_to(tracker_state)
         };
-        let mut shape_units = t.shape_units().to_vec();
         if let Some(c) = self
             .correction
             .as_mut()
             .filter(|c| c.shape.units().is_some())
         {
             let subject = c.subject(t);
-            pts = subject.project(&state);
-            shape_units = subject.shape_units().to_vec();
+            return (
+                state,
+                subject.project(&state),
+                subject.shape_units().to_vec(),
+            );
         }
-        (state, pts, shape_units)
+        let pts = match own_pts.filter(|_| offset.is_zero()) {
+            Some(pts) => pts,
+            None => t.project_vertices(&state),
+        };
+        (state, pts, t.shape_units().to_vec())
     }
 
     /// `out`, the answer of an earlier frame of the track [`Session::epoch`] `epoch`,
@@ -770,8 +776,7 @@ impl Session {
     /// a frame later"). `out` is returned as it was when that track has ended (another
     /// epoch, or no face followed), when the frame has no tracker state (lost) and
     /// without a drift correction.
-    pub fn report_again(&mut self, out: &FrameOutcome, epoch: u32) -> FrameOutcome {
-        let mut out = out.clone();
+    pub fn report_again(&mut self, mut out: FrameOutcome, epoch: u32) -> FrameOutcome {
         if epoch != self.epoch
             || out.status == Status::Lost
             || self.correction.is_none()
@@ -779,12 +784,7 @@ impl Session {
         {
             return out;
         }
-        let own = self
-            .tracker
-            .as_mut()
-            .map(|t| t.project_vertices(&out.tracker_state))
-            .unwrap_or_default();
-        (out.state, out.pts, out.shape_units) = self.reported(&out.tracker_state, own);
+        (out.state, out.pts, out.shape_units) = self.reported(&out.tracker_state, None);
         out
     }
 
