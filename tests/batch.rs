@@ -227,6 +227,18 @@ fn shards_cover_the_manifest_once_and_a_reused_name_is_an_error() {
     assert!(err.contains("SLURM_ARRAY_TASK_ID `4`"), "{err}");
     let err = run_err(batch(&manifest, &out).args(["--jobs", "0"]));
     assert!(err.contains("--jobs 0"), "{err}");
+    // The report lag is the library tracker's, and needs the drift correction.
+    let err = run_err(
+        batch(&manifest, &out)
+            .args(["--report-lag", "2", "--graph"])
+            .arg(root().join("pipeline.ron")),
+    );
+    assert!(
+        err.contains("--report-lag 2") && err.contains("--graph"),
+        "{err}"
+    );
+    let err = run_err(batch(&manifest, &out).args(["--report-lag", "2", "--correct-every", "0"]));
+    assert!(err.contains("--correct-every 0"), "{err}");
 
     // An output folder of another video with the same name is not taken as finished.
     let other = dir.join("other");
