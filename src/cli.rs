@@ -308,9 +308,10 @@ pub(crate) struct CorrectArgs {
     /// Drift correction: write each frame N frames late, with the checks applied by then
     /// (its tracked state plus their offset, its vertices with the shape learned by
     /// then); N = the delay − 1 gives every frame the checks of the frames up to its
-    /// own. 0 (the default, and the pipeline's): each frame as it is tracked.
-    #[arg(long, default_value_t = 0)]
-    pub(crate) report_lag: usize,
+    /// own. 0: each frame as it is tracked. Default: that of the default graph's
+    /// `landmarks` stage (2).
+    #[arg(long)]
+    pub(crate) report_lag: Option<u32>,
 }
 
 impl CorrectArgs {
@@ -318,30 +319,29 @@ impl CorrectArgs {
     pub(crate) fn config(
         &self,
     ) -> anyhow::Result<Option<facetrack::track::correct::CorrectionConfig>> {
-        let correction =
-            (self.correct_every > 0).then(|| facetrack::track::correct::CorrectionConfig {
-                every: self.correct_every,
-                delay: self.correct_delay,
-                offset_gain: self.correct_offset_gain,
-                learn_shape: !self.correct_hold_shape,
-                ..Default::default()
-            });
+        if let Some(lag) = self
+            .report_lag
+            .filter(|&l| l > 0 && self.correct_every == 0)
+        {
+            anyhow::bail!(
+                "--report-lag {lag} writes frames late to give them the drift correction's later \
+                 checks, but --correct-every 0 turns the correction off: drop one of the two"
+            );
+        }
+        let defaults = facetrack::track::correct::CorrectionConfig::default();
+        let config = facetrack::track::correct::CorrectionConfig {
+            every: self.correct_every,
+            delay: self.correct_delay,
+            offset_gain: self.correct_offset_gain,
+            learn_shape: !self.correct_hold_shape,
+            report_lag: self.report_lag.unwrap_or(defaults.report_lag),
+            ..defaults
+        };
+        let correction = (self.correct_every > 0).then_some(config);
         if let Some(c) = &correction {
             c.validate()?;
         }
         Ok(correction)
-    }
-
-    /// The report lag asked for, checked: it needs the drift correction.
-    pub(crate) fn report_lag(&self) -> anyhow::Result<usize> {
-        if self.report_lag > 0 && self.correct_every == 0 {
-            anyhow::bail!(
-                "--report-lag {} writes frames late to give them the drift correction's later \
-                 checks, but --correct-every 0 turns the correction off: drop one of the two",
-                self.report_lag
-            );
-        }
-        Ok(self.report_lag)
     }
 }
 
@@ -376,11 +376,10 @@ pub(crate) struct BatchTrackArgs {
 
 impl BatchTrackArgs {
     pub(crate) fn settings(self) -> anyhow::Result<app::batch::VideoSettings> {
-        let report_lag = self.correct.report_lag()?;
-        if report_lag > 0 && self.graph.is_some() {
+        if let (Some(lag), Some(_)) = (self.correct.report_lag, &self.graph) {
             anyhow::bail!(
-                "--report-lag {report_lag} is the library tracker's: a pipeline graph (--graph) \
-                 writes each frame as it is tracked; drop one of the two"
+                "--report-lag {lag} is the library tracker's: with --graph the report lag is \
+                 the `report_lag` of the graph's `landmarks` stage; set it in the graph file"
             );
         }
         let mut config = TrackerConfig::default();
@@ -399,7 +398,6 @@ impl BatchTrackArgs {
             jsonl: self.jsonl,
             max_frames: self.max_frames,
             graph: self.graph,
-            report_lag,
         })
     }
 }

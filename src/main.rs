@@ -115,7 +115,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             jsonl,
         } => {
             let correction = correct.config()?;
-            let report_lag = correct.report_lag()?;
             let mut config = TrackerConfig::default();
             if raw {
                 config.normalisation = Normalisation::Raw;
@@ -137,7 +136,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     ..Default::default()
                 },
                 jsonl,
-                report_lag,
             })?;
             println!(
                 "tracked {} frames ({} lost, {} reacquired, {} corrected, shot cuts at {:?}): training {:.3} s, tracking {:.3} ms/frame",

@@ -503,7 +503,7 @@ fn non_finite_states_are_rejected_and_counted_as_lost() {
     let frame = |seq: u64| FrameRef::new(run, seq, 0, frames[seq as usize].clone());
     let f0 = stage.start(&frame(0), Some(tracker)).unwrap();
     assert_eq!(
-        status_from_code(f0.final_state.state.status),
+        status_from_code(f0.finals[0].state.status),
         Some(Status::Init)
     );
     let seeded = |stage: &mut ReferenceUpdate, seq: u64| match stage.on_frame(&frame(seq)).unwrap()
@@ -516,7 +516,7 @@ fn non_finite_states_are_rejected_and_counted_as_lost() {
     assert_eq!(seed.b, b0);
     let out = stage.on_state(seed, &frame(1)).unwrap();
     assert_eq!(
-        status_from_code(out.final_state.state.status),
+        status_from_code(out.finals[0].state.status),
         Some(Status::Tracked)
     );
     assert_eq!(out.references.len(), 3);
@@ -535,10 +535,10 @@ fn non_finite_states_are_rejected_and_counted_as_lost() {
     nan.b[7] = f64::NAN;
     let out = stage.on_state(nan, &frame(2)).unwrap();
     assert_eq!(
-        status_from_code(out.final_state.state.status),
+        status_from_code(out.finals[0].state.status),
         Some(Status::Lost)
     );
-    assert!(out.final_state.state.b.iter().all(|v| v.is_nan()));
+    assert!(out.finals[0].state.b.iter().all(|v| v.is_nan()));
     assert!(out.references.is_empty());
     // The track ended: frames 3 and 4 are closed at once, lost, without a seed.
     let mut lost = 1;
@@ -546,7 +546,7 @@ fn non_finite_states_are_rejected_and_counted_as_lost() {
         match stage.on_frame(&frame(seq)).unwrap() {
             FrameStep::Closed(out) => {
                 assert_eq!(
-                    status_from_code(out.final_state.state.status),
+                    status_from_code(out.finals[0].state.status),
                     Some(Status::Lost)
                 );
                 assert!(out.references.is_empty());

@@ -10,17 +10,21 @@ use facetrack::io::samples_dir;
 
 /// NME against MediaPipe that `track` with its defaults gave on single_face.mp4, percent:
 /// the landmark-fitted initialisation and the drift correction (checks every 5 frames,
-/// delay 3, output offset, learned shape; docs/correction.md; 4.56–4.64 over seven
-/// training seeds). Without the correction
-/// ([`MEASURED_UNCORRECTED_NME_PCT`]) 5.93; with the shape held
-/// ([`MEASURED_HELD_SHAPE_NME_PCT`]) 4.73; with the eye-based b0 of the paper 8.76.
-pub const MEASURED_NME_PCT: f64 = 4.60;
+/// delay 3, output offset, learned shape, each frame reported 2 frames late;
+/// docs/correction.md). Each frame as it is tracked (`--report-lag 0`,
+/// [`MEASURED_LAG0_NME_PCT`]) 4.60 (4.56–4.64 over seven training seeds); without the
+/// correction ([`MEASURED_UNCORRECTED_NME_PCT`]) 5.93; with the shape held
+/// ([`MEASURED_HELD_SHAPE_NME_PCT`]) 4.61; with the eye-based b0 of the paper 8.76.
+pub const MEASURED_NME_PCT: f64 = 4.46;
 /// The bound asserted: today's number with a margin for decoder and libm differences
 /// (the issue's target is 4.5 %).
-pub const NME_BOUND_PCT: f64 = 4.9;
+pub const NME_BOUND_PCT: f64 = 4.6;
+/// NME against MediaPipe of `track --report-lag 0` (each frame written as it is
+/// tracked, the checks of later frames not in it) on single_face.mp4, percent.
+pub const MEASURED_LAG0_NME_PCT: f64 = 4.60;
 /// NME against MediaPipe of `track --correct-hold-shape` (the correction without the
 /// learned shape) on single_face.mp4, percent.
-pub const MEASURED_HELD_SHAPE_NME_PCT: f64 = 4.73;
+pub const MEASURED_HELD_SHAPE_NME_PCT: f64 = 4.61;
 /// NME against MediaPipe of `track --correct-every 0` (the landmark initialisation, no
 /// drift correction) on single_face.mp4, percent.
 pub const MEASURED_UNCORRECTED_NME_PCT: f64 = 5.93;
@@ -113,17 +117,21 @@ fn the_drift_correction_lowers_the_nme_on_single_face() {
     assert_eq!(plain["lost_with_face"], 0, "{plain}");
 }
 
-/// `--report-lag 2` writes each frame two frames late, with the checks applied by then:
-/// with the default delay 3, every frame gets the checks of the frames up to its own.
-/// The frames before the first check (frame 5) are written as without the lag, the
-/// rows, statuses and JSON lines are the same in number and order, later rows change,
-/// and the NME falls by at least 0.05 points in the same run (measured 4.60 → 4.46 %).
+/// By default each frame is written two frames late (`--report-lag 2`), with the checks
+/// applied by then: with the default delay 3, every frame gets the checks of the frames
+/// up to its own. The frames before the first check (frame 5) are written as with
+/// `--report-lag 0`, the rows, statuses and JSON lines are the same in number and
+/// order, later rows change, and the NME falls by at least 0.05 points in the same run
+/// (measured 4.60 → 4.46 %).
 #[test]
 fn reporting_each_frame_two_frames_late_gives_it_the_checks_up_to_its_own() {
-    let (_, now, now_dir) = track_and_score("evlm-lag0", &[]);
-    let (_, late, late_dir) = track_and_score("evlm-lag2", &["--report-lag", "2", "--jsonl"]);
+    let (_, now, now_dir) = track_and_score("evlm-lag0", &["--report-lag", "0"]);
+    let (_, late, late_dir) = track_and_score("evlm-lag2", &["--jsonl"]);
     let (n, l) = (number(&now, "nme_mean_pct"), number(&late, "nme_mean_pct"));
-    println!("NME {n:.2} % as tracked, {l:.2} % two frames late");
+    println!(
+        "NME {n:.2} % as tracked, {l:.2} % two frames late (measured \
+         {MEASURED_LAG0_NME_PCT} / {MEASURED_NME_PCT} %)"
+    );
     assert!(
         l <= n - 0.05,
         "two frames late {l:.2} %, as tracked {n:.2} %"

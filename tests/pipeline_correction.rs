@@ -151,7 +151,8 @@ fn a_killed_landmarks_stage_is_restarted_and_every_frame_written() {
 
 /// A reference-update killed while a landmark check is outstanding — asked and not yet
 /// answered, or answered and not yet applied — is restarted from its checkpoint, which
-/// keeps the checks; the run then gives the library's states, as if nothing happened.
+/// keeps the checks and the final states it holds back; the run then gives the
+/// library's states, as if nothing happened, to the last frame.
 #[test]
 fn a_killed_reference_update_keeps_its_outstanding_checks() {
     let d = tmp("pipeline-correction-kill-ru");
@@ -159,7 +160,12 @@ fn a_killed_reference_update_keeps_its_outstanding_checks() {
     // Checks of frames 5, 10, 15, … (every 5), each applied 3 frames later: once row 21
     // is written the check of frame 20 is in flight, once row 26 that of frame 25. Before
     // the checkpoint kept them, the states differed from frame 23 (28) on by up to 0.22.
-    for rows in [21, 26] {
+    // Each final state goes out 2 frames late (`report_lag`): two are held at any kill.
+    // Once row 66 is written, frame 68 is closed: the process that takes over closes the
+    // last frames (71 at most 3 frames ahead of row 69) and sends the final states it
+    // holds when the capture's end of the stream comes. (Later than row 69 the kill can
+    // come once the run is ending, a failure of the run's.)
+    for rows in [21, 26, 66] {
         let out = d.join(format!("killed-{rows}"));
         let states = out.join("states.csv");
         let (status, text) = common::run_killing(

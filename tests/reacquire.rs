@@ -42,7 +42,6 @@ fn track(clip: &str, name: &str) -> (TrackSummary, Vec<StateRow>, Vec<serde_json
         overlay: None,
         session: SessionOptions::default(),
         jsonl: true,
-        report_lag: 0,
     })
     .unwrap_or_else(|e| panic!("tracking {clip}: {e}"));
     let rows = read_states(&s.states).unwrap();

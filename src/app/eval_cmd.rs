@@ -292,7 +292,6 @@ fn track(
         overlay: None,
         session: super::session::SessionOptions::default(),
         jsonl: false,
-        report_lag: 0,
     })?;
     Ok(states_csv::read_states(&s.states)?)
 }

@@ -113,11 +113,6 @@ pub struct TrackOptions {
     /// the rotations in radians, `residuals`; `null` for a lost frame's values), the
     /// sink's format without the lineage.
     pub jsonl: bool,
-    /// Write each frame this many frames late, reported again with the drift
-    /// correction known by then ([`session::Session::report_again`]); 0: as it is
-    /// tracked. `delay − 1` gives every frame the checks of the frames up to its own
-    /// (docs/correction.md, "Reporting a frame later").
-    pub report_lag: usize,
 }
 
 /// What a tracking run produced.
@@ -170,7 +165,7 @@ pub fn row(
 /// A frame [`decode_ahead`] decoded, and its shot-cut signature.
 type Decoded = (Frame, Option<crate::track::health::CutSignature>);
 
-/// A frame's answer waiting to be written (`TrackOptions::report_lag`): the frame's
+/// A frame's answer waiting to be written (`CorrectionConfig::report_lag`): the frame's
 /// number, the track it belongs to ([`session::Session::epoch`]), the answer, and the
 /// frame itself when an overlay is drawn.
 type Held = (u64, u32, session::FrameOutcome, Option<Frame>);
@@ -321,10 +316,14 @@ pub fn track_video_with(
         .then(|| progress_bar(reader.info().frame_count, opts.max_frames));
     let progress = progress.or(own_bar.as_ref());
     let mut next: Option<Decoded> = Some((first.clone(), None));
-    // The answers not yet written: `report_lag` of them, each written when it leaves
-    // the queue, reported again with the drift correction known by then (with its frame,
-    // for the overlay).
-    let lag = opts.report_lag;
+    // The answers not yet written: the correction's `report_lag` of them, each written
+    // when it leaves the queue, reported again with the correction known by then (with
+    // its frame, for the overlay).
+    let lag = opts
+        .session
+        .correction
+        .as_ref()
+        .map_or(0, |c| c.report_lag as usize);
     let mut held: std::collections::VecDeque<Held> =
         std::collections::VecDeque::with_capacity(lag + 1);
     let mut write = |session: &mut session::Session,
@@ -802,7 +801,6 @@ pub fn sensitivity(
             overlay: None,
             session: session::SessionOptions::default(),
             jsonl: false,
-            report_lag: 0,
         };
         let s = track_video(&opts)?;
         reports.push(eval_files(

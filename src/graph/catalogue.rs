@@ -34,11 +34,14 @@ pub enum MessageType {
     /// The answer of a check: the landmarks fitted (or none found), sent by `landmarks`
     /// back to `reference-update`.
     Observation,
+    /// The end of the stream: how many frames the run has, sent once by `capture` after
+    /// its last frame (reference-update then sends the final states a report lag holds).
+    End,
 }
 
 impl MessageType {
     /// Every message type, in declaration order.
-    pub const ALL: [MessageType; 7] = [
+    pub const ALL: [MessageType; 8] = [
         MessageType::Frame,
         MessageType::State,
         MessageType::Patch,
@@ -46,6 +49,7 @@ impl MessageType {
         MessageType::FinalState,
         MessageType::Check,
         MessageType::Observation,
+        MessageType::End,
     ];
 
     /// The name as written in graph files (`Frame`, `State`, ...).
@@ -58,6 +62,7 @@ impl MessageType {
             MessageType::FinalState => "FinalState",
             MessageType::Check => "Check",
             MessageType::Observation => "Observation",
+            MessageType::End => "End",
         }
     }
 }

@@ -116,6 +116,8 @@ pub(crate) fn derive(
                 // At most delay / every + 1 checks are outstanding; 16 is room for delays
                 // of a few frames at every frame.
                 MessageType::Check | MessageType::Observation => (1, 16, 0),
+                // Sent once; kept for a subscriber that comes later (a restarted stage).
+                MessageType::End => (1, 1, 1),
             };
             let max_slice_len = match (&stage.source, port.message) {
                 (StageSource::Kind(k), MessageType::Frame) if k.name == "capture" => {

@@ -138,11 +138,13 @@ fn the_default_graph_is_the_paper_graph_and_the_landmarks_stage() {
     let landmarks = default.stage("landmarks").expect("the landmarks stage");
     assert_eq!(landmarks.params.get("every"), Some(&Value::Int(5)));
     assert_eq!(landmarks.params.get("delay"), Some(&Value::Int(3)));
-    // Every link of the paper graph, and the correction's three.
+    assert_eq!(landmarks.params.get("report_lag"), Some(&Value::Int(2)));
+    // Every link of the paper graph, and the correction's four.
     for l in &paper.links {
         assert!(default.links.contains(l), "{l:?}");
     }
-    assert_eq!(default.links.len(), paper.links.len() + 3);
+    assert_eq!(default.links.len(), paper.links.len() + 4);
+    assert_eq!(default.links_to("reference-update", "end").count(), 1);
     assert_eq!(default.links_to("landmarks", "frames").count(), 1);
     assert_eq!(default.links_to("landmarks", "checks").count(), 1);
     assert_eq!(
@@ -151,7 +153,36 @@ fn the_default_graph_is_the_paper_graph_and_the_landmarks_stage() {
     );
     // The same correction as `facetrack track`'s defaults (the library's).
     let c = crate::track::correct::CorrectionConfig::default();
-    assert_eq!((c.every, c.delay), (5, 3));
+    assert_eq!((c.every, c.delay, c.report_lag), (5, 3, 2));
+}
+
+/// A landmarks stage that holds the final states back (`report_lag`, by default 2) needs
+/// the end of the stream linked into reference-update; with `report_lag: 0` it does not.
+#[test]
+fn a_report_lag_without_the_end_of_the_stream_is_refused_at_the_reference_update() {
+    let text = std::fs::read_to_string(root().join("pipeline.ron")).unwrap();
+    let link = "        (\"capture.end\", \"reference-update.end\"),\n";
+    assert!(text.contains(link));
+    let cut = text.replacen(link, "", 1);
+    let e = parse(&cut, "pipeline.ron").expect_err("no end link");
+    let msg = e.to_string();
+    // The line of the stage's name.
+    let line = 1 + cut
+        .lines()
+        .position(|l| l.contains("name: \"reference-update\""))
+        .unwrap();
+    assert_eq!(e.line(), Some(line), "{msg}");
+    assert!(
+        msg.starts_with(&format!("pipeline.ron:{line}:")) && msg.contains("reference-update.end"),
+        "{msg}"
+    );
+    assert!(
+        msg.contains("(\"capture.end\", \"reference-update.end\")") && msg.contains("report_lag"),
+        "{msg}"
+    );
+    let lag0 = cut.replacen("\"report_lag\": 2", "\"report_lag\": 0", 1);
+    assert_ne!(lag0, cut);
+    parse(&lag0, "pipeline.ron").expect("no lag, no end needed");
 }
 
 #[test]
@@ -889,7 +920,9 @@ fn limits_of_the_default_graph() {
     assert_eq!(svc("mouth-cca", "requests").subscribers, 1);
     // reference-update's `checks` (for a landmarks stage) is unlinked here.
     assert_eq!(svc("reference-update", "checks").subscribers, 0);
-    assert_eq!(l.services.len(), 13);
+    // The capture's end of the stream, unlinked here, is kept for a late subscriber.
+    assert_eq!(svc("capture", "end").history, 1);
+    assert_eq!(l.services.len(), 14);
     assert_eq!(l.max_subscribers(), 6);
     assert_eq!(l.max_publishers(), 2);
     assert_eq!(l.max_nodes, 7 + 2 + 1);

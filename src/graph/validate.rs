@@ -13,7 +13,7 @@ use crate::graph::locate::Locator;
 use crate::graph::{Graph, Restart, Value};
 
 mod links;
-use links::{check_inputs, check_reachable, validate_links};
+use links::{check_inputs, check_reachable, check_report_lag, validate_links};
 
 /// A validated graph, ready to be wired.
 #[derive(Debug, Clone, PartialEq)]
@@ -279,6 +279,7 @@ pub fn validate(graph: Graph, text: &str, file: &str) -> Result<ValidGraph, Grap
 
     let resolved = validate_links(&ctx, &graph, &stages)?;
     check_inputs(&ctx, &stages, &resolved)?;
+    check_report_lag(&ctx, &stages, &resolved)?;
     check_reachable(&ctx, &stages, &resolved)?;
     let limits = limits::derive(&graph, &stages, &resolved).map_err(|(name, given, needed)| {
         ctx.err(

@@ -224,6 +224,7 @@ pub(super) enum Msg {
     Final(Box<FinalStateMsg>),
     Check(super::messages::CheckMsg),
     Observation(super::messages::ObservationMsg),
+    End(super::messages::EndMsg),
 }
 
 impl Msg {

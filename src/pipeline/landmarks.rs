@@ -93,7 +93,8 @@ impl LandmarksParams {
 
 /// The correction of reference-update `ru` in `graph`: that of the `landmarks` stage
 /// linked to its `observations` input, `None` without one. Both `checks` and
-/// `observations` must be linked, or neither.
+/// `observations` must be linked, or neither (with a report lag, its `end` too: the
+/// graph's validator says so).
 pub fn correction_of(
     graph: &crate::graph::ValidGraph,
     ru: &str,

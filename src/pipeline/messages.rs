@@ -145,6 +145,14 @@ pub enum MessageError {
         /// What is wrong.
         reason: String,
     },
+    /// An end-of-stream message is malformed.
+    #[error("end of the stream after {frames} frames: {reason}")]
+    End {
+        /// The frame count it carries.
+        frames: u64,
+        /// What is wrong.
+        reason: String,
+    },
     /// A reference update is inconsistent with its payload or template.
     #[error("reference update {seq} (SFI {sfi}): {reason}")]
     RefUpdate {
@@ -474,6 +482,39 @@ impl FinalStateMsg {
     /// Checks the message of run `run_id` (see [`StateMsg::validate`]).
     pub fn validate(&self, run_id: u64) -> Result<Status, MessageError> {
         self.state.validate(run_id)
+    }
+}
+
+/// The end of the stream (graph type `End`): the capture sends it once, after its last
+/// frame, with how many frames the run has. A stage that holds messages back (reference-
+/// update with a report lag, [`crate::track::correct::CorrectionConfig::report_lag`])
+/// sends them when it has closed that many frames.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("facetrack::EndMsg")]
+pub struct EndMsg {
+    /// Run identifier.
+    pub run_id: u64,
+    /// The number of frames of the run: the last one is `frames − 1`.
+    pub frames: u64,
+}
+
+impl EndMsg {
+    /// Checks the message of run `run_id`: same run, at least one frame.
+    pub fn validate(&self, run_id: u64) -> Result<(), MessageError> {
+        let bad = |reason: String| {
+            Err(MessageError::End {
+                frames: self.frames,
+                reason,
+            })
+        };
+        if self.run_id != run_id {
+            return bad(format!("run {:#x}, expected {run_id:#x}", self.run_id));
+        }
+        if self.frames == 0 {
+            return bad("a stream of no frame: the capture sends frame 0 first".into());
+        }
+        Ok(())
     }
 }
 

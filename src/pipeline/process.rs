@@ -61,8 +61,8 @@ use super::ipc::{
     Publisher, RunId, ServiceConfig, ShutdownReason, Subscriber, Waiter, Wake,
 };
 use super::messages::{
-    format_code, monotonic_ns, FinalStateMsg, PatchMsg, RefUpdateMsg, StateMsg, LINEAGE_REQUEST,
-    N_LINEAGE,
+    format_code, monotonic_ns, EndMsg, FinalStateMsg, PatchMsg, RefUpdateMsg, StateMsg,
+    LINEAGE_REQUEST, N_LINEAGE,
 };
 use super::profile::{ProfileError, Recorder, StageProfile};
 use super::recovery::{self, Checkpoint, PersonFile, RecoveryError};

@@ -451,6 +451,9 @@ pub struct ReferenceCheckpoint {
     pub anchors: Vec<Vec<f32>>,
     /// The last final states sent, oldest first (sent again after a restart).
     pub finals: Vec<FinalStateMsg>,
+    /// The final states closed and not yet sent (a report lag), oldest first, each with
+    /// its frame's tracker state.
+    pub held: Vec<(FinalStateMsg, [f64; N_STATE])>,
     /// The session's state: frames seen, the tracker's epoch, whether a face was ever
     /// acquired or is followed, the cut detector's last frame.
     pub session: SessionSnapshot,
@@ -559,6 +562,14 @@ impl Enc {
         s.lineage.iter().for_each(|v| self.u64(*v));
         self.u32(s.stage_iter);
     }
+    fn final_state(&mut self, f: &FinalStateMsg) {
+        self.state(&f.state);
+        for v in &f.vertices {
+            self.f32(v[0]);
+            self.f32(v[1]);
+        }
+        f.shape_units.iter().for_each(|v| self.f64(*v));
+    }
 }
 
 struct Dec<'a> {
@@ -655,14 +666,36 @@ impl Dec<'_> {
         s.stage_iter = self.u32()?;
         Some(s)
     }
+    fn final_state(&mut self) -> Option<FinalStateMsg> {
+        let state = self.state()?;
+        let mut vertices = [[0f32; 2]; N_VERTICES];
+        for v in &mut vertices {
+            *v = [self.f32()?, self.f32()?];
+        }
+        let mut shape_units = [0.0; N_SHAPE_UNITS];
+        for v in &mut shape_units {
+            *v = self.f64()?;
+        }
+        Some(FinalStateMsg {
+            state,
+            vertices,
+            shape_units,
+        })
+    }
 }
 
 impl ReferenceCheckpoint {
     /// The largest payload of a checkpoint with references (and anchors) of `lens`
-    /// values, at most `finals` final states, a cut-detector frame of `thumb` samples
-    /// and, with a drift correction, at most `checks` checks in flight
-    /// ([`ReferenceCheckpoint::checks_in_flight`]; `None`: no correction).
-    pub fn max_len(lens: &[usize], finals: usize, thumb: usize, checks: Option<usize>) -> usize {
+    /// values, at most `finals` final states sent and `held` not yet sent, a
+    /// cut-detector frame of `thumb` samples and, with a drift correction, at most
+    /// `checks` checks in flight ([`ReferenceCheckpoint::checks_in_flight`]; `None`: no
+    /// correction).
+    pub fn max_len(
+        lens: &[usize],
+        (finals, held): (usize, usize),
+        thumb: usize,
+        checks: Option<usize>,
+    ) -> usize {
         // A shape: its count and the pipeline's 14 shape units.
         let shape = 4 + 8 * N_SHAPE_UNITS;
         let observation = 8 + 8 * N_STATE + 1 + 8 * N_STATE + 16 + shape;
@@ -685,6 +718,8 @@ impl ReferenceCheckpoint {
             + 2 * patches
             + 4
             + finals * (state + 8 * N_VERTICES + 8 * N_SHAPE_UNITS)
+            + 4
+            + held * (state + 8 * N_VERTICES + 8 * N_SHAPE_UNITS + 8 * N_STATE)
             + (8 + 4 + 3 + 8)
             + (4 + 4 + 4 + thumb + 8 * 32)
             + 1
@@ -708,12 +743,12 @@ impl ReferenceCheckpoint {
         e.patches(&self.anchors);
         e.u32(self.finals.len() as u32);
         for f in &self.finals {
-            e.state(&f.state);
-            for v in &f.vertices {
-                e.f32(v[0]);
-                e.f32(v[1]);
-            }
-            f.shape_units.iter().for_each(|v| e.f64(*v));
+            e.final_state(f);
+        }
+        e.u32(self.held.len() as u32);
+        for (f, b) in &self.held {
+            e.final_state(f);
+            b.iter().for_each(|v| e.f64(*v));
         }
         let s = &self.session;
         e.u64(s.frames);
@@ -774,20 +809,21 @@ impl ReferenceCheckpoint {
         }
         let mut finals = Vec::with_capacity(nf);
         for _ in 0..nf {
-            let state = d.state().ok_or_else(short)?;
-            let mut vertices = [[0f32; 2]; N_VERTICES];
-            for v in &mut vertices {
-                *v = [d.f32().ok_or_else(short)?, d.f32().ok_or_else(short)?];
-            }
-            let mut shape_units = [0.0; N_SHAPE_UNITS];
-            for v in &mut shape_units {
+            finals.push(d.final_state().ok_or_else(short)?);
+        }
+        let nh = d.u32().ok_or_else(short)? as usize;
+        let most = crate::track::correct::MAX_REPORT_LAG as usize;
+        if nh > most {
+            return Err(corrupt(&format!("{nh} final states held, at most {most}")));
+        }
+        let mut held = Vec::with_capacity(nh);
+        for _ in 0..nh {
+            let f = d.final_state().ok_or_else(short)?;
+            let mut b = [0.0; N_STATE];
+            for v in &mut b {
                 *v = d.f64().ok_or_else(short)?;
             }
-            finals.push(FinalStateMsg {
-                state,
-                vertices,
-                shape_units,
-            });
+            held.push((f, b));
         }
         let frames = d.u64().ok_or_else(short)?;
         let epoch = d.u32().ok_or_else(short)?;
@@ -907,6 +943,7 @@ impl ReferenceCheckpoint {
             references,
             anchors,
             finals,
+            held,
             session: SessionSnapshot {
                 frames,
                 epoch,
@@ -984,6 +1021,7 @@ mod tests {
             references: vec![vec![1.0, 2.0], vec![3.0], vec![]],
             anchors: vec![vec![4.0, 5.0], vec![6.0], vec![]],
             finals: vec![f],
+            held: vec![(f, [0.125; N_STATE])],
             session: SessionSnapshot {
                 frames: 42,
                 epoch: 3,
@@ -1001,10 +1039,14 @@ mod tests {
         let bytes = c.encode();
         assert_eq!(
             bytes.len(),
-            ReferenceCheckpoint::max_len(&[2, 1, 0], 1, 8, None)
+            ReferenceCheckpoint::max_len(&[2, 1, 0], (1, 1), 8, None)
         );
         let back = ReferenceCheckpoint::decode(&bytes, Path::new("x")).unwrap();
         assert_eq!(back.seq, 41);
+        assert_eq!(back.held.len(), 1);
+        assert_eq!(back.held[0].1, [0.125; N_STATE]);
+        assert_eq!(back.held[0].0.vertices, f.vertices);
+        assert_eq!(back.held[0].0.shape_units, f.shape_units);
         assert_eq!(back.references, c.references);
         assert_eq!(back.anchors, c.anchors);
         assert_eq!(back.finals[0].state.lineage, f.state.lineage);
@@ -1073,6 +1115,7 @@ mod tests {
             references: vec![vec![1.0], vec![2.0], vec![3.0]],
             anchors: vec![],
             finals: vec![],
+            held: vec![],
             session: SessionSnapshot {
                 frames: 23,
                 epoch: 1,
@@ -1087,7 +1130,7 @@ mod tests {
         let at = c.encode().len() - 1;
         c.session.correction = Some(correction.clone());
         let bytes = c.encode();
-        let room = ReferenceCheckpoint::max_len(&[1, 1, 1], 0, 0, Some(n));
+        let room = ReferenceCheckpoint::max_len(&[1, 1, 1], (0, 0), 0, Some(n));
         assert!(
             bytes.len() <= room,
             "{} bytes in a room of {room}",

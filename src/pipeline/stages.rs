@@ -243,15 +243,33 @@ pub fn camera_size(
     })
 }
 
-/// The capture's `max_in_flight` (frames published but not yet back on `done`) from its
-/// validated parameters: the catalogue's default
-/// ([`crate::graph::catalogue::MAX_IN_FLIGHT`]) when the graph leaves it out.
-pub fn max_in_flight(params: &std::collections::BTreeMap<String, crate::graph::Value>) -> u64 {
-    params
-        .get("max_in_flight")
+/// The capture's window, frames published but not yet back on `done`: its validated
+/// `max_in_flight` (the catalogue's default,
+/// [`crate::graph::catalogue::MAX_IN_FLIGHT`], when the graph leaves it out), raised to
+/// `report_lag + 1` of a `landmarks` stage: reference-update sends the final state of
+/// frame `m` (which comes back on `done`) only after closing frame `m + report_lag`.
+pub fn max_in_flight(graph: &crate::graph::ValidGraph) -> u64 {
+    let own = graph
+        .stages
+        .iter()
+        .find(|s| s.kind_name() == "capture")
+        .and_then(|s| s.params.get("max_in_flight"))
         .and_then(|v| v.as_int())
         .unwrap_or(crate::graph::catalogue::MAX_IN_FLIGHT)
-        .max(1) as u64
+        .max(1) as u64;
+    let lag = graph
+        .stages
+        .iter()
+        .filter(|s| s.kind_name() == "landmarks")
+        .map(|s| {
+            s.params.get("report_lag").and_then(|v| v.as_int()).map_or(
+                u64::from(crate::track::correct::CorrectionConfig::default().report_lag),
+                |v| v.max(0) as u64,
+            )
+        })
+        .max()
+        .unwrap_or(0);
+    own.max(lag + 1)
 }
 
 /// The SFI index of a CCA kind (`pose-cca` 0, `upper-face-cca` 1, `mouth-cca` 2, with or

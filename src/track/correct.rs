@@ -162,7 +162,17 @@ pub struct CorrectionConfig {
     /// held all the same: learning helps a shape fitted to one frame's landmarks and
     /// harms a given one (docs/correction.md, "The learned shape").
     pub learn_shape: bool,
+    /// Report each frame this many frames late, with the checks applied by then
+    /// (`Session::report_again`; docs/correction.md, "Reporting a frame later"): its
+    /// tracker state plus their output offset, its vertices with the shape learned by
+    /// then. The tracking does not change. Default 2, `delay − 1`: every frame gets the
+    /// checks of the frames up to its own. 0: each frame as it is tracked. At most
+    /// [`MAX_REPORT_LAG`].
+    pub report_lag: u32,
 }
+
+/// The largest [`CorrectionConfig::report_lag`].
+pub const MAX_REPORT_LAG: u32 = 16;
 
 impl Default for CorrectionConfig {
     fn default() -> Self {
@@ -177,6 +187,7 @@ impl Default for CorrectionConfig {
             max_fit_nme: 0.12,
             offset_gain: 1.0,
             learn_shape: true,
+            report_lag: 2,
         }
     }
 }
@@ -220,6 +231,12 @@ impl CorrectionConfig {
             .is_some_and(|r| !(r.is_finite() && r > 0.0))
         {
             return bad("on_residual must be a positive number".into());
+        }
+        if self.report_lag > MAX_REPORT_LAG {
+            return bad(format!(
+                "report_lag must be at most {MAX_REPORT_LAG} frames, got {}",
+                self.report_lag
+            ));
         }
         Ok(())
     }

@@ -37,8 +37,6 @@ pub struct VideoSettings {
     /// Run this pipeline graph in process instead of the library tracker: its capture's
     /// `input`, CCA stages' `init` and sink's `out` set per video.
     pub graph: Option<PathBuf>,
-    /// The library tracker's [`TrackOptions::report_lag`] (0 with a graph).
-    pub report_lag: usize,
 }
 
 /// What became of a video.
@@ -225,7 +223,6 @@ fn track_into(
                 overlay: None,
                 session: settings.session.clone(),
                 jsonl: settings.jsonl,
-                report_lag: settings.report_lag,
             };
             track_video_with(&opts, Some(progress))
                 .map_err(|e| e.to_string())?

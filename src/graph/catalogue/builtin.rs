@@ -135,6 +135,12 @@ pub static KINDS: &[KindSpec] = &[
                 MessageType::Frame,
                 "every decoded frame, in order",
             ),
+            output(
+                "end",
+                MessageType::End,
+                "once, after the last frame: how many frames the run has (link it to \
+                 reference-update.end when a report lag holds final states back)",
+            ),
         ],
         params: &[
             param(
@@ -289,6 +295,16 @@ pub static KINDS: &[KindSpec] = &[
                 MessageType::Check,
                 "the frames the drift correction checks, for the `landmarks` stage",
             ),
+            PortSpec {
+                required: false,
+                ..input(
+                    "end",
+                    MessageType::End,
+                    "the end of the stream (link capture.end here): with the landmarks \
+                     stage's `report_lag`, the final states still held are sent once the \
+                     last frame is closed",
+                )
+            },
         ],
         params: &[
             MODEL,
@@ -431,6 +447,18 @@ pub static KINDS: &[KindSpec] = &[
                 "whether each check also fits the person's shape units, the reported \
                  vertices using their running mean, unless the init file gave the shape \
                  (false: the acquisition's shape)",
+            ),
+            param(
+                "report_lag",
+                ParamType::Int {
+                    min: Some(0),
+                    max: Some(crate::track::correct::MAX_REPORT_LAG as i64),
+                },
+                ParamDefault::Int(2),
+                "reference-update sends each frame's final state this many frames late, with \
+                 the checks applied by then (2 = delay - 1: every frame gets the checks of \
+                 the frames up to its own; 0: as it is tracked); the capture's \
+                 `max_in_flight` must be at least report_lag + 1",
             ),
             param(
                 "nice",

@@ -1,5 +1,6 @@
 //! The checks of a graph's links: each end names a stage and a port of the right
-//! direction and message type, every required input is linked, and every stage is
+//! direction and message type, every required input is linked (reference-update's `end`
+//! too when a `landmarks` stage holds its final states back), and every stage is
 //! reachable from a source (a stage whose required inputs are unlinked), else the cycle
 //! that has no source is named.
 
@@ -185,6 +186,62 @@ pub(super) fn check_inputs(
                 ),
             ));
         }
+    }
+    Ok(())
+}
+
+/// A `landmarks` stage that feeds a reference-update's `observations` and holds final
+/// states back (`report_lag` > 0, its default) needs that reference-update's optional
+/// `end` input linked: without the end of the stream the last final states are never
+/// sent, and the run never ends.
+pub(super) fn check_report_lag(
+    ctx: &Ctx,
+    stages: &[ValidStage],
+    links: &[ResolvedLink],
+) -> Result<(), GraphError> {
+    let default_lag = i64::from(crate::track::correct::CorrectionConfig::default().report_lag);
+    let into = |stage: &str, port: &str| {
+        links
+            .iter()
+            .filter(|l| l.to.stage == stage && l.to.port == port)
+            .map(|l| l.from.stage.clone())
+            .collect::<Vec<_>>()
+    };
+    for (i, ru) in stages.iter().enumerate() {
+        if ru.kind_name() != "reference-update" || !into(&ru.name, "end").is_empty() {
+            continue;
+        }
+        let lagging = into(&ru.name, "observations").into_iter().find_map(|from| {
+            let lm = stages
+                .iter()
+                .find(|s| s.name == from && s.kind_name() == "landmarks")?;
+            let lag = lm
+                .params
+                .get("report_lag")
+                .and_then(Value::as_int)
+                .unwrap_or(default_lag);
+            (lag > 0).then(|| (lm.name.clone(), lag))
+        });
+        let Some((lm, lag)) = lagging else {
+            continue;
+        };
+        let capture = stages
+            .iter()
+            .find(|s| s.kind_name() == "capture")
+            .map_or("capture", |s| s.name.as_str());
+        return Err(ctx.err(
+            ctx.loc.stage(i),
+            Problem::UnconnectedInput {
+                stage: ru.name.clone(),
+                port: "end".into(),
+            },
+            format!(
+                "stage \"{lm}\" has `report_lag` {lag}: \"{}\" sends each final state {lag} \
+                 frames late and must know when the stream ends to send the last ones; add \
+                 the link (\"{capture}.end\", \"{}.end\"), or set \"report_lag\": 0 on \"{lm}\"",
+                ru.name, ru.name
+            ),
+        ));
     }
     Ok(())
 }

@@ -53,6 +53,14 @@ pub(super) fn capture_body(mut cap: Capture, window: u64) -> Body {
         }
         // Frame 0 (read by the runner for training) included.
         st.rec.set_frames(sent);
+        // The end of the stream, for a stage that holds final states back (a report lag).
+        ports.send(
+            "end",
+            Msg::End(crate::pipeline::messages::EndMsg {
+                run_id: cap.run_id(),
+                frames: sent,
+            }),
+        )?;
         // Every frame's final state comes back before the capture stops listening.
         if let Some(d) = done.as_ref() {
             while finished < sent {
@@ -218,6 +226,57 @@ pub(super) fn reference_update_body(
         let states = required_input(&mut ports, "state")?;
         let mut frames = required_input(&mut ports, "frames")?;
         let observations = ports.input("observations");
+        let end = ports.input("end");
+        let run_id = frame0.header.run_id;
+        // The stream's frame count, once the capture said it ended.
+        let mut frames_in_stream: Option<u64> = None;
+        // The next frame to close; `None` at the end of the stream (every frame of it
+        // closed: the held final states then go) or of the frames.
+        let next_frame = |frames: &mut Inbox,
+                          n: &mut Option<u64>,
+                          closed: u64|
+         -> Result<Option<FrameRef>, PipelineError> {
+            loop {
+                if n.is_some_and(|n| closed + 1 >= n) {
+                    return Ok(None);
+                }
+                let Some(e) = end.as_ref().filter(|_| n.is_none()) else {
+                    return frames.next_frame();
+                };
+                match recv_or_frame(e, frames)? {
+                    Came::Frame(f) => return Ok(Some(f)),
+                    Came::Primary(Some(Msg::End(m))) => {
+                        m.validate(run_id)
+                            .map_err(|err| e.protocol(err.to_string()))?;
+                        *n = Some(m.frames);
+                    }
+                    Came::Primary(Some(other)) => {
+                        return Err(e.protocol(format!("unexpected {other:?}")))
+                    }
+                    Came::Primary(None) => return frames.next_frame(),
+                }
+            }
+        };
+        let send_finals = |finals: Vec<crate::pipeline::messages::FinalStateMsg>,
+                           st: &mut Stats,
+                           ports: &Ports|
+         -> Result<(), PipelineError> {
+            for f in finals {
+                if f.state.lineage[LINEAGE_CAPTURE] > 0 {
+                    st.latencies.push(
+                        f.state.lineage[LINEAGE_FINAL]
+                            .saturating_sub(f.state.lineage[LINEAGE_CAPTURE]),
+                    );
+                }
+                if f.state.status
+                    == crate::pipeline::messages::status_code(crate::io::states_csv::Status::Lost)
+                {
+                    st.lost += 1;
+                }
+                ports.send("final", Msg::Final(Box::new(f)))?;
+            }
+            Ok(())
+        };
         let close = |out: crate::pipeline::stages::FrameOutputs,
                      st: &mut Stats,
                      ports: &Ports|
@@ -228,25 +287,15 @@ pub(super) fn reference_update_body(
             for r in out.references {
                 ports.send("reference", Msg::Ref(r))?;
             }
-            let f = out.final_state;
-            if f.state.lineage[LINEAGE_CAPTURE] > 0 {
-                st.latencies.push(
-                    f.state.lineage[LINEAGE_FINAL].saturating_sub(f.state.lineage[LINEAGE_CAPTURE]),
-                );
-            }
-            if f.state.status
-                == crate::pipeline::messages::status_code(crate::io::states_csv::Status::Lost)
-            {
-                st.lost += 1;
-            }
-            ports.send("final", Msg::Final(Box::new(f)))
+            send_finals(out.finals, st, ports)
         };
         let out = ru
             .start(&frame0, tracker0)
             .map_err(stage_err(&ports.stage))?;
         close(out, &mut st, &ports)?;
         // The frame to close next, and its shot-cut signature when it was computed ahead.
-        let mut current = frames.next_frame()?.map(|f| (f, None));
+        let mut current =
+            next_frame(&mut frames, &mut frames_in_stream, ru.last_seq())?.map(|f| (f, None));
         while let Some((frame, cut)) = current.take() {
             let t0 = monotonic_ns();
             let step = ru
@@ -310,9 +359,12 @@ pub(super) fn reference_update_body(
             close(out, &mut st, &ports)?;
             st.record("frame", frame.header.seq, t);
             if current.is_none() {
-                current = frames.next_frame()?.map(|f| (f, None));
+                current = next_frame(&mut frames, &mut frames_in_stream, ru.last_seq())?
+                    .map(|f| (f, None));
             }
         }
+        // The end of the stream: the final states a report lag still holds.
+        send_finals(ru.finish(), &mut st, &ports)?;
         Ok(st)
     })
 }

@@ -468,7 +468,7 @@ pub fn run_in_process(graph: &ValidGraph, opts: RunOptions) -> Result<RunReport,
     .with_acquisitions(acquisitions.clone());
 
     let mut bodies: Vec<Option<Body>> = (0..graph.stages.len()).map(|_| None).collect();
-    let window = crate::pipeline::stages::max_in_flight(&cap_stage.params);
+    let window = crate::pipeline::stages::max_in_flight(graph);
     bodies[capture_i] = Some(capture_body(capture, window));
     // Spin-then-park for the waits answered within microseconds, as between processes.
     let spin = graph.graph.waiting.spin();

@@ -1,6 +1,6 @@
 //! The `capture` stage process: decodes the input and writes each frame once into a loaned
 //! iceoryx2 sample, keeping at most `max_in_flight` frames ahead of the final states
-//! coming back on `done`.
+//! coming back on `done`; after the last frame it sends the frame count on `end`.
 
 use super::*;
 
@@ -83,7 +83,7 @@ pub(super) fn capture(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, Proc
         .get("max_frames")
         .and_then(Value::as_int)
         .map(|m| m.max(1) as u64);
-    let window = crate::pipeline::stages::max_in_flight(p);
+    let window = crate::pipeline::stages::max_in_flight(ctx.graph);
     let size = crate::pipeline::stages::camera_size(p);
     let mut cap = Capture::open_sized(&input, ctx.run.0, max_frames, pacing, size)?;
     // A restarted capture resumes at the first frame the sink has not written.
@@ -117,6 +117,14 @@ pub(super) fn capture(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, Proc
                 .into(),
         )
     })?;
+    // The end of the stream, when a stage waits for it (a report lag): sent once, kept
+    // for a restarted subscriber.
+    let end = ctx
+        .graph
+        .links_from(ctx.name(), "end")
+        .next()
+        .map(|_| ctx.publisher_keeping::<EndMsg>("end", 1))
+        .transpose()?;
     let waiter = Waiter::new()?;
     let _w1 = waiter.watch(&done)?;
     let _w2 = waiter.watch_shutdown(ctx.node)?;
@@ -199,7 +207,13 @@ pub(super) fn capture(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recorder, Proc
         );
         sent += 1;
     }
-    // The end of the input: wait for every frame to come back, then end the run.
+    // The end of the input: say so, wait for every frame to come back, then end the run.
+    if let Some(e) = &end {
+        e.send(EndMsg {
+            run_id: ctx.run.0,
+            frames: sent,
+        })?;
+    }
     while finished < sent {
         let (m, _) = ctx
             .next(&done, &waiter, "the last final states")?

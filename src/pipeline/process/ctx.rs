@@ -74,14 +74,7 @@ impl Ctx<'_> {
     /// How many final states to keep for sending again: the capture's frames in flight,
     /// plus one.
     pub(in crate::pipeline) fn keep_finals(&self) -> usize {
-        let window = self
-            .graph
-            .stages
-            .iter()
-            .find(|s| s.kind_name() == "capture")
-            .map_or(crate::graph::catalogue::MAX_IN_FLIGHT as u64, |s| {
-                crate::pipeline::stages::max_in_flight(&s.params)
-            }) as usize;
+        let window = crate::pipeline::stages::max_in_flight(self.graph) as usize;
         window + 1
     }
 

@@ -29,10 +29,14 @@ pub(super) fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recor
     let _o1 = observations.as_ref().map(|o| w_obs.watch(o)).transpose()?;
     let _o2 = w_obs.watch_shutdown(ctx.node)?;
     let _o3 = w_obs.watch_recovery(ctx.node)?;
+    // The end of the stream (the capture's frame count), for the final states a report
+    // lag holds back: required then (`landmarks::correction_of`).
+    let end_in = ctx.subscriber::<EndMsg>("end")?;
     let w_frames = Waiter::new()?;
     let _f1 = w_frames.watch(&frames)?;
     let _f2 = w_frames.watch_shutdown(ctx.node)?;
     let _f3 = w_frames.watch_recovery(ctx.node)?;
+    let _f4 = end_in.as_ref().map(|e| w_frames.watch(e)).transpose()?;
     let w_state = Waiter::new()?;
     let _s1 = w_state.watch(&states)?;
     let _s2 = w_state.watch_shutdown(ctx.node)?;
@@ -105,7 +109,15 @@ pub(super) fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recor
                     .map(|c| recovery::ReferenceCheckpoint::checks_in_flight(c.delay));
                 Ok(Checkpoint::create(
                     path,
-                    recovery::ReferenceCheckpoint::max_len(&lens, keep, thumb, checks),
+                    recovery::ReferenceCheckpoint::max_len(
+                        &lens,
+                        (
+                            keep,
+                            correction.as_ref().map_or(0, |c| c.report_lag as usize),
+                        ),
+                        thumb,
+                        checks,
+                    ),
                 )?)
             })
             .transpose()
@@ -227,31 +239,53 @@ pub(super) fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recor
             let mut ru = new_ru(&f0);
             let out = ru.start(&frame0, tracker)?;
             events = log_events(&ru, events, &mut rec);
-            health(&mut rec, &out.final_state);
-            let f = out.final_state;
-            recent.push_back(f);
-            ckpt = open_ckpt(&f0)?;
-            // Kept before it is sent: whatever was sent, a restart can send again.
-            if let Some(c) = ckpt.as_mut() {
-                c.write(0, &ru.checkpoint(recent.iter().copied().collect()).encode())?;
+            for f in &out.finals {
+                health(&mut rec, f);
             }
+            ckpt = open_ckpt(&f0)?;
+            keep_sending(&out.finals, &ru, ckpt.as_mut(), &mut recent, keep)?;
             send_refs(&out.references, &mut msg)?;
-            finals.send(f)?;
+            for f in &out.finals {
+                finals.send(*f)?;
+            }
             ru
         }
     };
     // The next frame, taken while the chain tracked the one before, with its shot-cut
     // signature.
     let mut ahead: Option<(super::super::ipc::Frame, crate::track::health::CutSignature)> = None;
+    // The number of frames of the stream, once the capture said it ended.
+    let mut end: Option<u64> = None;
+    let next_in = FrameOrEnd {
+        frames: &frames,
+        end: end_in.as_ref(),
+    };
     loop {
         let (frame, wait_ns, cut) = match ahead.take() {
             Some((f, sig)) => (f, 0, Some(sig)),
             None => {
-                let Some((frame, wait_ns)) = ctx.next(&frames, &w_frames, "the next frame")? else {
+                let Some((got, wait_ns)) = ctx.next(&next_in, &w_frames, "the next frame")? else {
                     break;
                 };
                 rec.count_received(1);
-                (frame, wait_ns, None)
+                match got {
+                    Next::Frame(frame) => (frame, wait_ns, None),
+                    Next::End(m) => {
+                        m.validate(ctx.run.0).map_err(StageError::from)?;
+                        end = Some(m.frames);
+                        if ru.last_seq() + 1 >= m.frames {
+                            send_held(
+                                &mut ru,
+                                &mut rec,
+                                ckpt.as_mut(),
+                                &mut recent,
+                                keep,
+                                &finals,
+                            )?;
+                        }
+                        continue;
+                    }
+                }
             }
         };
         if frame.seq() <= ru.last_seq() {
@@ -327,7 +361,9 @@ pub(super) fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recor
             FrameStep::Closed(out) => (out, step_start, wait_ns),
         };
         events = log_events(&ru, events, &mut rec);
-        health(&mut rec, &out.final_state);
+        for f in &out.finals {
+            health(&mut rec, f);
+        }
         // The check goes out before the checkpoint that says it was asked for: a process
         // killed in between leaves a successor that closes the frame again and asks again
         // (the landmarks stage drops the repeat; its answer, sent again, is taken early).
@@ -335,27 +371,107 @@ pub(super) fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recor
         if let (Some(c), Some(p)) = (out.check, &checks) {
             p.send(c)?;
         }
-        if let Some(c) = ckpt.as_mut() {
-            if recent.len() == keep {
-                recent.pop_front();
-            }
-            recent.push_back(out.final_state);
-            c.write(
-                ru.last_seq(),
-                &ru.checkpoint(recent.iter().copied().collect()).encode(),
-            )?;
-        }
+        keep_sending(&out.finals, &ru, ckpt.as_mut(), &mut recent, keep)?;
         send_refs(&out.references, &mut msg)?;
-        finals.send(out.final_state)?;
+        for f in &out.finals {
+            finals.send(*f)?;
+        }
+        // The stream's last frame closed: the final states a report lag holds go too.
+        if end.is_some_and(|n| ru.last_seq() + 1 >= n) {
+            send_held(&mut ru, &mut rec, ckpt.as_mut(), &mut recent, keep, &finals)?;
+        }
         rec.record("frame", frame.seq(), wait_ns, start, monotonic_ns());
     }
     Ok(rec)
+}
+
+/// Writes the checkpoint after the last frame closed, saying that `sent` are sent: the
+/// last `keep` final states sent are in it, for a successor to send again. (Kept before
+/// they are sent: whatever was sent, a restart can send again.)
+fn keep_sending(
+    sent: &[FinalStateMsg],
+    ru: &ReferenceUpdate,
+    ckpt: Option<&mut Checkpoint>,
+    recent: &mut VecDeque<FinalStateMsg>,
+    keep: usize,
+) -> Result<(), ProcessError> {
+    let Some(c) = ckpt else {
+        return Ok(());
+    };
+    for f in sent {
+        if recent.len() == keep {
+            recent.pop_front();
+        }
+        recent.push_back(*f);
+    }
+    c.write(
+        ru.last_seq(),
+        &ru.checkpoint(recent.iter().copied().collect()).encode(),
+    )?;
+    Ok(())
+}
+
+/// At the end of the stream, once its last frame is closed: sends the final states a
+/// report lag still holds (none a second time), counting the lost ones.
+fn send_held(
+    ru: &mut ReferenceUpdate,
+    rec: &mut Recorder,
+    ckpt: Option<&mut Checkpoint>,
+    recent: &mut VecDeque<FinalStateMsg>,
+    keep: usize,
+    finals: &Publisher<FinalStateMsg>,
+) -> Result<(), ProcessError> {
+    let held = ru.finish();
+    if held.is_empty() {
+        return Ok(());
+    }
+    for f in &held {
+        health(rec, f);
+    }
+    keep_sending(&held, ru, ckpt, recent, keep)?;
+    for f in held {
+        finals.send(f)?;
+    }
+    Ok(())
 }
 
 /// What came while reference-update waited for a frame's state.
 enum Arrival {
     State(StateMsg),
     Frame(crate::pipeline::ipc::Frame),
+}
+
+/// What came while reference-update waited for the next frame.
+enum Next {
+    Frame(crate::pipeline::ipc::Frame),
+    End(EndMsg),
+}
+
+/// The next frame, or the end of the stream (taken only when no frame is queued: the
+/// frames before it are closed first).
+struct FrameOrEnd<'a> {
+    frames: &'a FrameSubscriber,
+    end: Option<&'a Subscriber<EndMsg>>,
+}
+
+impl Inbound for FrameOrEnd<'_> {
+    type Item = Next;
+    fn take(&self) -> Result<Option<Next>, IpcError> {
+        if let Some(f) = self.frames.receive()? {
+            return Ok(Some(Next::Frame(f)));
+        }
+        match self.end {
+            Some(e) => Ok(e.receive()?.map(Next::End)),
+            None => Ok(None),
+        }
+    }
+    fn pending(&self) -> Result<bool, IpcError> {
+        Ok(self.frames.has_samples()?
+            || match self.end {
+                Some(e) => e.has_samples()?,
+                None => false,
+            })
+    }
 }
 
 /// The state reference-update waits for, or the next frame if that comes first (the

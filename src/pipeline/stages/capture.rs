@@ -126,6 +126,11 @@ impl Capture {
         Ok(self.seq)
     }
 
+    /// The run the frames belong to.
+    pub fn run_id(&self) -> u64 {
+        self.run_id
+    }
+
     /// Whether [`Capture::preload`] was called.
     pub fn is_preloaded(&self) -> bool {
         self.preloaded.is_some()

@@ -10,8 +10,11 @@ pub struct FrameOutputs {
     /// that leaves a face followed (`tracked`, or the acquisition frame of a new
     /// tracker), except frame 0; none after a `lost` frame.
     pub references: Vec<RefUpdate>,
-    /// The frame's final state.
-    pub final_state: FinalStateMsg,
+    /// The final states to send, in frame order: the frame's own, or with a report lag
+    /// ([`crate::track::correct::CorrectionConfig::report_lag`]) that of the frame
+    /// `report_lag` before, reported again with the checks applied by now (none for the
+    /// first `report_lag` frames; the rest come from [`ReferenceUpdate::finish`]).
+    pub finals: Vec<FinalStateMsg>,
     /// With a drift correction by a `landmarks` stage: the check of this frame, when the
     /// correction's schedule names it.
     pub check: Option<crate::pipeline::messages::CheckMsg>,
@@ -50,6 +53,11 @@ pub struct ReferenceUpdate {
     /// `landmarks` stage sends its last answers again, possibly before this process has
     /// closed (and asked for) their frame again. Taken when it asks.
     early: std::collections::BTreeMap<u64, crate::track::correct::Observation>,
+    /// The correction's report lag (0 without one).
+    lag: usize,
+    /// The final states closed and not yet sent, oldest first, each with its frame's
+    /// tracker state: at most `lag` of them.
+    held: std::collections::VecDeque<(FinalStateMsg, crate::model::State)>,
 }
 
 impl std::fmt::Debug for ReferenceUpdate {
@@ -80,6 +88,8 @@ impl ReferenceUpdate {
             acquisitions: None,
             delay: None,
             early: Default::default(),
+            lag: 0,
+            held: Default::default(),
         }
     }
 
@@ -96,9 +106,12 @@ impl ReferenceUpdate {
         run_id: u64,
     ) -> Self {
         let delay = correction.delay as u64;
+        let lag = correction.report_lag as usize;
         opts.correction = Some(correction);
         Self {
             delay: Some(delay),
+            lag,
+            held: std::collections::VecDeque::with_capacity(lag + 1),
             ..Self::new(model, camera, config, opts, run_id)
         }
     }
@@ -335,15 +348,68 @@ impl ReferenceUpdate {
             self.session.submit_check(obs).map_err(session_err)?;
         }
         self.early.retain(|&f, _| f > seq);
+        let own = FinalStateMsg {
+            state,
+            vertices,
+            shape_units,
+        };
+        self.held.push_back((own, outcome.tracker_state));
+        let mut finals = Vec::with_capacity(1);
+        while self.held.len() > self.lag {
+            if let Some(h) = self.held.pop_front() {
+                finals.push(self.release(h));
+            }
+        }
         Ok(FrameOutputs {
             references,
-            final_state: FinalStateMsg {
-                state,
-                vertices,
-                shape_units,
-            },
+            finals,
             check,
         })
+    }
+
+    /// A held final state, reported again with the checks applied by now
+    /// ([`Session::report_again`], as `facetrack track` writes it); as it was without a
+    /// lag, for a lost frame and for a frame of a track that has ended. Its lineage's
+    /// final stamp is the time it is sent (the hop to the sink is the transport's, and
+    /// the end-to-end latency includes the lag).
+    fn release(
+        &mut self,
+        (mut m, tracker_state): (FinalStateMsg, crate::model::State),
+    ) -> FinalStateMsg {
+        if self.lag == 0 {
+            return m;
+        }
+        m.state.lineage[LINEAGE_FINAL] = crate::pipeline::messages::monotonic_ns();
+        let Some(status) = crate::pipeline::messages::status_from_code(m.state.status) else {
+            return m;
+        };
+        let out = FrameOutcome {
+            status,
+            state: m.state.b,
+            tracker_state,
+            residuals: Vec::new(),
+            pts: Vec::new(),
+            shape_units: Vec::new(),
+        };
+        let again = self.session.report_again(out, m.state.epoch);
+        if again.pts.is_empty() {
+            return m;
+        }
+        m.state.b = again.state;
+        for (o, p) in m.vertices.iter_mut().zip(&again.pts) {
+            *o = [p[0] as f32, p[1] as f32];
+        }
+        if again.shape_units.len() == m.shape_units.len() {
+            m.shape_units.copy_from_slice(&again.shape_units);
+        }
+        m
+    }
+
+    /// The final states still held at the end of the stream, reported with the checks
+    /// applied by then, in frame order.
+    pub fn finish(&mut self) -> Vec<FinalStateMsg> {
+        let held: Vec<_> = self.held.drain(..).collect();
+        held.into_iter().map(|h| self.release(h)).collect()
     }
 
     /// The last frame closed.
@@ -372,6 +438,7 @@ impl ReferenceUpdate {
                 .unwrap_or_default(),
             anchors: t.map(|t| t.anchors().to_vec()).unwrap_or_default(),
             finals,
+            held: self.held.iter().copied().collect(),
             session: self.session.snapshot(),
         }
     }
@@ -425,6 +492,7 @@ impl ReferenceUpdate {
             .map_err(session_err)?;
         self.last_seq = ckpt.seq;
         self.published = ckpt.session.epoch;
+        self.held = ckpt.held.iter().copied().collect();
         Ok(())
     }
 }
