@@ -81,6 +81,10 @@ pub struct GraphRow {
     pub landmarks_p50_us: Option<f64>,
     /// With a `landmarks` stage: its time per message, max µs (a check).
     pub landmarks_max_us: Option<f64>,
+    /// With a `landmarks` stage: the graph's time per frame (1 / fps) as a ratio to the
+    /// paper graph's between processes with trace events (the median of its runs in the
+    /// same bench): what the drift correction costs the tracking chain.
+    pub per_frame_vs_paper: Option<f64>,
     /// Profiler calls per frame (between processes).
     #[serde(skip)]
     pub profile_calls_per_frame: f64,
@@ -206,6 +210,7 @@ fn ipc_row(graph: &str, r: &LaunchReport) -> GraphRow {
         vs_library: None,
         landmarks_p50_us: landmarks_stage(r).map(|s| s.service_us.p50),
         landmarks_max_us: landmarks_stage(r).map(|s| s.service_us.max),
+        per_frame_vs_paper: None,
         profile_calls_per_frame: r
             .profile
             .stages
@@ -283,6 +288,7 @@ fn library_row(video: &Path, init: &Path) -> Result<GraphRow, AppError> {
         vs_library: None,
         landmarks_p50_us: None,
         landmarks_max_us: None,
+        per_frame_vs_paper: None,
         profile_calls_per_frame: 0.0,
     })
 }
@@ -456,6 +462,11 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
         rows.get(rows.len() / 2).cloned()
     };
     let seven = median(&mut traced);
+    if let Some(paper) = seven.as_ref().filter(|s| s.fps > 0.0) {
+        for g in graphs.iter_mut().filter(|g| g.landmarks_p50_us.is_some()) {
+            g.per_frame_vs_paper = (g.fps > 0.0).then(|| paper.fps / g.fps);
+        }
+    }
     let seven_untraced = median(&mut plain);
     let seven_parked = median(&mut parked);
     if let Some(s) = &seven_parked {
@@ -488,6 +499,7 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
             vs_library: None,
             landmarks_p50_us: None,
             landmarks_max_us: None,
+            per_frame_vs_paper: None,
             profile_calls_per_frame: 0.0,
         });
     }
@@ -605,6 +617,14 @@ pub fn format_table(r: &BenchPipelineReport) -> String {
             g.landmarks_p50_us.unwrap_or(f64::NAN),
             g.landmarks_max_us.unwrap_or(f64::NAN)
         );
+        if let Some(x) = g.per_frame_vs_paper {
+            s += &format!(
+                "{}: time per frame {:.0} µs = {x:.2}x the paper graph's between processes \
+                 (trace events on, the median of its runs; target ≤ 1.2x)\n",
+                g.graph,
+                1e6 / g.fps.max(1e-9)
+            );
+        }
     }
     s += &format!(
         "\nper-hop: raw iceoryx2 256 B {:.1} µs; ours (seven-process State links, p50) {}\n",
