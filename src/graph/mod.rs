@@ -89,8 +89,8 @@
 //!     one message, or stopped (SIGSTOP), for longer has stalled: it is killed and
 //!     handled as a failure.
 //!   - `ports`: `exec` stages only, required there: `(name, direction: In | Out,
-//!     message: Frame | State | Patch | RefUpdate | FinalState, required: true,
-//!     many: false)` ([`PortDecl`]). Built-in kinds have fixed ports.
+//!     message: Frame | State | Patch | RefUpdate | FinalState | Check | Observation |
+//!     End, required: true, many: false)` ([`PortDecl`]). Built-in kinds have fixed ports.
 //! - `links` (default `[]`): `("stage.port", "stage.port")`, from an output to an input
 //!   of the same message type ([`Link`]). An output may feed any number of inputs; an
 //!   input takes one link unless its port is `many` (`patch-warp.requests`). Every

@@ -30,6 +30,12 @@
 //! the reference updates and the final state, and seeds `t + 1` once that frame exists.
 //! The per-frame states are therefore those of `facetrack track` (the equivalence test
 //! compares them). Frame 0 trains every SFI and is written as the `init` row.
+//!
+//! With a [`landmarks`] stage and its report lag (`report_lag`, 2 in `pipeline.ron`),
+//! reference-update sends the final state of frame `t − report_lag` when it closes frame
+//! `t`, reported again with the drift correction's checks applied by then; after its last
+//! frame the capture sends the frame count on `capture.end` ([`messages::EndMsg`]), and
+//! reference-update then sends the ones it still holds.
 
 pub mod bench_ipc;
 pub mod control;
