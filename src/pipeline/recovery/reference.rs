@@ -11,7 +11,7 @@ use crate::pipeline::messages::{FinalStateMsg, StateMsg, N_LINEAGE, N_SFI, N_SHA
 use crate::track::correct::{LearnedShape, Observation, Offset, Outcome};
 use crate::track::health::CutSnapshot;
 
-/// What reference-update keeps after each frame ([`Checkpoint`] payload).
+/// What reference-update keeps after each frame ([`super::Checkpoint`] payload).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ReferenceCheckpoint {
     /// The last frame closed.
