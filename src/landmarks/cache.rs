@@ -7,7 +7,7 @@
 //! batch). The first load writes what it parsed, as the little-endian numbers the predictor
 //! holds, to `<cache dir>/shape-predictor-<key>.bin`; a later load of the same file maps
 //! that copy into memory and reads its 65 MB of leaf values in place
-//! ([`super::leaves`]: no copy of them is made, the operating system brings in the pages
+//! (`super::leaves`: no copy of them is made, the operating system brings in the pages
 //! a prediction reads). The predictions are the same, bit for bit (the same numbers).
 //!
 //! - **Which file:** the key is a hash of the model's absolute path; the copy also records
