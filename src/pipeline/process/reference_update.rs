@@ -30,7 +30,7 @@ pub(super) fn reference_update(ctx: &Ctx<'_>, mut rec: Recorder) -> Result<Recor
     let _o2 = w_obs.watch_shutdown(ctx.node)?;
     let _o3 = w_obs.watch_recovery(ctx.node)?;
     // The end of the stream (the capture's frame count), for the final states a report
-    // lag holds back: required then (`landmarks::correction_of`).
+    // lag holds back (the graph's validator requires the link then).
     let end_in = ctx.subscriber::<EndMsg>("end")?;
     let w_frames = Waiter::new()?;
     let _f1 = w_frames.watch(&frames)?;
