@@ -807,6 +807,19 @@ mod tests {
     use super::*;
 
     #[test]
+    fn an_end_of_another_run_or_of_no_frame_is_refused() {
+        let end = |run_id, frames| EndMsg { run_id, frames };
+        assert_eq!(end(7, 72).validate(7), Ok(()));
+        let e = end(8, 72).validate(7).unwrap_err().to_string();
+        assert!(
+            e.contains("after 72 frames") && e.contains("run 0x8, expected 0x7"),
+            "{e}"
+        );
+        let e = end(7, 0).validate(7).unwrap_err().to_string();
+        assert!(e.contains("no frame"), "{e}");
+    }
+
+    #[test]
     fn an_observation_carries_its_shape_units_and_refuses_a_partial_shape() {
         use crate::track::correct::{Observation, Outcome};
         let check = CheckMsg {

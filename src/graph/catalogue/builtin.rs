@@ -457,8 +457,8 @@ pub static KINDS: &[KindSpec] = &[
                 ParamDefault::Int(2),
                 "reference-update sends each frame's final state this many frames late, with \
                  the checks applied by then (2 = delay - 1: every frame gets the checks of \
-                 the frames up to its own; 0: as it is tracked); the capture's \
-                 `max_in_flight` must be at least report_lag + 1",
+                 the frames up to its own; 0: as it is tracked); the capture's window \
+                 is raised to report_lag + 1, and reference-update's `end` must be linked",
             ),
             param(
                 "nice",
