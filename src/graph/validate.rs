@@ -122,6 +122,19 @@ impl ValidStage {
         }
     }
 
+    /// A `landmarks` stage's report lag (its `report_lag`, which validation filled in
+    /// when the graph left it out): how many frames reference-update holds each final
+    /// state. 0 for every other kind.
+    pub fn report_lag(&self) -> u64 {
+        if self.kind_name() != "landmarks" {
+            return 0;
+        }
+        self.params
+            .get("report_lag")
+            .and_then(Value::as_int)
+            .map_or(0, |v| v.max(0) as u64)
+    }
+
     /// The port called `name` with that direction.
     pub fn port(&self, name: &str, direction: Direction) -> Option<&Port> {
         self.ports

@@ -260,13 +260,7 @@ pub fn max_in_flight(graph: &crate::graph::ValidGraph) -> u64 {
     let lag = graph
         .stages
         .iter()
-        .filter(|s| s.kind_name() == "landmarks")
-        .map(|s| {
-            s.params.get("report_lag").and_then(|v| v.as_int()).map_or(
-                u64::from(crate::track::correct::CorrectionConfig::default().report_lag),
-                |v| v.max(0) as u64,
-            )
-        })
+        .map(|s| s.report_lag())
         .max()
         .unwrap_or(0);
     own.max(lag + 1)

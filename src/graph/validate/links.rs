@@ -199,7 +199,6 @@ pub(super) fn check_report_lag(
     stages: &[ValidStage],
     links: &[ResolvedLink],
 ) -> Result<(), GraphError> {
-    let default_lag = i64::from(crate::track::correct::CorrectionConfig::default().report_lag);
     let into = |stage: &str, port: &str| {
         links
             .iter()
@@ -212,14 +211,8 @@ pub(super) fn check_report_lag(
             continue;
         }
         let lagging = into(&ru.name, "observations").into_iter().find_map(|from| {
-            let lm = stages
-                .iter()
-                .find(|s| s.name == from && s.kind_name() == "landmarks")?;
-            let lag = lm
-                .params
-                .get("report_lag")
-                .and_then(Value::as_int)
-                .unwrap_or(default_lag);
+            let lm = stages.iter().find(|s| s.name == from)?;
+            let lag = lm.report_lag();
             (lag > 0).then(|| (lm.name.clone(), lag))
         });
         let Some((lm, lag)) = lagging else {
