@@ -523,6 +523,16 @@ mod tests {
         assert_eq!(back.held[0].1, [0.125; N_STATE]);
         assert_eq!(back.held[0].0.vertices, f.vertices);
         assert_eq!(back.held[0].0.shape_units, f.shape_units);
+        // More held final states than any report lag holds: refused, naming the file.
+        let mut many = c.clone();
+        many.held = vec![(f, [0.0; N_STATE]); crate::track::correct::MAX_REPORT_LAG as usize + 1];
+        let err = ReferenceCheckpoint::decode(&many.encode(), Path::new("x.ckpt"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("x.ckpt") && err.contains("17 final states held, at most 16"),
+            "{err}"
+        );
         assert_eq!(back.references, c.references);
         assert_eq!(back.anchors, c.anchors);
         assert_eq!(back.finals[0].state.lineage, f.state.lineage);

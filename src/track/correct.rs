@@ -948,6 +948,10 @@ mod tests {
                 on_residual: Some(-1.0),
                 ..ok.clone()
             },
+            CorrectionConfig {
+                report_lag: MAX_REPORT_LAG + 1,
+                ..ok.clone()
+            },
         ] {
             let e = bad.validate().unwrap_err().to_string();
             assert!(e.starts_with("correction configuration:"), "{e}");
