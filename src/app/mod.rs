@@ -384,8 +384,9 @@ pub fn track_video_with(
             let image = overlay_on.then_some(f);
             held.push_back((frames as u64, session.epoch(), out, image));
             while held.len() > lag {
-                let h = held.pop_front().expect("a frame is held");
-                write(&mut session, h)?;
+                if let Some(h) = held.pop_front() {
+                    write(&mut session, h)?;
+                }
             }
             frames += 1;
             if opts.max_frames.is_some_and(|m| frames >= m) {
