@@ -66,7 +66,9 @@ fn the_landmarks_stage_gives_the_library_states_on_a_real_clip() {
     assert_eq!(library.len(), 72);
     for (name, in_process) in [("ipc", false), ("threads", true)] {
         let out = d.join(name);
-        run_ok(&mut run_cmd(&out, in_process));
+        let text = run_ok(&mut run_cmd(&out, in_process));
+        // Every check found its frame (between processes, waiting in shared memory).
+        assert!(!text.contains("no longer kept"), "{name}:\n{text}");
         let rows = read_states(&out.join("states.csv")).unwrap();
         let worst = max_delta(&library, &rows);
         println!("{name}: largest difference to the library {worst:e}");
@@ -114,7 +116,8 @@ fn the_frames_the_checks_correct_are_labelled_as_the_library_labels_them() {
     assert!(corrected.len() >= 10, "corrected frames {corrected:?}");
     for (name, in_process) in [("ipc", false), ("threads", true)] {
         let out = d.join(name);
-        run_ok(&mut run_clip_cmd(&input, &out, in_process));
+        let text = run_ok(&mut run_clip_cmd(&input, &out, in_process));
+        assert!(!text.contains("no longer kept"), "{name}:\n{text}");
         let rows = read_states(&out.join("states.csv")).unwrap();
         let statuses = |rows: &[StateRow]| -> Vec<(u64, Status)> {
             rows.iter().map(|r| (r.frame, r.status)).collect()

@@ -6,7 +6,7 @@
 //! | subscribers | links leaving the port, + `external_subscribers` (default 2: the launcher's progress display and one standalone subscriber) on `FinalState` outputs, + on a `Frame` output the unfused CCA stages whose patch-warp it feeds (they read frame 0 to train) |
 //! | publishers | 1, or 2 when the stage restarts on failure (the restarted process can open the service before the dead one is cleaned up) |
 //! | loans | 2 for `Frame` (decode the next frame while the last is sent), else 1 |
-//! | buffer | `Frame`: the stages downstream of the publisher (frames in flight), at least 2; `Patch`: one per subscriber (each sees every requester's patch), at least 2; `State`: 2; `RefUpdate`: 3 (each subscriber sees one update per SFI per frame); `FinalState`: 8 (sinks writing to disk lag) |
+//! | buffer | `Frame`: the stages downstream of the publisher (frames in flight), at least 2, and at least `min(delay, 8) + max_in_flight + 1` where a `landmarks` stage reads it (its frames wait there for their check); `Patch`: one per subscriber (each sees every requester's patch), at least 2; `State`: 2; `RefUpdate`: 3 (each subscriber sees one update per SFI per frame); `FinalState`: 8 (sinks writing to disk lag) |
 //! | history | 1 for `State`, `RefUpdate` and `FinalState` (a subscriber that connects late gets the latest), else 0; but 0 for `FinalState` in a graph where a stage restarts: there its publishers keep the last `max_in_flight` + 1 and send them again, oldest first, when a restarted stage rejoins, and the history sample, delivered before them, would reach the new process out of order (with `max_in_flight` 2, a restarted stage between the sink and `capture.done` saw frame 51's final state before frame 50's and passed it on) |
 //! | max slice length | `Frame` from `capture`: width·height·3 bytes when both params are given; else unknown (size from the opened video) |
 //!
@@ -107,7 +107,16 @@ pub(crate) fn derive(
                 };
             let publishers = if stage.restart.restarts() { 2 } else { 1 };
             let (loans, buffer, history) = match port.message {
-                MessageType::Frame => (2, downstream(&stage.name, links).max(2), 0),
+                MessageType::Frame => (
+                    2,
+                    downstream(&stage.name, links).max(2).max(check_queue(
+                        &stage.name,
+                        &port.name,
+                        stages,
+                        links,
+                    )),
+                    0,
+                ),
                 MessageType::Patch => (1, subscribers.max(2), 0),
                 MessageType::State => (1, 2, 1),
                 // Every CCA stage sees the updates of all three SFIs of a frame.
@@ -224,6 +233,30 @@ fn training_readers(
 }
 
 /// The number of stages reachable from `stage` along links.
+/// The frames a `landmarks` stage fed by output `stage.port` needs in its queue: it takes
+/// a frame only when that frame's check comes (src/pipeline/landmarks.rs), which is sent
+/// when reference-update closes the frame; until the answer is due, `delay` frames
+/// later, the capture may send `max_in_flight` frames beyond the last closed one. So
+/// the newest `delay + max_in_flight` frames always include the checked one; one more
+/// for room. A `delay` over [`MAX_QUEUED_DELAY`] counts as that many (the queue is in
+/// shared memory, a frame per place and subscriber): the idle stage takes its frame at
+/// once, and only one kept from its work that long would answer "not checked". 0 when
+/// no `landmarks` stage reads the output.
+fn check_queue(stage: &str, port: &str, stages: &[ValidStage], links: &[ResolvedLink]) -> usize {
+    let window = crate::graph::validate::max_in_flight(stages);
+    links
+        .iter()
+        .filter(|l| l.from.stage == stage && l.from.port == port)
+        .filter_map(|l| stages.iter().find(|s| s.name == l.to.stage))
+        .filter(|s| s.kind_name() == "landmarks")
+        .map(|s| (s.check_delay().min(MAX_QUEUED_DELAY) + window + 1) as usize)
+        .max()
+        .unwrap_or(0)
+}
+
+/// The longest correction delay a frame queue is sized for ([`check_queue`]).
+pub const MAX_QUEUED_DELAY: u64 = 8;
+
 fn downstream(stage: &str, links: &[ResolvedLink]) -> usize {
     let mut succ: HashMap<&str, Vec<&str>> = HashMap::new();
     for l in links {

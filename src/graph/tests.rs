@@ -156,6 +156,31 @@ fn the_default_graph_is_the_paper_graph_and_the_landmarks_stage() {
     assert_eq!((c.every, c.delay, c.report_lag), (5, 3, 2));
 }
 
+/// The landmarks stage takes a frame only when its check comes (src/pipeline/landmarks.rs):
+/// the frames wait in the frame service's queue, which holds the newest `delay +
+/// max_in_flight + 1` (a delay over 8 counting as 8), however few stages are downstream.
+#[test]
+fn the_frames_of_a_landmarks_stage_wait_in_a_queue_as_long_as_a_check_can_take() {
+    let text = std::fs::read_to_string(root().join("pipeline.ron")).unwrap();
+    let queue = |sets: &[&str]| {
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        let g = parse_with_overrides(&text, "pipeline.ron", &sets).expect("valid");
+        g.limits
+            .service("capture", "frames")
+            .expect("frames")
+            .buffer
+    };
+    // delay 3 + 3 in flight + 1; the seven stages downstream of the capture need as many.
+    assert_eq!(queue(&[]), 7);
+    assert_eq!(queue(&["landmarks.delay=6"]), 10);
+    // A longer delay counts as 8 (the queue is in shared memory).
+    assert_eq!(queue(&["landmarks.delay=1000"]), 12);
+    assert_eq!(queue(&["landmarks.delay=2", "capture.max_in_flight=6"]), 9);
+    // Without a landmarks stage, the stages downstream (six).
+    let paper = parse(DEFAULT, "paper.ron").expect("valid");
+    assert_eq!(paper.limits.service("capture", "frames").unwrap().buffer, 6);
+}
+
 /// A landmarks stage that holds the final states back (`report_lag`, by default 2) needs
 /// the end of the stream linked into reference-update; with `report_lag: 0` it does not.
 #[test]

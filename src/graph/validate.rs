@@ -126,11 +126,23 @@ impl ValidStage {
     /// when the graph left it out): how many frames reference-update holds each final
     /// state. 0 for every other kind.
     pub fn report_lag(&self) -> u64 {
+        self.landmarks_frames("report_lag")
+    }
+
+    /// A `landmarks` stage's correction delay (its `delay`, filled in likewise): the
+    /// answer to the check of frame `n` is applied when frame `n + delay` starts. 0 for
+    /// every other kind.
+    pub fn check_delay(&self) -> u64 {
+        self.landmarks_frames("delay")
+    }
+
+    /// A `landmarks` stage's frame-count parameter `name`; 0 for every other kind.
+    fn landmarks_frames(&self, name: &str) -> u64 {
         if self.kind_name() != "landmarks" {
             return 0;
         }
         self.params
-            .get("report_lag")
+            .get(name)
             .and_then(Value::as_int)
             .map_or(0, |v| v.max(0) as u64)
     }
@@ -141,6 +153,22 @@ impl ValidStage {
             .iter()
             .find(|p| p.name == name && p.direction == direction)
     }
+}
+
+/// How many frames the capture of `stages` keeps in flight: its `max_in_flight`
+/// ([`crate::graph::catalogue::MAX_IN_FLIGHT`], when the graph leaves it out), raised to
+/// `report_lag + 1` of a `landmarks` stage: reference-update sends the final state of
+/// frame `m` (which comes back on `done`) only after closing frame `m + report_lag`.
+pub fn max_in_flight(stages: &[ValidStage]) -> u64 {
+    let own = stages
+        .iter()
+        .find(|s| s.kind_name() == "capture")
+        .and_then(|s| s.params.get("max_in_flight"))
+        .and_then(|v| v.as_int())
+        .unwrap_or(crate::graph::catalogue::MAX_IN_FLIGHT)
+        .max(1) as u64;
+    let lag = stages.iter().map(|s| s.report_lag()).max().unwrap_or(0);
+    own.max(lag + 1)
 }
 
 /// A port of a validated stage.

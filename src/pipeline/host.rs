@@ -310,6 +310,9 @@ pub(super) fn serve_ipc(
         // One message per link per round, so that no input starves another.
         let mut got = false;
         for i in 0..links.len() {
+            if !stage.takes(links[i].port) {
+                continue;
+            }
             let handled = take_one(
                 ctx,
                 &subs[i],

@@ -6,15 +6,29 @@
 //! [`CorrectionConfig`] (this stage's parameters) and no landmarker of its own: after
 //! closing a tracked frame `n` that the schedule names, it sends a [`CheckMsg`] (frame,
 //! tracked state, the person's shape units and camera) on its `checks` output. This stage
-//! keeps a copy of the last [`KEEP_FRAMES`] frames, runs
-//! [`crate::track::correct::observe`] — dlib's 68 points in the box of the tracked state,
-//! the model fitted from it with the person's shape held — on frame `n`, and sends the
-//! answer back ([`ObservationMsg`]). Reference-update gives it to the session
+//! runs [`crate::track::correct::observe`] — dlib's 68 points in the box of the tracked
+//! state, the model fitted from it with the person's shape held — on frame `n`, and sends
+//! the answer back ([`ObservationMsg`]). Reference-update gives it to the session
 //! ([`Session::submit_check`](crate::app::session::Session::submit_check)), which applies
 //! it when frame `n + delay` starts, exactly as `facetrack track --correct-every E
 //! --correct-delay D` does with its worker thread: the states are the library's. The
 //! chain does not wait for a check unless its answer is due and late (then
 //! reference-update waits on `observations`).
+//!
+//! # The frames
+//!
+//! Frame `n` is published before its check, which comes once the chain has closed `n`.
+//! Between processes the frames neither wake this stage nor are taken while no check
+//! waits ([`Stage::wakes_on`], [`Stage::takes`]): they stay in the frame service's queue
+//! in shared memory; a check wakes the stage, which then takes the queued frames up to its
+//! own, releases the older ones and reads that one in place. No copy, and one wake-up per
+//! check instead of one per frame (docs/speed.md, "The landmarks stage takes only the
+//! frames it checks"). The queue keeps the newest frames, at least `delay` +
+//! `max_in_flight` + 1 ([`crate::graph::limits`], a delay over 8 counting as 8): as many
+//! as the capture can send before the check's answer is due. A restarted process is woken
+//! by frames too: the peers send their last checks and frames again as it rejoins, in
+//! either order. In one process every frame comes, as shared pixels: the last
+//! [`KEEP_FRAMES`] newer than the last check are kept (no copy either).
 
 use std::collections::VecDeque;
 use std::path::PathBuf;
@@ -25,14 +39,15 @@ use serde::Deserialize;
 use super::messages::{CheckMsg, ObservationMsg};
 use super::stage::{Inbound, Message, Outputs, Stage, StageContext};
 use super::stages::StageError;
-use crate::frame::Frame;
+use crate::frame::{Frame, FrameView};
 use crate::graph::catalogue::{self, KindSpec};
 use crate::landmarks::ShapePredictor;
 use crate::model::{Camera, FaceModel};
 use crate::track::correct::{observe, CorrectionConfig, Subject};
 
-/// Frames kept for the checks to come: a check of frame `n` comes once reference-update
-/// closed it, while the capture is at most `max_in_flight` frames ahead.
+/// Frames kept for the checks to come, in one process (module documentation): a check
+/// of frame `n` comes once reference-update closed it, while the capture is at most
+/// `max_in_flight` frames ahead.
 pub const KEEP_FRAMES: usize = 8;
 
 /// The stage's default nice increment (its `nice` parameter): measured in
@@ -122,8 +137,13 @@ pub fn correction_of(
 pub struct Landmarks {
     model: FaceModel,
     landmarker: Arc<ShapePredictor>,
-    /// Copies of the last frames, oldest first.
-    frames: VecDeque<(u64, Frame)>,
+    /// The last frames newer than the newest check, oldest first (shared pixels in one
+    /// process; between processes a frame is only taken while a check waits for it).
+    frames: VecDeque<(u64, Arc<Frame>)>,
+    /// The newest frame that came.
+    newest_frame: Option<u64>,
+    /// The newest check that came (checks come in frame order).
+    newest_check: Option<u64>,
     /// Checks whose frame has not come yet.
     waiting: Vec<CheckMsg>,
     /// The person of the last check (the same until the track's learned shape changes).
@@ -132,6 +152,8 @@ pub struct Landmarks {
     learn_shape: bool,
     /// Its `nice` parameter.
     nice: i32,
+    /// A restarted process (its checks' frames may come after them).
+    restarted: bool,
 }
 
 impl Landmarks {
@@ -151,35 +173,40 @@ impl Landmarks {
         s
     }
 
-    /// Answers check `c` on its frame.
-    fn answer(&mut self, c: &CheckMsg, out: &mut Outputs<'_>) -> Result<(), StageError> {
-        let subject = self.subject(c);
-        let Some((_, frame)) = self.frames.iter().find(|(s, _)| *s == c.seq) else {
-            // Only after a restart of this stage, or with more than KEEP_FRAMES frames in
-            // flight: the check is answered "no face", so nothing is corrected, and said.
-            eprintln!(
-                "warning: frame {} is no longer kept (the last {KEEP_FRAMES} frames are): \
-                 not checked, no correction",
-                c.seq
-            );
-            let obs = crate::track::correct::Observation {
-                frame: c.seq,
-                tracked: c.b,
-                outcome: crate::track::correct::Outcome::NoFace,
-            };
-            return out.send(
-                "observations",
-                super::stage::Outbound::Observation(ObservationMsg::of(&obs, c)),
-            );
+    /// Answers check `c` without its frame, which went by untaken: only after a restart
+    /// of this stage, or when the frame service's queue dropped it (module
+    /// documentation). The check is answered "no face", so nothing is corrected, and
+    /// said.
+    fn answer_missed(&mut self, c: &CheckMsg, out: &mut Outputs<'_>) -> Result<(), StageError> {
+        eprintln!(
+            "warning: frame {} is no longer kept (a frame is kept until its check comes, \
+             at most {KEEP_FRAMES} in one process): not checked, no correction",
+            c.seq
+        );
+        let obs = crate::track::correct::Observation {
+            frame: c.seq,
+            tracked: c.b,
+            outcome: crate::track::correct::Outcome::NoFace,
         };
-        let view = frame
-            .view()
-            .map_err(|e| StageError::Protocol(format!("frame {}: {e}", c.seq)))?;
+        out.send(
+            "observations",
+            super::stage::Outbound::Observation(ObservationMsg::of(&obs, c)),
+        )
+    }
+
+    /// Answers check `c` on its frame `view`.
+    fn answer(
+        &mut self,
+        c: &CheckMsg,
+        view: &FrameView<'_>,
+        out: &mut Outputs<'_>,
+    ) -> Result<(), StageError> {
+        let subject = self.subject(c);
         let lm = self.landmarker.as_ref();
         // The shape is fitted only when this stage's `learn_shape` allows it and the
         // check's track learns it (not a shape given by an init file).
         let learn = self.learn_shape && c.learn_shape == 1;
-        let obs = observe(lm, &subject, &view, c.seq, &c.b, learn)?;
+        let obs = observe(lm, &subject, view, c.seq, &c.b, learn)?;
         out.send(
             "observations",
             super::stage::Outbound::Observation(ObservationMsg::of(&obs, c)),
@@ -205,10 +232,13 @@ impl Stage for Landmarks {
             model,
             landmarker,
             frames: VecDeque::with_capacity(KEEP_FRAMES + 1),
+            newest_frame: None,
+            newest_check: None,
             waiting: Vec::new(),
             subject: None,
             learn_shape: correction.learn_shape,
             nice: p.nice,
+            restarted: ctx.restart > 0,
         })
     }
 
@@ -216,32 +246,74 @@ impl Stage for Landmarks {
         match m.message {
             Message::Frame(f) => {
                 let seq = f.frame_header().seq;
-                let copy = f.checked_view()?.to_owned_frame();
-                self.frames.push_back((seq, copy));
-                while self.frames.len() > KEEP_FRAMES {
-                    self.frames.pop_front();
-                }
-                // Checks of this frame, and of older ones that never came (they went
-                // with a killed process of this stage: answered "not checked").
+                self.newest_frame = self.newest_frame.max(Some(seq));
+                // Checks of this frame, read in place; and of older ones whose frame went
+                // by (answered "not checked").
                 let (due, rest): (Vec<CheckMsg>, Vec<CheckMsg>) =
                     self.waiting.drain(..).partition(|c| c.seq <= seq);
                 self.waiting = rest;
+                let mut view = None;
                 for c in &due {
-                    self.answer(c, out)?;
+                    if c.seq < seq {
+                        self.answer_missed(c, out)?;
+                        continue;
+                    }
+                    if view.is_none() {
+                        view = Some(f.checked_view()?);
+                    }
+                    self.answer(c, view.as_ref().expect("set above"), out)?;
+                }
+                // A frame no check has come for yet may still be checked: kept (shared,
+                // in one process; between processes only taken while a check waits).
+                if self.newest_check.is_none_or(|n| seq > n) {
+                    self.frames.push_back((seq, f.to_shared()?));
+                    while self.frames.len() > KEEP_FRAMES {
+                        self.frames.pop_front();
+                    }
                 }
                 Ok(())
             }
             Message::Check(c) => {
-                let newest = self.frames.back().map(|(s, _)| *s);
-                if newest.is_some_and(|n| n >= c.seq) {
-                    self.answer(c, out)
-                } else {
-                    self.waiting.push(*c);
-                    Ok(())
+                self.newest_check = self.newest_check.max(Some(c.seq));
+                let kept = self
+                    .frames
+                    .iter()
+                    .find(|(s, _)| *s == c.seq)
+                    .map(|(_, f)| f.clone());
+                let seen = self.newest_frame.is_some_and(|n| n >= c.seq);
+                let result = match kept {
+                    Some(frame) => {
+                        let view = frame
+                            .view()
+                            .map_err(|e| StageError::Protocol(format!("frame {}: {e}", c.seq)))?;
+                        self.answer(c, &view, out)
+                    }
+                    None if seen => self.answer_missed(c, out),
+                    None => {
+                        self.waiting.push(*c);
+                        Ok(())
+                    }
+                };
+                // Checks come in frame order: older frames are not checked any more.
+                while self.frames.front().is_some_and(|(s, _)| *s <= c.seq) {
+                    self.frames.pop_front();
                 }
+                result
             }
             other => Err(StageError::Protocol(format!("{other:?} on `{}`", m.port))),
         }
+    }
+
+    /// Between processes the frames do not wake the stage: a check does, and its frame
+    /// is then in the queue; except in a restarted process (module documentation).
+    fn wakes_on(&self, port: &str) -> bool {
+        port != "frames" || self.restarted
+    }
+
+    /// Frames are taken only while a check waits for its frame: the others stay in
+    /// shared memory, uncopied.
+    fn takes(&self, port: &str) -> bool {
+        port != "frames" || !self.waiting.is_empty()
     }
 
     fn finish(&mut self) -> Result<(), StageError> {

@@ -357,6 +357,18 @@ pub trait Stage: Send + 'static {
         true
     }
 
+    /// Whether the host takes the next message of input `port` now (default: yes). It
+    /// asks before each message. Between processes a message not taken stays queued in
+    /// the transport (a frame: in shared memory, uncopied) until the stage takes it, up
+    /// to the link's buffer, past which the transport drops the oldest. Only for an input
+    /// that does not wake the stage ([`Stage::wakes_on`]), and only when another input
+    /// says when to take it: the `landmarks` stage takes frames while a check waits for
+    /// its frame. Threads in one process take every message (their frames are shared,
+    /// not copied: [`FrameInput::to_shared`](super::stages::FrameInput::to_shared)).
+    fn takes(&self, _port: &str) -> bool {
+        true
+    }
+
     /// The frames this stage has finished, for the run's report (the sink: its rows);
     /// `None` (the default): the host counts the frames it delivered.
     fn frames_done(&self) -> Option<u64> {
@@ -420,6 +432,8 @@ pub trait DynStage: Send {
     fn restore(&mut self, snapshot: &[u8]) -> Result<(), StageError>;
     /// [`Stage::wakes_on`].
     fn wakes_on(&self, port: &str) -> bool;
+    /// [`Stage::takes`].
+    fn takes(&self, port: &str) -> bool;
     /// [`Stage::frames_done`].
     fn frames_done(&self) -> Option<u64>;
     /// [`Stage::finish`].
@@ -443,6 +457,9 @@ impl<S: Stage> DynStage for S {
     }
     fn wakes_on(&self, port: &str) -> bool {
         Stage::wakes_on(self, port)
+    }
+    fn takes(&self, port: &str) -> bool {
+        Stage::takes(self, port)
     }
     fn frames_done(&self) -> Option<u64> {
         Stage::frames_done(self)

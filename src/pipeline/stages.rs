@@ -133,6 +133,10 @@ pub trait FrameInput {
     fn checked_view(&self) -> Result<FrameView<'_>, MessageError> {
         frame_view(self.frame_header(), self.payload())
     }
+    /// The frame as pixels that outlive the message, its header checked: in process the
+    /// same shared pixels (no copy), between processes a packed copy of the
+    /// shared-memory sample.
+    fn to_shared(&self) -> Result<Arc<Frame>, MessageError>;
     /// [`FrameInput::checked_view`] of the frame that `what()` (e.g. "state 12", built
     /// only on a mismatch) needs, which must be frame `seq`.
     fn view_for(&self, seq: u64, what: impl FnOnce() -> String) -> Result<FrameView<'_>, StageError>
@@ -157,6 +161,10 @@ impl FrameInput for FrameRef {
     fn payload(&self) -> &[u8] {
         &self.frame.data
     }
+    fn to_shared(&self) -> Result<Arc<Frame>, MessageError> {
+        self.checked_view()?;
+        Ok(self.frame.clone())
+    }
 }
 
 impl FrameInput for super::ipc::Frame {
@@ -165,6 +173,9 @@ impl FrameInput for super::ipc::Frame {
     }
     fn payload(&self) -> &[u8] {
         self.bytes()
+    }
+    fn to_shared(&self) -> Result<Arc<Frame>, MessageError> {
+        Ok(Arc::new(self.checked_view()?.to_owned_frame()))
     }
 }
 
@@ -243,27 +254,11 @@ pub fn camera_size(
     })
 }
 
-/// The capture's window, frames published but not yet back on `done`: its validated
-/// `max_in_flight` (the catalogue's default,
-/// [`crate::graph::catalogue::MAX_IN_FLIGHT`], when the graph leaves it out), raised to
-/// `report_lag + 1` of a `landmarks` stage: reference-update sends the final state of
-/// frame `m` (which comes back on `done`) only after closing frame `m + report_lag`.
+/// The capture's window, frames published but not yet back on `done`
+/// ([`crate::graph::validate::max_in_flight`], which the frame services' queues are sized
+/// from too).
 pub fn max_in_flight(graph: &crate::graph::ValidGraph) -> u64 {
-    let own = graph
-        .stages
-        .iter()
-        .find(|s| s.kind_name() == "capture")
-        .and_then(|s| s.params.get("max_in_flight"))
-        .and_then(|v| v.as_int())
-        .unwrap_or(crate::graph::catalogue::MAX_IN_FLIGHT)
-        .max(1) as u64;
-    let lag = graph
-        .stages
-        .iter()
-        .map(|s| s.report_lag())
-        .max()
-        .unwrap_or(0);
-    own.max(lag + 1)
+    crate::graph::validate::max_in_flight(&graph.stages)
 }
 
 /// The SFI index of a CCA kind (`pose-cca` 0, `upper-face-cca` 1, `mouth-cca` 2, with or

@@ -335,7 +335,8 @@ pub static KINDS: &[KindSpec] = &[
             input(
                 "frames",
                 MessageType::Frame,
-                "the frames (copied while a check of them may come)",
+                "the frames (between processes left in shared memory until their check \
+                 comes, then read in place)",
             ),
             input(
                 "checks",
