@@ -24,6 +24,10 @@
 //!    printed as a ratio to it (`"transport": "library"` in the JSON `graphs`).
 //! 7. **Waiting**: the seven-process graph once more with `waiting: (spin_us: 0)` (park
 //!    at once on the WaitSet), against the graph's own bounded spin-then-park.
+//! 8. **The drift correction's cost**: the default `pipeline.ron` (the seven and its
+//!    `landmarks` stage) with trace events, three runs, each after a seven-process round;
+//!    its time per frame as a ratio to the seven-process graph's (medians), and the
+//!    landmarks stage's time per message.
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -77,13 +81,14 @@ pub struct GraphRow {
     pub state_hop_p50_us: Option<f64>,
     /// Throughput as a ratio to the library row's (`None` for the library row).
     pub vs_library: Option<f64>,
-    /// With a `landmarks` stage: its time per message, p50 µs (a check, or a frame copied).
+    /// With a `landmarks` stage: its time per message, p50 µs (a check, or frames taken).
     pub landmarks_p50_us: Option<f64>,
     /// With a `landmarks` stage: its time per message, max µs (a check).
     pub landmarks_max_us: Option<f64>,
-    /// With a `landmarks` stage: the graph's time per frame (1 / fps) as a ratio to the
-    /// paper graph's between processes with trace events (the median of its runs in the
-    /// same bench): what the drift correction costs the tracking chain.
+    /// With a `landmarks` stage: the graph's time per frame (1 / fps, the median of its
+    /// three runs) as a ratio to the paper graph's between processes with trace events
+    /// (the median of its three runs, alternated with these in the same bench): what the
+    /// drift correction costs the tracking chain.
     pub per_frame_vs_paper: Option<f64>,
     /// Profiler calls per frame (between processes).
     #[serde(skip)]
@@ -147,6 +152,9 @@ pub struct BenchPipelineReport {
     pub seven_fps_plain: Vec<f64>,
     /// ... and with them.
     pub seven_fps_traced: Vec<f64>,
+    /// The default graph's runs (with its `landmarks` stage, trace events on), fps, in
+    /// run order: each after a seven-process run of its round.
+    pub landmarks_fps_traced: Vec<f64>,
     /// Idle CPU per stage (percent of one core), seven-process graph.
     pub idle_cpu_pct: Vec<(String, f64)>,
 }
@@ -403,21 +411,24 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
     let mut parked = Vec::new();
     let spin0 = spin_zero_copy(&args.root.join("pipelines/paper.ron"), &args.work)?;
     let spin0_name = "pipelines/paper.ron, spin_us 0";
+    // The default graph (the drift correction's landmarks stage beside the seven: its
+    // checks' cost) alternates with them too: its time per frame is a ratio to theirs.
     let runs = [
         ("pipelines/paper.ron", false),
         ("pipelines/paper.ron", true),
         (spin0_name, true),
-        ("pipelines/paper.ron", false),
-        ("pipelines/paper.ron", true),
-        (spin0_name, true),
-        ("pipelines/paper.ron", false),
-        ("pipelines/paper.ron", true),
-        (spin0_name, true),
-        ("pipelines/fused.ron", true),
-        // The default graph: the drift correction's landmarks stage beside the seven (its
-        // checks' cost).
         ("pipeline.ron", true),
+        ("pipelines/paper.ron", false),
+        ("pipelines/paper.ron", true),
+        (spin0_name, true),
+        ("pipeline.ron", true),
+        ("pipelines/paper.ron", false),
+        ("pipelines/paper.ron", true),
+        (spin0_name, true),
+        ("pipeline.ron", true),
+        ("pipelines/fused.ron", true),
     ];
+    let mut corrected = Vec::new();
     for (i, (graph, trace)) in runs.into_iter().enumerate() {
         let tag = graph.trim_end_matches(".ron").replace(['/', ',', ' '], "-");
         let out = args.work.join(format!("{tag}-{i}"));
@@ -447,6 +458,7 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
             ("pipelines/paper.ron", false) => plain.push(row),
             ("pipelines/paper.ron", true) => traced.push(row),
             (g, _) if g == spin0_name => parked.push(row),
+            ("pipeline.ron", _) => corrected.push(row),
             _ => graphs.push(row),
         }
     }
@@ -461,11 +473,14 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
         rows.sort_by(|a, b| a.fps.total_cmp(&b.fps));
         rows.get(rows.len() / 2).cloned()
     };
+    let landmarks_fps_traced: Vec<f64> = corrected.iter().map(|r| r.fps).collect();
     let seven = median(&mut traced);
-    if let Some(paper) = seven.as_ref().filter(|s| s.fps > 0.0) {
-        for g in graphs.iter_mut().filter(|g| g.landmarks_p50_us.is_some()) {
-            g.per_frame_vs_paper = (g.fps > 0.0).then(|| paper.fps / g.fps);
-        }
+    if let Some(mut g) = median(&mut corrected) {
+        g.per_frame_vs_paper = seven
+            .as_ref()
+            .filter(|p| p.fps > 0.0 && g.fps > 0.0)
+            .map(|p| p.fps / g.fps);
+        graphs.push(g);
     }
     let seven_untraced = median(&mut plain);
     let seven_parked = median(&mut parked);
@@ -553,6 +568,7 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
             .unwrap_or(0.0),
         seven_fps_plain,
         seven_fps_traced,
+        landmarks_fps_traced,
         idle_cpu_pct,
     })
 }
@@ -612,7 +628,7 @@ pub fn format_table(r: &BenchPipelineReport) -> String {
     }
     for g in r.graphs.iter().filter(|g| g.landmarks_p50_us.is_some()) {
         s += &format!(
-            "{}: the landmarks stage's time per message p50 {:.1} µs (a frame copied), max {:.0} µs (a check)\n",
+            "{}: the landmarks stage's time per message p50 {:.1} µs, max {:.0} µs (a check)\n",
             g.graph,
             g.landmarks_p50_us.unwrap_or(f64::NAN),
             g.landmarks_max_us.unwrap_or(f64::NAN)
@@ -620,9 +636,12 @@ pub fn format_table(r: &BenchPipelineReport) -> String {
         if let Some(x) = g.per_frame_vs_paper {
             s += &format!(
                 "{}: time per frame {:.0} µs = {x:.2}x the paper graph's between processes \
-                 (trace events on, the median of its runs; target ≤ 1.2x)\n",
+                 (trace events on, medians of 3 alternated runs each: {:.0?} against {:.0?} \
+                 fps; target ≤ 1.2x)\n",
                 g.graph,
-                1e6 / g.fps.max(1e-9)
+                1e6 / g.fps.max(1e-9),
+                r.landmarks_fps_traced,
+                r.seven_fps_traced
             );
         }
     }
