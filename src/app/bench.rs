@@ -240,6 +240,32 @@ pub fn run(model_path: Option<&std::path::Path>, runs: usize) -> Result<BenchRep
         us,
         None,
     ));
+    // The same from a cold cache, as in a pipeline between two checks (the frames and the
+    // chain's work in between evict the leaves read): 64 MB, twice the last-level cache
+    // of this machine, read before each call (not timed).
+    let mut evict = vec![1u8; 64 << 20];
+    let mut failed = None;
+    let mut cold = Vec::with_capacity(runs);
+    for i in 0..runs {
+        for line in evict.chunks_mut(64) {
+            line[0] = line[0].wrapping_add(i as u8);
+        }
+        std::hint::black_box(&evict);
+        let t = Instant::now();
+        if let Err(e) = sp.predict(&f0, &bx) {
+            failed = Some(e);
+        }
+        cold.push(t.elapsed().as_secs_f64() * 1e6);
+    }
+    drop(evict);
+    if let Some(e) = failed {
+        return Err(AppError::Other(e.to_string()));
+    }
+    lines.push(line(
+        "the same 68 landmarks, the model out of the cache (64 MB written before each)",
+        cold,
+        None,
+    ));
     // A drift-correction check (`correct::observe`): the prediction above and the fits
     // to its points, from a tracked state a little off the face's (1° pitch, 1 % depth),
     // with the person's shape held and with its shape units fitted too (a track that
