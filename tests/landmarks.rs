@@ -253,15 +253,9 @@ fn the_cached_copy_predicts_the_same_and_is_dropped_when_stale() {
     let (copied, how) = load();
     assert_eq!(how, Loaded::FromCopy);
     assert_eq!(copied.size(), sp.size());
-    for row in fixture() {
-        let frame = self::load(&row.source, row.frame);
-        let view = frame.view().unwrap();
-        let a = parsed.predict(&view, &dlib_box(row.rect)).unwrap();
-        let b = copied.predict(&view, &dlib_box(row.rect)).unwrap();
-        let c = sp.predict(&view, &dlib_box(row.rect)).unwrap();
-        assert_eq!(a, b, "{} {}", row.source, row.frame);
-        assert_eq!(a, c, "{} {}", row.source, row.frame);
-    }
+    let want = predictions(&parsed);
+    assert!(predictions(&copied) == want);
+    assert!(predictions(sp) == want);
     // A damaged copy: parsed again, and the copy written again.
     let copy = std::fs::read_dir(&cache)
         .unwrap()
@@ -288,6 +282,34 @@ fn the_cached_copy_predicts_the_same_and_is_dropped_when_stale() {
         }
     );
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// The leaves copied onto huge pages (what the `landmarks` stage predicts from): the same
+/// points bit for bit, where the kernel gives huge pages.
+#[test]
+fn the_predictor_on_huge_pages_predicts_the_same() {
+    let Some(sp) = predictor() else { return };
+    let huge = match sp.on_huge_pages() {
+        Ok(h) => h,
+        Err(e) => {
+            eprintln!("no huge pages here ({e}): nothing to compare");
+            return;
+        }
+    };
+    assert_eq!(huge.size(), sp.size());
+    assert!(predictions(&huge) == predictions(sp));
+}
+
+/// `sp`'s points on every fixture row's frame and dlib box.
+fn predictions(sp: &ShapePredictor) -> Vec<Vec<[f64; 2]>> {
+    fixture()
+        .iter()
+        .map(|row| {
+            let frame = self::load(&row.source, row.frame);
+            sp.predict(&frame.view().unwrap(), &dlib_box(row.rect))
+                .unwrap()
+        })
+        .collect()
 }
 
 /// How OpenCV's Haar box (facetrack's detector) and the model's own box around dlib's

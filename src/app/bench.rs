@@ -243,19 +243,38 @@ pub fn run(model_path: Option<&std::path::Path>, runs: usize) -> Result<BenchRep
     // The same from a cold cache, as in a pipeline between two checks (the frames and the
     // chain's work in between evict the leaves read): 64 MB, twice the last-level cache
     // of this machine, read before each call (not timed).
+    // Then the same on the copy of the leaves on huge pages that the landmarks stage
+    // reads (ShapePredictor::on_huge_pages), the two alternated call by call.
+    let mut copy_us = Vec::new();
+    let mut huge = None;
+    for _ in 0..5 {
+        let t = Instant::now();
+        let h = sp.on_huge_pages();
+        copy_us.push(t.elapsed().as_secs_f64() * 1e6);
+        huge = h.ok();
+    }
     let mut evict = vec![1u8; 64 << 20];
     let mut failed = None;
-    let mut cold = Vec::with_capacity(runs);
-    for i in 0..runs {
+    let (mut cold, mut cold_huge) = (Vec::with_capacity(runs), Vec::with_capacity(runs));
+    for i in 0..2 * runs {
+        let on_huge = i % 2 == 1;
+        let Some(p) = (if on_huge { huge.as_ref() } else { Some(&sp) }) else {
+            continue;
+        };
         for line in evict.chunks_mut(64) {
             line[0] = line[0].wrapping_add(i as u8);
         }
         std::hint::black_box(&evict);
         let t = Instant::now();
-        if let Err(e) = sp.predict(&f0, &bx) {
+        if let Err(e) = p.predict(&f0, &bx) {
             failed = Some(e);
         }
-        cold.push(t.elapsed().as_secs_f64() * 1e6);
+        let us = t.elapsed().as_secs_f64() * 1e6;
+        if on_huge {
+            cold_huge.push(us);
+        } else {
+            cold.push(us);
+        }
     }
     drop(evict);
     if let Some(e) = failed {
@@ -266,6 +285,18 @@ pub fn run(model_path: Option<&std::path::Path>, runs: usize) -> Result<BenchRep
         cold,
         None,
     ));
+    if huge.is_some() {
+        lines.push(line(
+            "the same, out of the cache, its leaves on huge pages (the landmarks stage's)",
+            cold_huge,
+            None,
+        ));
+        lines.push(line(
+            "copy the 68-point model's leaves onto huge pages (65 MB)",
+            copy_us,
+            None,
+        ));
+    }
     // A drift-correction check (`correct::observe`): the prediction above and the fits
     // to its points, from a tracked state a little off the face's (1° pitch, 1 % depth),
     // with the person's shape held and with its shape units fitted too (a track that

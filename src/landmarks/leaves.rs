@@ -67,12 +67,99 @@ impl Drop for Mapping {
     }
 }
 
+/// A copy of floats in anonymous memory on 2 MB pages (transparent huge pages, asked for
+/// with `madvise`): a prediction reads one leaf in each of 7500 places of the 65 MB, and
+/// on 4 KB pages nearly every one of them misses the TLB as well as the cache.
+pub(super) struct HugePages {
+    /// The mapping (`len` bytes).
+    ptr: *mut libc::c_void,
+    len: usize,
+    /// The floats' start in it (2 MB-aligned) and their number.
+    values: *const f32,
+    count: usize,
+}
+
+// SAFETY: written once in `copy_of`, read-only afterwards, as `Mapping`.
+unsafe impl Send for HugePages {}
+// SAFETY: as above.
+unsafe impl Sync for HugePages {}
+
+/// The size of a huge page on x86-64 and aarch64 with 4 KB base pages.
+const HUGE_PAGE: usize = 2 << 20;
+
+impl HugePages {
+    /// A copy of `values` on huge pages; an error when the memory cannot be mapped or the
+    /// kernel takes no huge-page advice (then the caller keeps what it has).
+    fn copy_of(values: &[f32]) -> std::io::Result<Self> {
+        let setting = std::fs::read_to_string("/sys/kernel/mm/transparent_hugepage/enabled");
+        if setting.as_deref().map_or(true, |s| s.contains("[never]")) {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::Unsupported,
+                "transparent huge pages are off (/sys/kernel/mm/transparent_hugepage/enabled)",
+            ));
+        }
+        let bytes = std::mem::size_of_val(values).max(1);
+        let room = bytes.next_multiple_of(HUGE_PAGE);
+        let len = room + HUGE_PAGE;
+        // SAFETY: a fresh private anonymous mapping; the result is checked before use.
+        let ptr = unsafe {
+            libc::mmap(
+                std::ptr::null_mut(),
+                len,
+                libc::PROT_READ | libc::PROT_WRITE,
+                libc::MAP_PRIVATE | libc::MAP_ANONYMOUS,
+                -1,
+                0,
+            )
+        };
+        if ptr == libc::MAP_FAILED {
+            return Err(std::io::Error::last_os_error());
+        }
+        let mut pages = Self {
+            ptr,
+            len,
+            values: std::ptr::null(),
+            count: values.len(),
+        };
+        let start = (ptr as usize).next_multiple_of(HUGE_PAGE) as *mut f32;
+        // SAFETY: `start .. start + room` lies inside the mapping (`HUGE_PAGE` of slack
+        // covers the alignment); advice changes no byte.
+        if unsafe { libc::madvise(start.cast(), room, libc::MADV_HUGEPAGE) } != 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        // SAFETY: the destination is writable, aligned for f32, `values.len()` floats
+        // long inside the mapping, and does not overlap the source (a fresh mapping).
+        unsafe { std::ptr::copy_nonoverlapping(values.as_ptr(), start, values.len()) };
+        // SAFETY: read-only from now on.
+        if unsafe { libc::mprotect(ptr, len, libc::PROT_READ) } != 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        pages.values = start;
+        Ok(pages)
+    }
+
+    fn as_slice(&self) -> &[f32] {
+        // SAFETY: `copy_of` wrote `count` floats at `values`, mapped for as long as
+        // `self` lives and never written again.
+        unsafe { std::slice::from_raw_parts(self.values, self.count) }
+    }
+}
+
+impl Drop for HugePages {
+    fn drop(&mut self) {
+        // SAFETY: unmaps exactly what `copy_of` mapped; no reference outlives `self`.
+        unsafe { libc::munmap(self.ptr, self.len) };
+    }
+}
+
 /// The leaf values of every tree of a predictor, back to back in tree order; each tree
 /// knows where its own start ([`super::Tree`]).
 #[derive(Clone)]
 pub(super) enum LeafStore {
     /// Decoded into memory.
     Owned(Vec<f32>),
+    /// Copied onto huge pages ([`LeafStore::on_huge_pages`]).
+    Huge(Arc<HugePages>),
     /// `len` little-endian floats at byte `start` of a mapped copy.
     Mapped {
         /// The copy.
@@ -99,10 +186,16 @@ impl LeafStore {
         }
     }
 
+    /// The same values copied onto huge pages, for a process that predicts often.
+    pub(super) fn on_huge_pages(&self) -> std::io::Result<Self> {
+        HugePages::copy_of(self.as_slice()).map(|h| Self::Huge(Arc::new(h)))
+    }
+
     /// The values.
     pub(super) fn as_slice(&self) -> &[f32] {
         match self {
             Self::Owned(v) => v,
+            Self::Huge(h) => h.as_slice(),
             Self::Mapped { map, start, len } => {
                 let bytes = &map.bytes()[*start..*start + 4 * *len];
                 // SAFETY: `in_map` checked that these bytes lie in the map, start at an
@@ -131,6 +224,24 @@ pub(super) fn decode_f32s(bytes: &[u8]) -> Vec<f32> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_copy_on_huge_pages_holds_the_same_values_aligned_to_a_huge_page() {
+        // Three huge pages and a bit: the copy's end is not on a page boundary.
+        let values: Vec<f32> = (0..1_600_000).map(|i| i as f32 * 0.5 - 7.0).collect();
+        match LeafStore::Owned(values.clone()).on_huge_pages() {
+            Ok(store) => {
+                let LeafStore::Huge(h) = &store else {
+                    panic!("not on huge pages")
+                };
+                assert_eq!((h.values as usize) % HUGE_PAGE, 0);
+                assert_eq!(store.as_slice(), values.as_slice());
+                // The clone shares the pages.
+                assert_eq!(store.clone().as_slice().as_ptr(), h.values);
+            }
+            Err(e) => eprintln!("no huge pages here ({e}): nothing to compare"),
+        }
+    }
 
     #[test]
     fn a_mapped_store_reads_the_file_s_floats_in_place() {

@@ -249,6 +249,20 @@ impl ShapePredictor {
         dat::parse(bytes, path)
     }
 
+    /// This predictor with its leaves copied onto huge pages (2 MB; 65 MB copied once, a
+    /// few tens of ms): a prediction from a cold cache, as a drift-correction check between
+    /// two others, took 1.14–1.18 ms against 1.61–1.64 ms read from the 4 KB pages of the
+    /// mapped copy (docs/landmarks.md, "Huge pages"). The same numbers, so the same points.
+    /// For a process that predicts all along (the `landmarks` stage), not for a run's
+    /// start-up. An error when the kernel gives no huge pages (the caller keeps this one).
+    pub fn on_huge_pages(&self) -> std::io::Result<Self> {
+        Ok(Self {
+            mean: self.mean.clone(),
+            cascades: self.cascades.clone(),
+            leaves: self.leaves.on_huge_pages()?,
+        })
+    }
+
     /// Number of landmarks per shape (68 for the iBUG model).
     pub fn num_parts(&self) -> usize {
         self.mean.len() / 2

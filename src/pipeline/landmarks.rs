@@ -23,8 +23,8 @@
 //! in shared memory; a check wakes the stage, which then takes the queued frames up to its
 //! own, releases the older ones and reads that one in place. No copy, and one wake-up per
 //! check instead of one per frame (docs/speed.md, "The landmarks stage takes only the
-//! frames it checks"). The queue keeps the newest frames, at least `delay` +
-//! `max_in_flight` + 1 ([`crate::graph::limits`], a delay over 8 counting as 8): as many
+//! frames it checks"). The queue keeps the newest frames, at least `delay` + the capture's
+//! window + 1 ([`crate::graph::limits`], a delay over 8 counting as 8): as many
 //! as the capture can send before the check's answer is due. A restarted process is woken
 //! by frames too: the peers send their last checks and frames again as it rejoins, in
 //! either order. In one process every frame comes, as shared pixels: the last
@@ -228,6 +228,15 @@ impl Stage for Landmarks {
             Some(path) => ShapePredictor::load(path).map(Arc::new),
             None => crate::landmarks::shared(),
         }?;
+        // The checks read the model all run long, from a cold cache: on huge pages they
+        // take about a third less (ShapePredictor::on_huge_pages); the same points.
+        let landmarker = match landmarker.on_huge_pages() {
+            Ok(h) => Arc::new(h),
+            Err(e) => {
+                tracing::debug!("landmark model on huge pages: {e}; read where it is");
+                landmarker
+            }
+        };
         Ok(Self {
             model,
             landmarker,
