@@ -6,7 +6,7 @@
 //! | subscribers | links leaving the port, + `external_subscribers` (default 2: the launcher's progress display and one standalone subscriber) on `FinalState` outputs, + on a `Frame` output the unfused CCA stages whose patch-warp it feeds (they read frame 0 to train) |
 //! | publishers | 1, or 2 when the stage restarts on failure (the restarted process can open the service before the dead one is cleaned up) |
 //! | loans | 2 for `Frame` (decode the next frame while the last is sent), else 1 |
-//! | buffer | `Frame`: the stages downstream of the publisher (frames in flight), at least 2, and at least `min(delay, 8) + max_in_flight + 1` where a `landmarks` stage reads it (its frames wait there for their check); `Patch`: one per subscriber (each sees every requester's patch), at least 2; `State`: 2; `RefUpdate`: 3 (each subscriber sees one update per SFI per frame); `FinalState`: 8 (sinks writing to disk lag) |
+//! | buffer | `Frame`: the stages downstream of the publisher (frames in flight), at least 2, and at least `min(delay, 8) + window + 1` (the capture's window, `validate::max_in_flight`) where a `landmarks` stage reads it (its frames wait there for their check); `Patch`: one per subscriber (each sees every requester's patch), at least 2; `State`: 2; `RefUpdate`: 3 (each subscriber sees one update per SFI per frame); `FinalState`: 8 (sinks writing to disk lag) |
 //! | history | 1 for `State`, `RefUpdate` and `FinalState` (a subscriber that connects late gets the latest), else 0; but 0 for `FinalState` in a graph where a stage restarts: there its publishers keep the last `max_in_flight` + 1 and send them again, oldest first, when a restarted stage rejoins, and the history sample, delivered before them, would reach the new process out of order (with `max_in_flight` 2, a restarted stage between the sink and `capture.done` saw frame 51's final state before frame 50's and passed it on) |
 //! | max slice length | `Frame` from `capture`: width·height·3 bytes when both params are given; else unknown (size from the opened video) |
 //!
@@ -232,16 +232,15 @@ fn training_readers(
         .count()
 }
 
-/// The number of stages reachable from `stage` along links.
 /// The frames a `landmarks` stage fed by output `stage.port` needs in its queue: it takes
 /// a frame only when that frame's check comes (src/pipeline/landmarks.rs), which is sent
 /// when reference-update closes the frame; until the answer is due, `delay` frames
-/// later, the capture may send `max_in_flight` frames beyond the last closed one. So
-/// the newest `delay + max_in_flight` frames always include the checked one; one more
-/// for room. A `delay` over [`MAX_QUEUED_DELAY`] counts as that many (the queue is in
-/// shared memory, a frame per place and subscriber): the idle stage takes its frame at
-/// once, and only one kept from its work that long would answer "not checked". 0 when
-/// no `landmarks` stage reads the output.
+/// later, the capture may send its window ([`crate::graph::validate::max_in_flight`]) of
+/// frames beyond the last closed one. So the newest `delay + window` frames always
+/// include the checked one; one more for room. A `delay` over [`MAX_QUEUED_DELAY`]
+/// counts as that many (the queue is in shared memory, a frame per place and
+/// subscriber): the idle stage takes its frame at once, and only one kept from its work
+/// that long would answer "not checked". 0 when no `landmarks` stage reads the output.
 fn check_queue(stage: &str, port: &str, stages: &[ValidStage], links: &[ResolvedLink]) -> usize {
     let window = crate::graph::validate::max_in_flight(stages);
     links
@@ -257,6 +256,7 @@ fn check_queue(stage: &str, port: &str, stages: &[ValidStage], links: &[Resolved
 /// The longest correction delay a frame queue is sized for ([`check_queue`]).
 pub const MAX_QUEUED_DELAY: u64 = 8;
 
+/// The number of stages reachable from `stage` along links.
 fn downstream(stage: &str, links: &[ResolvedLink]) -> usize {
     let mut succ: HashMap<&str, Vec<&str>> = HashMap::new();
     for l in links {

@@ -170,12 +170,20 @@ fn the_frames_of_a_landmarks_stage_wait_in_a_queue_as_long_as_a_check_can_take()
             .expect("frames")
             .buffer
     };
-    // delay 3 + 3 in flight + 1; the seven stages downstream of the capture need as many.
-    assert_eq!(queue(&[]), 7);
-    assert_eq!(queue(&["landmarks.delay=6"]), 10);
+    // delay 3 + 4 in flight (max_in_flight 2 + report_lag 2) + 1: one more than the
+    // seven stages downstream of the capture.
+    assert_eq!(queue(&[]), 8);
+    assert_eq!(queue(&["landmarks.delay=6"]), 11);
     // A longer delay counts as 8 (the queue is in shared memory).
-    assert_eq!(queue(&["landmarks.delay=1000"]), 12);
-    assert_eq!(queue(&["landmarks.delay=2", "capture.max_in_flight=6"]), 9);
+    assert_eq!(queue(&["landmarks.delay=1000"]), 13);
+    assert_eq!(
+        queue(&[
+            "landmarks.delay=2",
+            "capture.max_in_flight=6",
+            "landmarks.report_lag=1"
+        ]),
+        10
+    );
     // Without a landmarks stage, the stages downstream (six).
     let paper = parse(DEFAULT, "paper.ron").expect("valid");
     assert_eq!(paper.limits.service("capture", "frames").unwrap().buffer, 6);

@@ -156,9 +156,14 @@ impl ValidStage {
 }
 
 /// How many frames the capture of `stages` keeps in flight: its `max_in_flight`
-/// ([`crate::graph::catalogue::MAX_IN_FLIGHT`], when the graph leaves it out), raised to
-/// `report_lag + 1` of a `landmarks` stage: reference-update sends the final state of
-/// frame `m` (which comes back on `done`) only after closing frame `m + report_lag`.
+/// ([`crate::graph::catalogue::MAX_IN_FLIGHT`], when the graph leaves it out) plus the
+/// `report_lag` of a `landmarks` stage. Reference-update sends the final state of frame
+/// `m` (which comes back on `done`) only after closing frame `m + report_lag`, so the
+/// frames the lag holds are in flight besides those `max_in_flight` counts: with 2 the
+/// capture keeps the next frame ready while the chain tracks one, lag or none (at
+/// `report_lag + 1`, the window before, the capture published a frame only once the
+/// chain had asked for it: 1.38x against 1.17x the paper graph's time per frame,
+/// docs/speed.md).
 pub fn max_in_flight(stages: &[ValidStage]) -> u64 {
     let own = stages
         .iter()
@@ -168,7 +173,7 @@ pub fn max_in_flight(stages: &[ValidStage]) -> u64 {
         .unwrap_or(crate::graph::catalogue::MAX_IN_FLIGHT)
         .max(1) as u64;
     let lag = stages.iter().map(|s| s.report_lag()).max().unwrap_or(0);
-    own.max(lag + 1)
+    own + lag
 }
 
 /// A port of a validated stage.

@@ -197,9 +197,10 @@ pub static KINDS: &[KindSpec] = &[
                 },
                 ParamDefault::Int(MAX_IN_FLIGHT),
                 "frames published but not yet back on `done` (the next frame is decoded \
-                 meanwhile); 2: the sink writes one frame while the chain tracks the next \
-                 (more throughput, more latency), 1: lowest latency; realtime pacing drops a \
-                 frame rather than exceed it",
+                 meanwhile), besides those a landmarks stage's report_lag holds; 2: the \
+                 sink writes one frame while the chain tracks the next (more throughput, \
+                 more latency), 1: lowest latency; realtime pacing drops a frame rather \
+                 than exceed it",
             ),
         ],
     },
@@ -459,7 +460,7 @@ pub static KINDS: &[KindSpec] = &[
                 "reference-update sends each frame's final state this many frames late, with \
                  the checks applied by then (2 = delay - 1: every frame gets the checks of \
                  the frames up to its own; 0: as it is tracked); the capture's window \
-                 is raised to report_lag + 1, and reference-update's `end` must be linked",
+                 grows by as many frames, and reference-update's `end` must be linked",
             ),
             param(
                 "nice",
