@@ -242,9 +242,9 @@ pub fn run(model_path: Option<&std::path::Path>, runs: usize) -> Result<BenchRep
     ));
     // The same from a cold cache, as in a pipeline between two checks (the frames and the
     // chain's work in between evict the leaves read): 64 MB, twice the last-level cache
-    // of this machine, read before each call (not timed).
-    // Then the same on the copy of the leaves on huge pages that the landmarks stage
-    // reads (ShapePredictor::on_huge_pages), the two alternated call by call.
+    // of this machine, written before each call (not timed); alternated call by call with
+    // the same on the copy of the leaves on huge pages that the landmarks stage reads
+    // (ShapePredictor::on_huge_pages).
     let mut copy_us = Vec::new();
     let mut huge = None;
     for _ in 0..5 {

@@ -249,10 +249,11 @@ impl ShapePredictor {
         dat::parse(bytes, path)
     }
 
-    /// This predictor with its leaves copied onto huge pages (2 MB; 65 MB copied once, a
-    /// few tens of ms): a prediction from a cold cache, as a drift-correction check between
-    /// two others, took 1.14–1.18 ms against 1.61–1.64 ms read from the 4 KB pages of the
-    /// mapped copy (docs/landmarks.md, "Huge pages"). The same numbers, so the same points.
+    /// This predictor with its leaves copied onto huge pages (2 MB; 65 MB copied once: 8–10
+    /// ms, up to 0.2 s when the mapped copy's pages are first touched): a prediction from
+    /// a cold cache, as a drift-correction check between two others, took 0.91–1.18 ms
+    /// against 1.24–1.66 ms read from the 4 KB pages of the mapped copy (docs/landmarks.md,
+    /// "Huge pages"). The same numbers, so the same points.
     /// For a process that predicts all along (the `landmarks` stage), not for a run's
     /// start-up. An error when the kernel gives no huge pages (the caller keeps this one).
     pub fn on_huge_pages(&self) -> std::io::Result<Self> {
