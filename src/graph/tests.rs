@@ -189,6 +189,27 @@ fn the_frames_of_a_landmarks_stage_wait_in_a_queue_as_long_as_a_check_can_take()
     assert_eq!(paper.limits.service("capture", "frames").unwrap().buffer, 6);
 }
 
+/// The capture's window counts the frames a report lag holds besides its own
+/// `max_in_flight`, so that the capture stays a frame ahead of the chain with a lag.
+#[test]
+fn the_captures_window_counts_the_report_lags_frames_besides_its_own() {
+    use crate::graph::validate::max_in_flight;
+    let text = std::fs::read_to_string(root().join("pipeline.ron")).unwrap();
+    let window = |sets: &[&str]| {
+        let g = parse_with_overrides(&text, "pipeline.ron", sets).expect("valid");
+        max_in_flight(&g.stages)
+    };
+    assert_eq!(window(&[]), 4);
+    assert_eq!(window(&["landmarks.report_lag=0"]), 2);
+    assert_eq!(window(&["capture.max_in_flight=1"]), 3);
+    assert_eq!(
+        window(&["capture.max_in_flight=1", "landmarks.report_lag=0"]),
+        1
+    );
+    let paper = parse(DEFAULT, "paper.ron").expect("valid");
+    assert_eq!(max_in_flight(&paper.stages), 2);
+}
+
 /// A landmarks stage that holds the final states back (`report_lag`, by default 2) needs
 /// the end of the stream linked into reference-update; with `report_lag: 0` it does not.
 #[test]
