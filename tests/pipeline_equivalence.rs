@@ -97,6 +97,9 @@ fn cli_run_in_process_matches_the_library() {
         serde_json::from_str(&std::fs::read_to_string(prof.join("report.json")).unwrap()).unwrap();
     assert_eq!(report["transport"], "in-process", "{report}");
     assert_eq!(report["frames"], FRAMES as u64);
+    // The steady rate leaves the start-up out: above the whole run's.
+    let steady = report["steady_fps"].as_f64().unwrap();
+    assert!(steady > report["fps"].as_f64().unwrap(), "{report}");
     let stages = report["stages"].as_array().unwrap();
     assert_eq!(stages.len(), vg_stage_count("pipelines/fused.ron"));
     let of = |name: &str| {
@@ -222,6 +225,11 @@ fn check_multi_process(file: &str, tag: &str) {
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(prof.join("report.json")).unwrap()).unwrap();
     assert_eq!(report["frames"], FRAMES as u64);
+    // Between processes the start-up (frame 0's training) is most of the wall time: the
+    // steady rate leaves it out.
+    let steady = report["steady_fps"].as_f64().unwrap();
+    assert!(steady > report["fps"].as_f64().unwrap(), "{report}");
+    assert!(report["startup_ms"].as_f64().unwrap() > 0.0, "{report}");
     let stages = report["stages"].as_array().unwrap();
     assert_eq!(
         stages.len(),

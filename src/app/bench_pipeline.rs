@@ -5,18 +5,21 @@
 //!    wrappers) between two processes, for a 256-byte state and two frame sizes
 //!    ([`crate::pipeline::bench_ipc`], through the `ipc-bench` program built beside
 //!    `facetrack`). Per-hop = round trip / 2.
-//! 2. **Graphs** on one synthetic 720x576 sequence, decoded before the run (capture
-//!    `preload`, so decode is excluded; the sink's overlay off): the seven-process
-//!    `pipelines/paper.ron`, the fused
-//!    `pipelines/fused.ron` between processes, and both in process. For each:
-//!    end-to-end latency (capture → sink, p50/p99), throughput (frames per second from the
-//!    first frame published to the last final state written), hops per frame.
+//! 2. **Graphs** on one synthetic 720x576 sequence (rendered losslessly, then stored as
+//!    Motion JPEG, which each run decodes in a fraction of FFV1's time), decoded before
+//!    the run (capture `preload`, so decode is excluded; the sink's overlay off): the
+//!    seven-process `pipelines/paper.ron`, the fused `pipelines/fused.ron` between
+//!    processes, and both in process. For each: end-to-end latency (capture → sink,
+//!    p50/p99), throughput at steady state (frames per second from frame 2's row to the
+//!    last, [`RunProfile::steady_fps`], as the library row times its loop over frames
+//!    1..), the start-up before it (the capture's first frame to frame 2's row: mostly frame 0's
+//!    training, in its own column), hops per frame.
 //! 3. **Our per-hop overhead** as a ratio to the baseline: the median over the graph's
 //!    `State` links of their hop latency p50 (sender's stamp → receiver has it), against
 //!    the raw 256-byte per-hop p50.
 //! 4. **Profiling overhead**: the seven-process graph with per-message trace events
 //!    (`--profile`) against without (histograms only), as a ratio of the median
-//!    throughputs of three alternating runs each. The table shows the median traced run.
+//!    throughputs of [`ROUNDS`] alternating runs each. The table shows the median traced run.
 //! 5. **Idle CPU**: every stage but the capture, ready and waiting for frame 0 for one
 //!    second (percent of one core).
 //! 6. **The library**: the tracker alone ([`Session`], what `facetrack track` runs) in a
@@ -25,7 +28,7 @@
 //! 7. **Waiting**: the seven-process graph once more with `waiting: (spin_us: 0)` (park
 //!    at once on the WaitSet), against the graph's own bounded spin-then-park.
 //! 8. **The drift correction's cost**: the default `pipeline.ron` (the seven and its
-//!    `landmarks` stage) with trace events, three runs, each after a seven-process round;
+//!    `landmarks` stage) with trace events, [`ROUNDS`] runs, each after a seven-process round;
 //!    its time per frame as a ratio to the seven-process graph's (medians), and the
 //!    landmarks stage's time per message.
 
@@ -75,8 +78,13 @@ pub struct GraphRow {
     pub e2e_p50_us: f64,
     /// End-to-end latency p99, µs.
     pub e2e_p99_us: f64,
-    /// Frames per second, first frame published to last final state.
+    /// Frames per second at steady state: the sink's rows from frame 2's to the last
+    /// ([`RunProfile::steady_fps`]); the library: its loop over frames 1.., timed alone.
     pub fps: f64,
+    /// The start-up, ms: the capture's first frame to frame 2's row
+    /// ([`RunProfile::startup_ms`]; in one process the training before the threads start
+    /// is left out); the library: the initialisation and the training on frame 0.
+    pub startup_ms: Option<f64>,
     /// Median over the State links of their hop latency p50, µs (between processes).
     pub state_hop_p50_us: Option<f64>,
     /// Throughput as a ratio to the library row's (`None` for the library row).
@@ -86,8 +94,8 @@ pub struct GraphRow {
     /// With a `landmarks` stage: its time per message, max µs (a check).
     pub landmarks_max_us: Option<f64>,
     /// With a `landmarks` stage: the graph's time per frame (1 / fps, the median of its
-    /// three runs) as a ratio to the paper graph's between processes with trace events
-    /// (the median of its three runs, alternated with these in the same bench): what the
+    /// [`ROUNDS`] runs) as a ratio to the paper graph's between processes with trace events
+    /// (the median of its [`ROUNDS`] runs, alternated with these in the same bench): what the
     /// drift correction costs the tracking chain.
     pub per_frame_vs_paper: Option<f64>,
     /// Profiler calls per frame (between processes).
@@ -139,7 +147,7 @@ pub struct BenchPipelineReport {
     pub raw_state_hop_at_frame_period_us: Option<(f64, f64)>,
     /// Seven-process State-link hop p50 / that raw per-hop p50.
     pub hop_ratio_at_frame_period: Option<f64>,
-    /// Seven-process throughput with trace events / without (medians of three runs each).
+    /// Seven-process throughput with trace events / without (medians of [`ROUNDS`] runs each).
     pub profiling_throughput_ratio: Option<f64>,
     /// Cost of one profiler call (`Recorder::record`, trace events on), ns, measured here.
     pub record_ns: f64,
@@ -161,27 +169,6 @@ pub struct BenchPipelineReport {
 
 fn app_err(what: &str, e: impl std::fmt::Display) -> AppError {
     AppError::Other(format!("{what}: {e}"))
-}
-
-/// fps from the profiles: first frame published to last final state written.
-fn throughput(p: &RunProfile) -> f64 {
-    let first = p
-        .stages
-        .iter()
-        .find(|s| s.kind == "capture")
-        .map(|s| s.first_ns)
-        .unwrap_or(0);
-    let last = p
-        .stages
-        .iter()
-        .find(|s| s.kind == "sink")
-        .map(|s| s.last_ns)
-        .unwrap_or(0);
-    if last > first && first > 0 && p.frames > 1 {
-        (p.frames - 1) as f64 / ((last - first) as f64 / 1e9)
-    } else {
-        0.0
-    }
 }
 
 fn state_hop_p50(p: &RunProfile) -> Option<f64> {
@@ -213,7 +200,8 @@ fn ipc_row(graph: &str, r: &LaunchReport) -> GraphRow {
         hops_per_frame: r.profile.hops_per_frame(),
         e2e_p50_us: e2e.p50,
         e2e_p99_us: e2e.p99,
-        fps: throughput(&r.profile),
+        fps: r.profile.steady_fps(),
+        startup_ms: r.profile.startup_ms(),
         state_hop_p50_us: state_hop_p50(&r.profile),
         vs_library: None,
         landmarks_p50_us: landmarks_stage(r).map(|s| s.service_us.p50),
@@ -234,7 +222,8 @@ fn ipc_row(graph: &str, r: &LaunchReport) -> GraphRow {
 
 /// The library row: the frames of `video` decoded into memory, the tracker trained on
 /// frame 0 from `init`, then [`Session::step`] on frames 1.. in a loop (what the graphs'
-/// stages do between them). Throughput: frames after the first over the loop's time.
+/// stages do between them). Throughput: frames after the first over the loop's time;
+/// start-up: the initialisation and the training.
 fn library_row(video: &Path, init: &Path) -> Result<GraphRow, AppError> {
     let model = FaceModel::load_default(None)?;
     let mut reader = VideoReader::open(video)?;
@@ -242,6 +231,7 @@ fn library_row(video: &Path, init: &Path) -> Result<GraphRow, AppError> {
     while let Some(f) = reader.read_gray()? {
         frames.push(f);
     }
+    let t_start = std::time::Instant::now();
     let first = frames
         .first()
         .ok_or_else(|| app_err(&video.display().to_string(), "the video has no frames"))?;
@@ -267,6 +257,7 @@ fn library_row(video: &Path, init: &Path) -> Result<GraphRow, AppError> {
     )?;
     let mut session = Session::new(&model, camera, config, SessionOptions::default());
     session.start(&view0, Some(tracker))?;
+    let startup_ms = t_start.elapsed().as_secs_f64() * 1e3;
     let mut latencies = Vec::with_capacity(frames.len());
     let t0 = std::time::Instant::now();
     for f in &frames[1..] {
@@ -292,6 +283,7 @@ fn library_row(video: &Path, init: &Path) -> Result<GraphRow, AppError> {
         e2e_p50_us: pct(0.5),
         e2e_p99_us: pct(0.99),
         fps: latencies.len() as f64 / elapsed.max(1e-9),
+        startup_ms: Some(startup_ms),
         state_hop_p50_us: None,
         vs_library: None,
         landmarks_p50_us: None,
@@ -299,6 +291,47 @@ fn library_row(video: &Path, init: &Path) -> Result<GraphRow, AppError> {
         per_frame_vs_paper: None,
         profile_calls_per_frame: 0.0,
     })
+}
+
+/// The video `from` written again to `to` as Motion JPEG, which every run then decodes
+/// before it starts (`preload`). Lossy, but the rates do not depend on the pixels'
+/// last bits, and FFV1 (lossless) decodes ~23 ms per 720x576 frame on the project's
+/// 2-core machine: 7 s for each of the bench's runs. Prints both decode times.
+fn as_mjpg(from: &Path, to: &Path) -> Result<PathBuf, AppError> {
+    use crate::video::{Codec, VideoWriter};
+    let mut reader = VideoReader::open(from)?;
+    let info = reader.info().clone();
+    let mut writer =
+        VideoWriter::create(to, info.fps.max(1.0), info.width, info.height, Codec::Mjpg)?;
+    let mut decode = Duration::ZERO;
+    let mut n = 0u32;
+    loop {
+        let t = std::time::Instant::now();
+        let Some(f) = reader.read_gray()? else { break };
+        decode += t.elapsed();
+        n += 1;
+        writer.write(f.view().map_err(|e| app_err("a frame", e))?)?;
+    }
+    writer.finish()?;
+    let mut again = VideoReader::open(to)?;
+    let t = std::time::Instant::now();
+    let mut m = 0u32;
+    while again.read_gray()?.is_some() {
+        m += 1;
+    }
+    let mjpg = t.elapsed();
+    if m != n {
+        return Err(app_err(
+            &to.display().to_string(),
+            format!("{m} frames read back of the {n} written"),
+        ));
+    }
+    eprintln!(
+        "bench-pipeline: {n} frames decode in {:.1} ms each as FFV1, {:.1} ms as MJPG",
+        decode.as_secs_f64() * 1e3 / f64::from(n.max(1)),
+        mjpg.as_secs_f64() * 1e3 / f64::from(m.max(1))
+    );
+    Ok(to.to_path_buf())
 }
 
 /// A copy of the graph `path` in `work` with `waiting: (spin_us: 0)`: every stage parks
@@ -357,6 +390,13 @@ fn sets_of(path: &Path, video: &Path, init: &Path, out: &Path) -> Result<Vec<Str
     Ok(v)
 }
 
+/// Rounds of the alternated runs between processes (the seven-process graph without and
+/// with trace events, with `spin_us` 0, and `pipeline.ron`): each figure compared across
+/// them is the median of this many runs. On the project's 2-core machine one graph's
+/// throughput moved by up to 1.5x from run to run; with three runs the ratio of medians
+/// still moved by 0.2 between benches (docs/speed.md).
+pub const ROUNDS: usize = 5;
+
 /// Runs the benchmark (see the module documentation).
 pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
     crate::pipeline::process::quiet_iceoryx2();
@@ -376,7 +416,8 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
         seed: 1,
         size: Some((720, 576)),
     })?;
-    let (video, init) = (seq.join("video.avi"), seq.join("init.ron"));
+    let init = seq.join("init.ron");
+    let video = as_mjpg(&seq.join("video.avi"), &seq.join("video-mjpg.avi"))?;
 
     eprintln!("bench-pipeline: iceoryx2 ping-pong baseline");
     let peer = crate::graph::stage_dir().join("ipc-bench");
@@ -404,7 +445,7 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
 
     let mut graphs = Vec::new();
     let mut idle_cpu_pct = Vec::new();
-    // The seven-process graph alternately without and with trace events, three times
+    // The seven-process graph alternately without and with trace events, ROUNDS times
     // each (run-to-run noise on 2 cores is larger than the profiling cost), then fused.
     let mut plain = Vec::new();
     let mut traced = Vec::new();
@@ -413,21 +454,16 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
     let spin0_name = "pipelines/paper.ron, spin_us 0";
     // The default graph (the drift correction's landmarks stage beside the seven: its
     // checks' cost) alternates with them too: its time per frame is a ratio to theirs.
-    let runs = [
-        ("pipelines/paper.ron", false),
-        ("pipelines/paper.ron", true),
-        (spin0_name, true),
-        ("pipeline.ron", true),
-        ("pipelines/paper.ron", false),
-        ("pipelines/paper.ron", true),
-        (spin0_name, true),
-        ("pipeline.ron", true),
-        ("pipelines/paper.ron", false),
-        ("pipelines/paper.ron", true),
-        (spin0_name, true),
-        ("pipeline.ron", true),
-        ("pipelines/fused.ron", true),
-    ];
+    let mut runs = Vec::new();
+    for _ in 0..ROUNDS {
+        runs.extend([
+            ("pipelines/paper.ron", false),
+            ("pipelines/paper.ron", true),
+            (spin0_name, true),
+            ("pipeline.ron", true),
+        ]);
+    }
+    runs.push(("pipelines/fused.ron", true));
     let mut corrected = Vec::new();
     for (i, (graph, trace)) in runs.into_iter().enumerate() {
         let tag = graph.trim_end_matches(".ron").replace(['/', ',', ' '], "-");
@@ -509,7 +545,8 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
             hops_per_frame: hops as f64 / r.frames_out.max(1) as f64,
             e2e_p50_us: r.latency_p50_us,
             e2e_p99_us: r.latency_p99_us,
-            fps: r.frames_in.saturating_sub(1) as f64 / r.track_s.max(1e-9),
+            fps: r.profile.steady_fps(),
+            startup_ms: r.profile.startup_ms(),
             state_hop_p50_us: None,
             vs_library: None,
             landmarks_p50_us: None,
@@ -593,9 +630,10 @@ pub fn format_table(r: &BenchPipelineReport) -> String {
             f("memcpy_us")
         );
     }
-    s += "\ngraphs on a preloaded 720x576 synthetic stream (decode excluded)\n";
+    s += "\ngraphs on a preloaded 720x576 synthetic stream (decode excluded; fps at steady \
+          state, from frame 2's row; start: before it, frame 0's training)\n";
     s += &format!(
-        "{:<26} {:<11} {:>5} {:>7} {:>9} {:>11} {:>11} {:>8} {:>9} {:>12}\n",
+        "{:<31} {:<11} {:>5} {:>7} {:>9} {:>11} {:>11} {:>8} {:>9} {:>9} {:>12}\n",
         "graph",
         "transport",
         "procs",
@@ -605,11 +643,12 @@ pub fn format_table(r: &BenchPipelineReport) -> String {
         "e2e p99 µs",
         "fps",
         "x library",
+        "start ms",
         "State hop µs"
     );
     for g in &r.graphs {
         s += &format!(
-            "{:<26} {:<11} {:>5} {:>7} {:>9.1} {:>11.0} {:>11.0} {:>8.0} {:>9} {:>12}\n",
+            "{:<31} {:<11} {:>5} {:>7} {:>9.1} {:>11.0} {:>11.0} {:>8.0} {:>9} {:>9} {:>12}\n",
             g.graph,
             g.transport,
             g.processes,
@@ -621,6 +660,9 @@ pub fn format_table(r: &BenchPipelineReport) -> String {
             g.vs_library
                 .map(|v| format!("{v:.2}x"))
                 .unwrap_or_else(|| "1.00x".into()),
+            g.startup_ms
+                .map(|v| format!("{v:.0}"))
+                .unwrap_or_else(|| "-".into()),
             g.state_hop_p50_us
                 .map(|v| format!("{v:.1}"))
                 .unwrap_or_else(|| "-".into())
@@ -636,8 +678,8 @@ pub fn format_table(r: &BenchPipelineReport) -> String {
         if let Some(x) = g.per_frame_vs_paper {
             s += &format!(
                 "{}: time per frame {:.0} µs = {x:.2}x the paper graph's between processes \
-                 (trace events on, medians of 3 alternated runs each: {:.0?} against {:.0?} \
-                 fps; target ≤ 1.2x)\n",
+                 (trace events on, steady rates, medians of {ROUNDS} alternated runs each: \
+                 {:.0?} against {:.0?} fps; target ≤ 1.2x)\n",
                 g.graph,
                 1e6 / g.fps.max(1e-9),
                 r.landmarks_fps_traced,
@@ -672,8 +714,8 @@ pub fn format_table(r: &BenchPipelineReport) -> String {
     );
     if let Some(p) = r.profiling_throughput_ratio {
         s += &format!(
-            "profiling: seven-process throughput with trace events / without (median of 3 \
-             each) = {p:.3} ({:+.1}%); runs without {:.0?} fps, with {:.0?} fps\n",
+            "profiling: seven-process throughput with trace events / without (median of \
+             {ROUNDS} each) = {p:.3} ({:+.1}%); runs without {:.0?} fps, with {:.0?} fps\n",
             (p - 1.0) * 100.0,
             r.seven_fps_plain,
             r.seven_fps_traced

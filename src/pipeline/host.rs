@@ -434,16 +434,11 @@ fn take_one(
             },
             &mut Outputs::new(spec, outs),
         )?;
+        let done = monotonic_ns();
         for ns in outs.e2e.drain(..) {
-            rec.record_e2e(ns);
+            rec.record_e2e(ns, done);
         }
-        rec.record(
-            l.port,
-            seq,
-            start.saturating_sub(waited),
-            start,
-            monotonic_ns(),
-        );
+        rec.record(l.port, seq, start.saturating_sub(waited), start, done);
     }
     l.seen.add(seq);
     Ok(Some(seq))
@@ -517,8 +512,9 @@ pub(super) fn thread_body(
                     &mut Outputs::new(spec, &mut emit),
                 )
                 .map_err(|e| stage_err(&ports.stage, e))?;
+            let done = monotonic_ns();
             for ns in emit.e2e {
-                st.rec.record_e2e(ns);
+                st.rec.record_e2e(ns, done);
             }
             st.record(port, message.seq(), t);
             Ok::<(), PipelineError>(())

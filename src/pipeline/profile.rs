@@ -211,6 +211,14 @@ pub struct StageProfile {
     /// End of the last recorded message, ns (0: none).
     #[serde(default)]
     pub last_ns: u64,
+    /// When the second end-to-end latency was recorded, ns (0: fewer than two). The
+    /// sink records one per row after frame 0's, so this is frame 2's row: past frame
+    /// 0's start-up (the CCA stages train on frame 0) and the first frame after it.
+    #[serde(default)]
+    pub e2e_second_ns: u64,
+    /// When the last end-to-end latency was recorded, ns (0: none).
+    #[serde(default)]
+    pub e2e_last_ns: u64,
     /// Health events by kind (non-finite states, residuals past the loss threshold).
     #[serde(default)]
     pub health: std::collections::BTreeMap<String, u64>,
@@ -265,6 +273,9 @@ pub struct Recorder {
     events_dropped: u64,
     first_ns: u64,
     last_ns: u64,
+    e2e_count: u64,
+    e2e_second_ns: u64,
+    e2e_last_ns: u64,
     health: std::collections::BTreeMap<String, u64>,
 }
 
@@ -309,6 +320,9 @@ impl Recorder {
             events_dropped: 0,
             first_ns: 0,
             last_ns: 0,
+            e2e_count: 0,
+            e2e_second_ns: 0,
+            e2e_last_ns: 0,
             health: Default::default(),
         };
         r.preallocate();
@@ -398,8 +412,15 @@ impl Recorder {
         }
     }
 
-    /// End-to-end latency (capture → sink) of one frame, ns (only the sink calls it).
-    pub fn record_e2e(&mut self, ns: u64) {
+    /// End-to-end latency (capture → sink) of one frame, ns, recorded at `at_ns` (only
+    /// the sink calls it, once per row: the times of the second and the last give the
+    /// run's steady rate, [`RunProfile::steady_fps`]).
+    pub fn record_e2e(&mut self, ns: u64, at_ns: u64) {
+        self.e2e_count += 1;
+        if self.e2e_count == 2 {
+            self.e2e_second_ns = at_ns;
+        }
+        self.e2e_last_ns = self.e2e_last_ns.max(at_ns);
         if self.e2e.is_none() {
             self.e2e = histogram(self.precision).ok();
         }
@@ -461,6 +482,8 @@ impl Recorder {
             events_dropped: self.events_dropped,
             first_ns: self.first_ns,
             last_ns: self.last_ns,
+            e2e_second_ns: self.e2e_second_ns,
+            e2e_last_ns: self.e2e_last_ns,
             health: self.health.clone(),
             wall_ns,
             cpu_ns: process_cpu_ns(),
@@ -585,7 +608,43 @@ impl RunProfile {
         self.stages.iter().find_map(|s| s.e2e_us.as_ref())
     }
 
-    /// `report.json`: `frames`, `wall_s`, `fps`, `hops_per_frame`, `transport`, `graph`,
+    /// The run's steady rate, frames per second: the sink's rows from frame 2's to the
+    /// last, over the time between them ([`StageProfile::e2e_second_ns`]). Unlike
+    /// [`RunProfile::fps`] (the run's wall time, start-up included), it leaves out frame
+    /// 0's start-up, as a tracker's loop over frames 1.. does; 0 with fewer than three rows.
+    pub fn steady_fps(&self) -> f64 {
+        let Some(s) = self.stages.iter().find(|s| s.e2e_us.is_some()) else {
+            return 0.0;
+        };
+        let rows = s.e2e_us.as_ref().map_or(0, |e| e.count);
+        if rows < 3 || s.e2e_last_ns <= s.e2e_second_ns || s.e2e_second_ns == 0 {
+            return 0.0;
+        }
+        (rows - 2) as f64 / ((s.e2e_last_ns - s.e2e_second_ns) as f64 / 1e9)
+    }
+
+    /// The start-up, ms: from the capture's first frame to the sink's row of frame 2
+    /// (frame 0's training and the chain's first frames); `None` without a capture or
+    /// two rows. In one process the CCA stages train before the threads start, so it
+    /// leaves that out there (`RunReport::train_s`).
+    pub fn startup_ms(&self) -> Option<f64> {
+        let first = self
+            .stages
+            .iter()
+            .find(|s| s.kind == "capture")
+            .map(|s| s.first_ns)
+            .filter(|t| *t > 0)?;
+        let second = self
+            .stages
+            .iter()
+            .find(|s| s.e2e_us.is_some())
+            .map(|s| s.e2e_second_ns)
+            .filter(|t| *t > first)?;
+        Some((second - first) as f64 / 1e6)
+    }
+
+    /// `report.json`: `frames`, `wall_s`, `fps`, `steady_fps` ([`RunProfile::steady_fps`]),
+    /// `startup_ms` (or `null`), `hops_per_frame`, `transport`, `graph`,
     /// `end_to_end_us` (`{count, mean, p50, p99, max}` or `null`), per stage
     /// `{stage, kind, pid, count, received, frames, service_us: {mean, p50, p90, p99, max},
     /// wait_us: {p50, p99}, cpu_pct (null if unknown), events_dropped}` and per link
@@ -638,6 +697,8 @@ impl RunProfile {
             "frames": self.frames,
             "wall_s": self.wall_s,
             "fps": self.fps(),
+            "steady_fps": self.steady_fps(),
+            "startup_ms": self.startup_ms(),
             "hops_per_frame": self.hops_per_frame(),
             "transport": self.transport,
             "graph": self.graph,
@@ -804,9 +865,13 @@ impl RunProfile {
         );
         let _ = writeln!(
             out,
-            "frames {}, fps {:.2}, end-to-end {}, hops/frame {:.2}",
+            "frames {}, fps {:.2} (over the run's wall time), steady {:.1} fps (frame 2's \
+             row to the last), start-up {}, end-to-end {}, hops/frame {:.2}",
             self.frames,
             self.fps(),
+            self.steady_fps(),
+            self.startup_ms()
+                .map_or_else(|| "-".to_owned(), |m| format!("{m:.1} ms")),
             e2e,
             self.hops_per_frame()
         );
@@ -880,6 +945,8 @@ mod tests {
             events_dropped: 0,
             first_ns: 0,
             last_ns: 0,
+            e2e_second_ns: 0,
+            e2e_last_ns: 0,
             health: Default::default(),
             wall_ns: 0,
             cpu_ns: None,
@@ -948,7 +1015,7 @@ mod tests {
         r.record("x", 1, 120_000_000_000, 0, u64::MAX);
         r.record_hop("a -> b", 0);
         r.record_hop("a -> b", u64::MAX);
-        r.record_e2e(u64::MAX);
+        r.record_e2e(u64::MAX, 5);
         let p = r.finish(1);
         assert_eq!(p.service_us.count, 2);
         // The smallest bucket holds 1 ns = 0.001 µs; the clamp is 60 s = 6e7 µs.
@@ -960,6 +1027,21 @@ mod tests {
         // The event keeps the real duration (saturated subtraction), not the clamp.
         assert_eq!(p.events[0].dur_ns, 0);
         assert_eq!(p.events[1].dur_ns, u64::MAX);
+    }
+
+    #[test]
+    fn the_second_and_the_last_end_to_end_times_are_kept() {
+        let mut r = Recorder::new("sink", "sink", 3, false).unwrap();
+        let p = r.finish(1);
+        assert_eq!((p.e2e_second_ns, p.e2e_last_ns), (0, 0));
+        r.record_e2e(5 * US, 10);
+        assert_eq!(r.finish(1).e2e_second_ns, 0);
+        for at in [20, 35, 50] {
+            r.record_e2e(5 * US, at);
+        }
+        let p = r.finish(1);
+        assert_eq!((p.e2e_second_ns, p.e2e_last_ns), (20, 50));
+        assert_eq!(p.e2e_us.unwrap().count, 4);
     }
 
     #[test]
@@ -991,7 +1073,7 @@ mod tests {
         let mut r = Recorder::new("sink", "sink", 2, true).unwrap();
         r.record("final", 1, 5 * US, 1_000, 3_000);
         r.record_hop("ru.final -> sink.final", 7 * US);
-        r.record_e2e(900 * US);
+        r.record_e2e(900 * US, 4_000);
         r.count_received(1);
         r.set_frames(1);
         let mut p = r.finish(2_000_000);
@@ -1067,8 +1149,12 @@ mod tests {
         );
         a.wall_ns = 2_000_000_000;
         a.cpu_ns = Some(500_000_000);
+        a.first_ns = 1_000_000;
         let mut b = stage("sink", 200, 30, vec![ev("final", 1, 1_500_500, 1_500)]);
         b.frames = 10;
+        // Ten timed rows: the second at 51 ms, the last 80 ms later.
+        b.e2e_second_ns = 51_000_000;
+        b.e2e_last_ns = 131_000_000;
         b.e2e_us = Some(Summary {
             count: 10,
             mean: 1200.0,
@@ -1113,7 +1199,15 @@ mod tests {
         // received 0 + 30 + 15 = 45 over 10 frames; 10 frames in 4 s.
         assert_eq!(r.hops_per_frame(), 4.5);
         assert_eq!(r.fps(), 2.5);
+        // 8 frame periods in 80 ms; the capture's first frame at 1 ms.
+        assert!(close(r.steady_fps(), 100.0, 1e-9), "{}", r.steady_fps());
+        assert!(close(r.startup_ms().unwrap(), 50.0, 1e-9));
         let j = r.report_json();
+        assert!(close(j["steady_fps"].as_f64().unwrap(), 100.0, 1e-9));
+        assert!(close(j["startup_ms"].as_f64().unwrap(), 50.0, 1e-9));
+        assert!(r
+            .format_table()
+            .contains("steady 100.0 fps (frame 2's row to the last), start-up 50.0 ms"));
         assert_eq!(j["hops_per_frame"], 4.5);
         assert_eq!(j["fps"], 2.5);
         assert_eq!(j["frames"], 10);
@@ -1144,10 +1238,13 @@ mod tests {
         };
         assert_eq!(empty.hops_per_frame(), 0.0);
         assert_eq!(empty.fps(), 0.0);
+        assert_eq!(empty.steady_fps(), 0.0);
         assert!(empty.report_json()["end_to_end_us"].is_null());
-        assert!(empty
-            .format_table()
-            .contains("frames 0, fps 0.00, end-to-end -"));
+        assert!(empty.report_json()["startup_ms"].is_null());
+        assert!(empty.format_table().contains(
+            "frames 0, fps 0.00 (over the run's wall time), steady 0.0 fps (frame 2's row to \
+             the last), start-up -, end-to-end -"
+        ));
     }
 
     #[test]
@@ -1231,7 +1328,9 @@ mod tests {
         assert!(lines[5].contains("ru.final -> sink.final"));
         assert_eq!(
             lines[6],
-            "frames 10, fps 2.50, end-to-end p50 1100.0 µs p99 2000.0 µs, hops/frame 4.50"
+            "frames 10, fps 2.50 (over the run's wall time), steady 100.0 fps (frame 2's row \
+             to the last), start-up 50.0 ms, end-to-end p50 1100.0 µs p99 2000.0 µs, \
+             hops/frame 4.50"
         );
 
         let dir = std::env::temp_dir().join(format!("profile-test-{}", std::process::id()));
