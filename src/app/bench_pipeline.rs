@@ -13,7 +13,9 @@
 //!    p50/p99), throughput at steady state (frames per second from frame 2's row to the
 //!    last, [`RunProfile::steady_fps`], as the library row times its loop over frames
 //!    1..), the start-up before it (the capture's first frame to frame 2's row: mostly frame 0's
-//!    training, in its own column), hops per frame.
+//!    training, in its own column), hops per frame. Every graph and the library (6) run
+//!    once per round, [`ROUNDS`] rounds: each row is the median of its runs, and each
+//!    ratio one of medians, so that the machine's drift between runs falls on all alike.
 //! 3. **Our per-hop overhead** as a ratio to the baseline: the median over the graph's
 //!    `State` links of their hop latency p50 (sender's stamp → receiver has it), against
 //!    the raw 256-byte per-hop p50.
@@ -163,6 +165,10 @@ pub struct BenchPipelineReport {
     /// The default graph's runs (with its `landmarks` stage, trace events on), fps, in
     /// run order: each after a seven-process run of its round.
     pub landmarks_fps_traced: Vec<f64>,
+    /// The library row's runs, fps, one per round.
+    pub library_fps: Vec<f64>,
+    /// The in-process graphs' runs, fps, one per round: (graph, runs).
+    pub in_process_fps: Vec<(String, Vec<f64>)>,
     /// Idle CPU per stage (percent of one core), seven-process graph.
     pub idle_cpu_pct: Vec<(String, f64)>,
 }
@@ -284,6 +290,38 @@ fn library_row(video: &Path, init: &Path) -> Result<GraphRow, AppError> {
         e2e_p99_us: pct(0.99),
         fps: latencies.len() as f64 / elapsed.max(1e-9),
         startup_ms: Some(startup_ms),
+        state_hop_p50_us: None,
+        vs_library: None,
+        landmarks_p50_us: None,
+        landmarks_max_us: None,
+        per_frame_vs_paper: None,
+        profile_calls_per_frame: 0.0,
+    })
+}
+
+/// One in-process run of the graph at `path` (named `graph`) on the sequence, writing
+/// under `out`.
+fn threads_row(
+    path: &Path,
+    graph: &str,
+    video: &Path,
+    init: &Path,
+    out: &Path,
+) -> Result<GraphRow, AppError> {
+    let g = crate::graph::load_with_overrides(path, &sets_of(path, video, init, out)?)
+        .map_err(|e| app_err(graph, e))?;
+    let r = run_in_process(&g, RunOptions::default()).map_err(|e| app_err(graph, e))?;
+    let hops: u64 = r.stages.iter().map(|s| s.messages).sum();
+    Ok(GraphRow {
+        graph: graph.to_string(),
+        transport: "in-process".into(),
+        processes: 1,
+        frames: r.frames_out,
+        hops_per_frame: hops as f64 / r.frames_out.max(1) as f64,
+        e2e_p50_us: r.latency_p50_us,
+        e2e_p99_us: r.latency_p99_us,
+        fps: r.profile.steady_fps(),
+        startup_ms: r.profile.startup_ms(),
         state_hop_p50_us: None,
         vs_library: None,
         landmarks_p50_us: None,
@@ -443,59 +481,97 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
         })
         .collect();
 
-    let mut graphs = Vec::new();
     let mut idle_cpu_pct = Vec::new();
-    // The seven-process graph alternately without and with trace events, ROUNDS times
-    // each (run-to-run noise on 2 cores is larger than the profiling cost), then fused.
+    // The seven-process graph without and with trace events (run-to-run noise on 2 cores
+    // is larger than the profiling cost), with spin_us 0, the default graph (the drift
+    // correction's landmarks stage beside the seven: its checks' cost, a ratio to the
+    // seven's time per frame), the fused graph, both in process, and the library.
     let mut plain = Vec::new();
     let mut traced = Vec::new();
     let mut parked = Vec::new();
     let spin0 = spin_zero_copy(&args.root.join("pipelines/paper.ron"), &args.work)?;
     let spin0_name = "pipelines/paper.ron, spin_us 0";
-    // The default graph (the drift correction's landmarks stage beside the seven: its
-    // checks' cost) alternates with them too: its time per frame is a ratio to theirs.
-    let mut runs = Vec::new();
-    for _ in 0..ROUNDS {
-        runs.extend([
-            ("pipelines/paper.ron", false),
-            ("pipelines/paper.ron", true),
-            (spin0_name, true),
-            ("pipeline.ron", true),
-        ]);
+    // Every graph and the library once per round, in this order, so that the machine's
+    // drift (its speed moved by 2x within minutes) falls on all of them alike: every row
+    // is the median of its ROUNDS runs, and every ratio one of medians.
+    #[derive(Clone, Copy, PartialEq)]
+    enum Run<'a> {
+        Ipc(&'a str, bool),
+        Threads(&'a str),
+        Library,
     }
-    runs.push(("pipelines/fused.ron", true));
+    let round = [
+        Run::Ipc("pipelines/paper.ron", false),
+        Run::Ipc("pipelines/paper.ron", true),
+        Run::Ipc(spin0_name, true),
+        Run::Ipc("pipeline.ron", true),
+        Run::Ipc("pipelines/fused.ron", true),
+        Run::Threads("pipelines/in-process.ron"),
+        Run::Threads("pipelines/fused.ron"),
+        Run::Library,
+    ];
     let mut corrected = Vec::new();
-    for (i, (graph, trace)) in runs.into_iter().enumerate() {
-        let tag = graph.trim_end_matches(".ron").replace(['/', ',', ' '], "-");
-        let out = args.work.join(format!("{tag}-{i}"));
-        eprintln!(
-            "bench-pipeline: {graph} between processes{}",
-            if trace { ", with trace events" } else { "" }
-        );
-        let path = if graph == spin0_name {
-            spin0.clone()
-        } else {
-            args.root.join(graph)
-        };
-        let opts = LaunchOptions {
-            sets: sets_of(&path, &video, &init, &out)?,
-            profile_dir: trace.then(|| out.join("profile")),
-            stage_dir: None,
-            verbose: false,
-            idle_probe: (i == 0).then(|| Duration::from_secs(1)),
-            ready_timeout: None,
-        };
-        let r = launch(&path, &opts).map_err(|e| app_err(graph, e))?;
-        if !r.idle_cpu.is_empty() {
-            idle_cpu_pct = r.idle_cpu.clone();
-        }
-        let row = ipc_row(graph, &r);
-        match (graph, trace) {
-            ("pipelines/paper.ron", false) => plain.push(row),
-            ("pipelines/paper.ron", true) => traced.push(row),
-            (g, _) if g == spin0_name => parked.push(row),
-            ("pipeline.ron", _) => corrected.push(row),
-            _ => graphs.push(row),
+    let mut fused = Vec::new();
+    let mut threads: Vec<(&str, Vec<GraphRow>)> = Vec::new();
+    let mut library = Vec::new();
+    let mut i = 0;
+    for r in 0..ROUNDS {
+        for run in round {
+            i += 1;
+            let (graph, trace) = match run {
+                Run::Ipc(g, t) => (g, t),
+                Run::Threads(g) => {
+                    eprintln!("bench-pipeline: {g} in process (round {})", r + 1);
+                    let tag = g.trim_end_matches(".ron").replace('/', "-");
+                    let out = args.work.join(format!("{tag}-threads-{i}"));
+                    let row = threads_row(&args.root.join(g), g, &video, &init, &out)?;
+                    match threads.iter_mut().find(|(n, _)| *n == g) {
+                        Some((_, rows)) => rows.push(row),
+                        None => threads.push((g, vec![row])),
+                    }
+                    continue;
+                }
+                Run::Library => {
+                    eprintln!(
+                        "bench-pipeline: the library (Session::step in a loop, round {})",
+                        r + 1
+                    );
+                    library.push(library_row(&video, &init)?);
+                    continue;
+                }
+            };
+            let tag = graph.trim_end_matches(".ron").replace(['/', ',', ' '], "-");
+            let out = args.work.join(format!("{tag}-{i}"));
+            eprintln!(
+                "bench-pipeline: {graph} between processes{} (round {})",
+                if trace { ", with trace events" } else { "" },
+                r + 1
+            );
+            let path = if graph == spin0_name {
+                spin0.clone()
+            } else {
+                args.root.join(graph)
+            };
+            let opts = LaunchOptions {
+                sets: sets_of(&path, &video, &init, &out)?,
+                profile_dir: trace.then(|| out.join("profile")),
+                stage_dir: None,
+                verbose: false,
+                idle_probe: (i == 1).then(|| Duration::from_secs(1)),
+                ready_timeout: None,
+            };
+            let rep = launch(&path, &opts).map_err(|e| app_err(graph, e))?;
+            if !rep.idle_cpu.is_empty() {
+                idle_cpu_pct = rep.idle_cpu.clone();
+            }
+            let row = ipc_row(graph, &rep);
+            match (graph, trace) {
+                ("pipelines/paper.ron", false) => plain.push(row),
+                ("pipelines/paper.ron", true) => traced.push(row),
+                (g, _) if g == spin0_name => parked.push(row),
+                ("pipeline.ron", _) => corrected.push(row),
+                _ => fused.push(row),
+            }
         }
     }
     let record_ns = record_cost_ns();
@@ -503,14 +579,21 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
         .first()
         .map(|r| r.profile_calls_per_frame)
         .unwrap_or(0.0);
-    let seven_fps_plain: Vec<f64> = plain.iter().map(|r| r.fps).collect();
-    let seven_fps_traced: Vec<f64> = traced.iter().map(|r| r.fps).collect();
+    let fps_of = |rows: &[GraphRow]| -> Vec<f64> { rows.iter().map(|r| r.fps).collect() };
+    let seven_fps_plain = fps_of(&plain);
+    let seven_fps_traced = fps_of(&traced);
+    let landmarks_fps_traced = fps_of(&corrected);
+    let library_fps = fps_of(&library);
     let median = |rows: &mut Vec<GraphRow>| -> Option<GraphRow> {
         rows.sort_by(|a, b| a.fps.total_cmp(&b.fps));
         rows.get(rows.len() / 2).cloned()
     };
-    let landmarks_fps_traced: Vec<f64> = corrected.iter().map(|r| r.fps).collect();
     let seven = median(&mut traced);
+    let seven_untraced = median(&mut plain);
+    let mut graphs: Vec<GraphRow> = [seven.clone(), median(&mut parked), median(&mut fused)]
+        .into_iter()
+        .flatten()
+        .collect();
     if let Some(mut g) = median(&mut corrected) {
         g.per_frame_vs_paper = seven
             .as_ref()
@@ -518,45 +601,13 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
             .map(|p| p.fps / g.fps);
         graphs.push(g);
     }
-    let seven_untraced = median(&mut plain);
-    let seven_parked = median(&mut parked);
-    if let Some(s) = &seven_parked {
-        graphs.insert(0, s.clone());
+    let mut in_process_fps = Vec::new();
+    for (g, mut rows) in threads {
+        in_process_fps.push((g.to_string(), fps_of(&rows)));
+        graphs.extend(median(&mut rows));
     }
-    if let Some(s) = &seven {
-        graphs.insert(0, s.clone());
-    }
-    for graph in ["pipelines/in-process.ron", "pipelines/fused.ron"] {
-        eprintln!("bench-pipeline: {graph} in process");
-        let tag = graph.trim_end_matches(".ron").replace('/', "-");
-        let out = args.work.join(format!("{tag}-threads"));
-        let g = crate::graph::load_with_overrides(
-            &args.root.join(graph),
-            &sets_of(&args.root.join(graph), &video, &init, &out)?,
-        )
-        .map_err(|e| app_err(graph, e))?;
-        let r = run_in_process(&g, RunOptions::default()).map_err(|e| app_err(graph, e))?;
-        let hops: u64 = r.stages.iter().map(|s| s.messages).sum();
-        graphs.push(GraphRow {
-            graph: graph.to_string(),
-            transport: "in-process".into(),
-            processes: 1,
-            frames: r.frames_out,
-            hops_per_frame: hops as f64 / r.frames_out.max(1) as f64,
-            e2e_p50_us: r.latency_p50_us,
-            e2e_p99_us: r.latency_p99_us,
-            fps: r.profile.steady_fps(),
-            startup_ms: r.profile.startup_ms(),
-            state_hop_p50_us: None,
-            vs_library: None,
-            landmarks_p50_us: None,
-            landmarks_max_us: None,
-            per_frame_vs_paper: None,
-            profile_calls_per_frame: 0.0,
-        });
-    }
-    eprintln!("bench-pipeline: the library (Session::step in a loop)");
-    let library = library_row(&video, &init)?;
+    let library =
+        median(&mut library).ok_or_else(|| app_err("the library row", "no run (ROUNDS is 0)"))?;
     for g in &mut graphs {
         g.vs_library = (library.fps > 0.0).then(|| g.fps / library.fps);
     }
@@ -606,6 +657,8 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
         seven_fps_plain,
         seven_fps_traced,
         landmarks_fps_traced,
+        library_fps,
+        in_process_fps,
         idle_cpu_pct,
     })
 }
@@ -687,6 +740,14 @@ pub fn format_table(r: &BenchPipelineReport) -> String {
             );
         }
     }
+    s += &format!(
+        "every row is the median of {ROUNDS} runs, one per round (the library {:.0?} fps",
+        r.library_fps
+    );
+    for (g, runs) in &r.in_process_fps {
+        s += &format!("; {g} in process {runs:.0?}");
+    }
+    s += ")\n";
     s += &format!(
         "\nper-hop: raw iceoryx2 256 B {:.1} µs; ours (seven-process State links, p50) {}\n",
         r.raw_state_hop_us,
