@@ -300,6 +300,13 @@ fn the_predictor_on_huge_pages_predicts_the_same() {
     assert!(predictions(&huge) == predictions(sp));
 }
 
+#[test]
+fn a_predictor_that_yields_between_levels_predicts_the_same() {
+    let Some(sp) = predictor() else { return };
+    let yielding = sp.clone().yielding(true);
+    assert!(predictions(&yielding) == predictions(sp));
+}
+
 /// `sp`'s points on every fixture row's frame and dlib box.
 fn predictions(sp: &ShapePredictor) -> Vec<Vec<[f64; 2]>> {
     fixture()

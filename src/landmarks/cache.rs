@@ -337,6 +337,7 @@ fn decode_with(
         mean,
         cascades,
         leaves,
+        yielding: false,
     })
 }
 

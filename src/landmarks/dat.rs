@@ -390,6 +390,7 @@ pub(super) fn parse(bytes: &[u8], path: &Path) -> Result<ShapePredictor, Landmar
         mean,
         cascades,
         leaves: LeafStore::Owned(leaves),
+        yielding: false,
     })
 }
 

@@ -197,6 +197,9 @@ pub struct ShapePredictor {
     cascades: Vec<Cascade>,
     /// Every tree's leaf vectors (the loaders checked that each tree's lie inside).
     leaves: leaves::LeafStore,
+    /// Whether [`ShapePredictor::predict`] gives up the core between cascade levels
+    /// ([`ShapePredictor::yielding`]).
+    yielding: bool,
 }
 
 impl ShapePredictor {
@@ -261,7 +264,21 @@ impl ShapePredictor {
             mean: self.mean.clone(),
             cascades: self.cascades.clone(),
             leaves: self.leaves.on_huge_pages()?,
+            yielding: self.yielding,
         })
+    }
+
+    /// This predictor, giving up its core (`sched_yield`) between the cascade's levels
+    /// when `on`: for predictions beside a pipeline that keeps every core busy (the
+    /// `landmarks` stage beside the tracking chain). A chain process that yielded its
+    /// core while it polled for a message, or was woken, then gets it back within one
+    /// level's work (~70 µs) rather than after the prediction's time slice. The points
+    /// are the same; a prediction takes longer in wall time (a check's p50 2.0 ms
+    /// against 1.1 ms in the pipeline) and costs the chain's frames less (docs/speed.md,
+    /// "The checks give up the core between levels").
+    pub fn yielding(mut self, on: bool) -> Self {
+        self.yielding = on;
+        self
     }
 
     /// Number of landmarks per shape (68 for the iBUG model).
@@ -342,7 +359,10 @@ impl ShapePredictor {
         let mut pixels: Vec<f32> = Vec::new();
         let mut leaves: Vec<&[f32]> = Vec::new();
         let store = self.leaves.as_slice();
-        for level in &self.cascades {
+        for (i, level) in self.cascades.iter().enumerate() {
+            if self.yielding && i > 0 {
+                std::thread::yield_now();
+            }
             let m = similarity(&self.mean, &shape);
             pixels.clear();
             pixels.extend(level.anchors.iter().zip(&level.deltas).map(|(&k, d)| {

@@ -229,14 +229,19 @@ impl Stage for Landmarks {
             None => crate::landmarks::shared(),
         }?;
         // The checks read the model all run long, from a cold cache: on huge pages they
-        // take about a third less (ShapePredictor::on_huge_pages); the same points.
-        let landmarker = match landmarker.on_huge_pages() {
-            Ok(h) => Arc::new(h),
-            Err(e) => {
-                tracing::debug!("landmark model on huge pages: {e}; read where it is");
-                landmarker
+        // take about a third less (ShapePredictor::on_huge_pages); the same points. They
+        // give up the core between the cascade's levels, so that the chain's processes
+        // beside them get it back quickly (ShapePredictor::yielding).
+        let landmarker = Arc::new(
+            match landmarker.on_huge_pages() {
+                Ok(h) => h,
+                Err(e) => {
+                    tracing::debug!("landmark model on huge pages: {e}; read where it is");
+                    (*landmarker).clone()
+                }
             }
-        };
+            .yielding(true),
+        );
         Ok(Self {
             model,
             landmarker,
