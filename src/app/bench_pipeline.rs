@@ -333,8 +333,9 @@ fn threads_row(
 
 /// The video `from` written again to `to` as Motion JPEG, which every run then decodes
 /// before it starts (`preload`). Lossy, but the rates do not depend on the pixels'
-/// last bits, and FFV1 (lossless) decodes ~23 ms per 720x576 frame on the project's
-/// 2-core machine: 7 s for each of the bench's runs. Prints both decode times.
+/// last bits, and FFV1 (lossless) decoded 23–32 ms per 720x576 frame on the project's
+/// 2-core machine (MJPG 1.7 ms): 7–10 s of each of the bench's runs. Prints both
+/// decode times.
 fn as_mjpg(from: &Path, to: &Path) -> Result<PathBuf, AppError> {
     use crate::video::{Codec, VideoWriter};
     let mut reader = VideoReader::open(from)?;
@@ -428,11 +429,11 @@ fn sets_of(path: &Path, video: &Path, init: &Path, out: &Path) -> Result<Vec<Str
     Ok(v)
 }
 
-/// Rounds of the alternated runs between processes (the seven-process graph without and
-/// with trace events, with `spin_us` 0, and `pipeline.ron`): each figure compared across
-/// them is the median of this many runs. On the project's 2-core machine one graph's
-/// throughput moved by up to 1.5x from run to run; with three runs the ratio of medians
-/// still moved by 0.2 between benches (docs/speed.md).
+/// Rounds of the alternated runs (every graph, between processes and in process, and the
+/// library, once per round): each row is the median of this many runs. On the project's
+/// 2-core machine one graph's throughput moved by up to 1.5x from run to run, and the
+/// library's by 2x between two benches; with three runs the ratio of medians still moved
+/// by 0.2 between benches (docs/speed.md).
 pub const ROUNDS: usize = 5;
 
 /// Runs the benchmark (see the module documentation).
