@@ -230,6 +230,11 @@ fn check_multi_process(file: &str, tag: &str) {
     let steady = report["steady_fps"].as_f64().unwrap();
     assert!(steady > report["fps"].as_f64().unwrap(), "{report}");
     assert!(report["startup_ms"].as_f64().unwrap() > 0.0, "{report}");
+    // The frames published before the first row waited for the training: the steady
+    // latency leaves them out.
+    let all = report["end_to_end_us"]["count"].as_u64().unwrap();
+    let steady = report["end_to_end_steady_us"]["count"].as_u64().unwrap();
+    assert!(steady > 0 && steady < all, "{report}");
     let stages = report["stages"].as_array().unwrap();
     assert_eq!(
         stages.len(),

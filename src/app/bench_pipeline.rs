@@ -76,9 +76,10 @@ pub struct GraphRow {
     pub frames: u64,
     /// Messages received per frame, over all stages.
     pub hops_per_frame: f64,
-    /// End-to-end latency p50, µs.
+    /// End-to-end latency (capture → sink) p50, µs, over the frames captured after the
+    /// first row ([`RunProfile::e2e_steady`]); the library: one step.
     pub e2e_p50_us: f64,
-    /// End-to-end latency p99, µs.
+    /// End-to-end latency p99, µs, the same frames.
     pub e2e_p99_us: f64,
     /// Frames per second at steady state: the sink's rows from frame 2's to the last
     /// ([`RunProfile::steady_fps`]); the library: its loop over frames 1.., timed alone.
@@ -177,6 +178,12 @@ fn app_err(what: &str, e: impl std::fmt::Display) -> AppError {
     AppError::Other(format!("{what}: {e}"))
 }
 
+/// The sink's end-to-end latency over the frames captured after its first row (the
+/// start-up's backlog left out: [`RunProfile::e2e_steady`]), else over every row.
+fn steady_e2e(p: &RunProfile) -> crate::pipeline::profile::Summary {
+    p.e2e_steady().or(p.e2e()).copied().unwrap_or_default()
+}
+
 fn state_hop_p50(p: &RunProfile) -> Option<f64> {
     let mut v: Vec<f64> = p
         .stages
@@ -197,7 +204,7 @@ fn landmarks_stage(r: &LaunchReport) -> Option<&crate::pipeline::profile::StageP
 }
 
 fn ipc_row(graph: &str, r: &LaunchReport) -> GraphRow {
-    let e2e = r.profile.e2e().copied().unwrap_or_default();
+    let e2e = steady_e2e(&r.profile);
     GraphRow {
         graph: graph.to_string(),
         transport: "ipc".into(),
@@ -318,8 +325,8 @@ fn threads_row(
         processes: 1,
         frames: r.frames_out,
         hops_per_frame: hops as f64 / r.frames_out.max(1) as f64,
-        e2e_p50_us: r.latency_p50_us,
-        e2e_p99_us: r.latency_p99_us,
+        e2e_p50_us: steady_e2e(&r.profile).p50,
+        e2e_p99_us: steady_e2e(&r.profile).p99,
         fps: r.profile.steady_fps(),
         startup_ms: r.profile.startup_ms(),
         state_hop_p50_us: None,
@@ -685,7 +692,8 @@ pub fn format_table(r: &BenchPipelineReport) -> String {
         );
     }
     s += "\ngraphs on a preloaded 720x576 synthetic stream (decode excluded; fps at steady \
-          state, from frame 2's row; start: before it, frame 0's training)\n";
+          state, from frame 2's row; start: before it, frame 0's training; e2e: the frames captured \
+          after the first row)\n";
     s += &format!(
         "{:<31} {:<11} {:>5} {:>7} {:>9} {:>11} {:>11} {:>8} {:>9} {:>9} {:>12}\n",
         "graph",

@@ -197,6 +197,11 @@ pub struct StageProfile {
     pub hops: Vec<HopSummary>,
     /// End-to-end latency (capture → sink) per frame, µs; only the sink has it.
     pub e2e_us: Option<Summary>,
+    /// The same over the frames captured after the first row was written: the start-up's
+    /// backlog left out (the frames of the capture's window, published at once, wait for
+    /// frame 0's training), so its tail is the steady run's.
+    #[serde(default)]
+    pub e2e_steady_us: Option<Summary>,
     /// The recorded messages, in order (empty when tracing was off).
     pub events: Vec<Event>,
     /// Messages not kept in `events` because the limit was reached.
@@ -264,6 +269,8 @@ pub struct Recorder {
     wait: Histogram<u64>,
     hops: Vec<(String, Histogram<u64>)>,
     e2e: Option<Histogram<u64>>,
+    e2e_steady: Option<Histogram<u64>>,
+    e2e_first_ns: u64,
     count: u64,
     received: u64,
     frames: u64,
@@ -311,6 +318,8 @@ impl Recorder {
             wait,
             hops: Vec::with_capacity(4),
             e2e: None,
+            e2e_steady: None,
+            e2e_first_ns: 0,
             count: 0,
             received: 0,
             frames: 0,
@@ -414,9 +423,20 @@ impl Recorder {
 
     /// End-to-end latency (capture → sink) of one frame, ns, recorded at `at_ns` (only
     /// the sink calls it, once per row: the times of the second and the last give the
-    /// run's steady rate, [`RunProfile::steady_fps`]).
+    /// run's steady rate, [`RunProfile::steady_fps`]; a frame captured, `at_ns - ns`,
+    /// after the first row's time also counts in [`StageProfile::e2e_steady_us`]).
     pub fn record_e2e(&mut self, ns: u64, at_ns: u64) {
         self.e2e_count += 1;
+        if self.e2e_count == 1 {
+            self.e2e_first_ns = at_ns;
+        } else if at_ns.saturating_sub(ns) >= self.e2e_first_ns {
+            if self.e2e_steady.is_none() {
+                self.e2e_steady = histogram(self.precision).ok();
+            }
+            if let Some(h) = self.e2e_steady.as_mut() {
+                put(h, ns);
+            }
+        }
         if self.e2e_count == 2 {
             self.e2e_second_ns = at_ns;
         }
@@ -469,6 +489,7 @@ impl Recorder {
                 })
                 .collect(),
             e2e_us: self.e2e.as_ref().map(Summary::from_histogram),
+            e2e_steady_us: self.e2e_steady.as_ref().map(Summary::from_histogram),
             events: self
                 .events
                 .iter()
@@ -537,6 +558,7 @@ mod tests {
             wait_us: Summary::default(),
             hops: Vec::new(),
             e2e_us: None,
+            e2e_steady_us: None,
             events,
             events_dropped: 0,
             first_ns: 0,
@@ -630,14 +652,37 @@ mod tests {
         let mut r = Recorder::new("sink", "sink", 3, false).unwrap();
         let p = r.finish(1);
         assert_eq!((p.e2e_second_ns, p.e2e_last_ns), (0, 0));
-        r.record_e2e(5 * US, 10);
+        // 5 ns latencies (the times are ns too).
+        r.record_e2e(5, 10);
         assert_eq!(r.finish(1).e2e_second_ns, 0);
         for at in [20, 35, 50] {
-            r.record_e2e(5 * US, at);
+            r.record_e2e(5, at);
         }
         let p = r.finish(1);
         assert_eq!((p.e2e_second_ns, p.e2e_last_ns), (20, 50));
         assert_eq!(p.e2e_us.unwrap().count, 4);
+        // Frames captured at 15, 30 and 45 ns, after the first row (10 ns): all steady.
+        assert_eq!(p.e2e_steady_us.unwrap().count, 3);
+    }
+
+    #[test]
+    fn the_steady_latency_leaves_out_the_frames_captured_before_the_first_row() {
+        let mut r = Recorder::new("sink", "sink", 3, false).unwrap();
+        // Frames 1-3 captured at 1 ms and written from 90 ms on (the start-up's backlog),
+        // then frames captured after the first row, 2 ms each.
+        for at in [90, 91, 92] {
+            r.record_e2e((at - 1) * 1_000_000, at * 1_000_000);
+        }
+        for at in [95, 97, 99] {
+            r.record_e2e(2_000_000, at * 1_000_000);
+        }
+        let p = r.finish(1);
+        let all = p.e2e_us.unwrap();
+        assert_eq!(all.count, 6);
+        assert!(all.max > 90_000.0);
+        let steady = p.e2e_steady_us.unwrap();
+        assert_eq!(steady.count, 3);
+        assert!(close(steady.max, 2000.0, 2.0), "{}", steady.max);
     }
 
     #[test]
@@ -751,6 +796,14 @@ mod tests {
         // Ten timed rows: the second at 51 ms, the last 80 ms later.
         b.e2e_second_ns = 51_000_000;
         b.e2e_last_ns = 131_000_000;
+        b.e2e_steady_us = Some(Summary {
+            count: 8,
+            mean: 1000.0,
+            p50: 1000.0,
+            p90: 1100.0,
+            p99: 1200.0,
+            max: 1250.0,
+        });
         b.e2e_us = Some(Summary {
             count: 10,
             mean: 1200.0,
@@ -809,6 +862,8 @@ mod tests {
         assert_eq!(j["frames"], 10);
         assert_eq!(j["end_to_end_us"]["p50"], 1100.0);
         assert_eq!(j["end_to_end_us"]["p99"], 2000.0);
+        assert_eq!(j["end_to_end_steady_us"]["count"], 8);
+        assert_eq!(j["end_to_end_steady_us"]["p99"], 1200.0);
         // 0.5 s of CPU over 2 s of wall time.
         assert_eq!(j["stages"][0]["cpu_pct"], 25.0);
         assert!(j["stages"][1]["cpu_pct"].is_null());
@@ -836,6 +891,7 @@ mod tests {
         assert_eq!(empty.fps(), 0.0);
         assert_eq!(empty.steady_fps(), 0.0);
         assert!(empty.report_json()["end_to_end_us"].is_null());
+        assert!(empty.report_json()["end_to_end_steady_us"].is_null());
         assert!(empty.report_json()["startup_ms"].is_null());
         assert!(empty.format_table().contains(
             "frames 0, fps 0.00 (over the run's wall time), steady 0.0 fps (frame 2's row to \

@@ -99,6 +99,12 @@ impl RunProfile {
         self.stages.iter().find_map(|s| s.e2e_us.as_ref())
     }
 
+    /// The end-to-end latency of the frames captured after the first row was written
+    /// ([`StageProfile::e2e_steady_us`]): that of the first stage that has one.
+    pub fn e2e_steady(&self) -> Option<&Summary> {
+        self.stages.iter().find_map(|s| s.e2e_steady_us.as_ref())
+    }
+
     /// The run's steady rate, frames per second: the sink's rows from frame 2's to the
     /// last, over the time between them ([`StageProfile::e2e_second_ns`]). Unlike
     /// [`RunProfile::fps`] (the run's wall time, start-up included), it leaves out frame
@@ -136,7 +142,8 @@ impl RunProfile {
 
     /// `report.json`: `frames`, `wall_s`, `fps`, `steady_fps` ([`RunProfile::steady_fps`]),
     /// `startup_ms` (or `null`), `hops_per_frame`, `transport`, `graph`,
-    /// `end_to_end_us` (`{count, mean, p50, p99, max}` or `null`), per stage
+    /// `end_to_end_us` (`{count, mean, p50, p99, max}` or `null`), `end_to_end_steady_us`
+    /// (the same over the frames captured after the first row: [`RunProfile::e2e_steady`]), per stage
     /// `{stage, kind, pid, count, received, frames, service_us: {mean, p50, p90, p99, max},
     /// wait_us: {p50, p99}, cpu_pct (null if unknown), events_dropped}` and per link
     /// `{link, stage (the receiver), count, p50_us, p99_us}`.
@@ -181,9 +188,9 @@ impl RunProfile {
                 })
             })
             .collect();
-        let e2e = self.e2e().map(|e| {
-            json!({ "count": e.count, "mean": e.mean, "p50": e.p50, "p99": e.p99, "max": e.max })
-        });
+        let latency = |e: &Summary| json!({ "count": e.count, "mean": e.mean, "p50": e.p50, "p99": e.p99, "max": e.max });
+        let e2e = self.e2e().map(latency);
+        let e2e_steady = self.e2e_steady().map(latency);
         json!({
             "frames": self.frames,
             "wall_s": self.wall_s,
@@ -194,6 +201,7 @@ impl RunProfile {
             "transport": self.transport,
             "graph": self.graph,
             "end_to_end_us": e2e,
+            "end_to_end_steady_us": e2e_steady,
             "stages": stages,
             "links": links,
             "restarts": self.restarts,
