@@ -22,8 +22,8 @@
 //! - Histograms are [`hdrhistogram::Histogram<u64>`] over `1 ns ..= 60 s`
 //!   ([`LOWEST_NS`], [`HIGHEST_NS`]) with the graph's significant digits. They are
 //!   allocated once, in [`Recorder::new`] (service and wait), at the first message of a
-//!   link ([`Recorder::record_hop`]) or at the first end-to-end sample
-//!   ([`Recorder::record_e2e`]); a sample is then an index computation and one counter
+//!   link ([`Recorder::record_hop`]) or at the first end-to-end sample, of all rows and
+//!   of the steady ones ([`Recorder::record_e2e`]); a sample is then an index computation and one counter
 //!   increment, with `saturating_record` (values out of range are clamped, never an error
 //!   or a panic).
 //! - With tracing off, [`Recorder::record`] is allocation-free: two histogram increments
