@@ -63,8 +63,8 @@ pub struct BenchPipelineArgs {
     pub root: PathBuf,
 }
 
-/// One graph's numbers.
-#[derive(Debug, Clone, Serialize)]
+/// One graph's numbers (`Default`: nothing measured; each row fills what its kind has).
+#[derive(Debug, Clone, Default, Serialize)]
 pub struct GraphRow {
     /// Graph file.
     pub graph: String,
@@ -297,12 +297,7 @@ fn library_row(video: &Path, init: &Path) -> Result<GraphRow, AppError> {
         e2e_p99_us: pct(0.99),
         fps: latencies.len() as f64 / elapsed.max(1e-9),
         startup_ms: Some(startup_ms),
-        state_hop_p50_us: None,
-        vs_library: None,
-        landmarks_p50_us: None,
-        landmarks_max_us: None,
-        per_frame_vs_paper: None,
-        profile_calls_per_frame: 0.0,
+        ..GraphRow::default()
     })
 }
 
@@ -319,22 +314,18 @@ fn threads_row(
         .map_err(|e| app_err(graph, e))?;
     let r = run_in_process(&g, RunOptions::default()).map_err(|e| app_err(graph, e))?;
     let hops: u64 = r.stages.iter().map(|s| s.messages).sum();
+    let e2e = steady_e2e(&r.profile);
     Ok(GraphRow {
         graph: graph.to_string(),
         transport: "in-process".into(),
         processes: 1,
         frames: r.frames_out,
         hops_per_frame: hops as f64 / r.frames_out.max(1) as f64,
-        e2e_p50_us: steady_e2e(&r.profile).p50,
-        e2e_p99_us: steady_e2e(&r.profile).p99,
+        e2e_p50_us: e2e.p50,
+        e2e_p99_us: e2e.p99,
         fps: r.profile.steady_fps(),
         startup_ms: r.profile.startup_ms(),
-        state_hop_p50_us: None,
-        vs_library: None,
-        landmarks_p50_us: None,
-        landmarks_max_us: None,
-        per_frame_vs_paper: None,
-        profile_calls_per_frame: 0.0,
+        ..GraphRow::default()
     })
 }
 
@@ -502,7 +493,7 @@ pub fn run(args: &BenchPipelineArgs) -> Result<BenchPipelineReport, AppError> {
     // Every graph and the library once per round, in this order, so that the machine's
     // drift (its speed moved by 2x within minutes) falls on all of them alike: every row
     // is the median of its ROUNDS runs, and every ratio one of medians.
-    #[derive(Clone, Copy, PartialEq)]
+    #[derive(Clone, Copy)]
     enum Run<'a> {
         Ipc(&'a str, bool),
         Threads(&'a str),

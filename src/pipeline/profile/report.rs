@@ -307,8 +307,8 @@ impl RunProfile {
 
     /// The plain-text table printed at the end of a run: one row per stage (stage, kind,
     /// msgs, service p50/p90/p99/max µs, wait p50 µs, cpu %), then one row per link
-    /// (link, p50, p99 µs), then a line with frames, fps, end-to-end p50/p99 µs and
-    /// hops/frame.
+    /// (link, p50, p99 µs), then a line with frames, fps, the steady fps, the start-up,
+    /// end-to-end p50/p99 µs and hops/frame.
     pub fn format_table(&self) -> String {
         let sw = self
             .stages
